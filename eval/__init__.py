@@ -1,0 +1,1 @@
+"""Evaluation: time alignment of the two systems, error metrics, tables, figures and rerun logging."""

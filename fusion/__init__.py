@@ -1,0 +1,1 @@
+"""The wearable side: garment layout, wire format, receiver, clock sync, orientation filters, kinematics."""

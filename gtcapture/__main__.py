@@ -1,0 +1,3 @@
+from gtcapture.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,354 @@
+"""The on-disk layout of sessions and trials: the contract between stages (docs/formats.md).
+
+```
+session/
+  session.json                 {"format": "gtcapture-session", "version": 1, "cameras": [...],
+                                "garment": ..., "software_version": ..., "created_utc": ...}
+  cameras/<cam>.json           CameraIntrinsics.to_dict()
+  calibration/board/<cam>/     a DepthStream (the whiteboard recording)
+  calibration.json             {"cameras": {<cam>: {"T_world_cam": 4×4 nested list, metres}}, "qa": {...}}
+  background/<cam>/            a DepthStream of the empty room (optional)
+  trials/<trial_id>/trial.json
+  trials/<trial_id>/kinect/<cam>/    a DepthStream
+  trials/<trial_id>/wearable/packets.bin, imu.npz, ...
+  trials/<trial_id>/gt/, eval/, trial.rrd
+  truth/                       simulator only
+```
+A DepthStream directory holds ``depth/000000.png`` … (uint16 PNG, millimetres, 0 = no reading)
+and ``frames.csv`` with columns ``frame,t_device_s,t_host_s``.
+
+Everything is written atomically (gtcapture.atomic); creating over an existing session or
+trial raises instead of overwriting.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+import gtcapture
+from gtcapture import atomic
+from gtcapture.camera import CameraIntrinsics
+from gtcapture.errors import FormatError, InputError
+from gtcapture.frames import check_transform
+
+SESSION_FORMAT = "gtcapture-session"
+SESSION_VERSION = 1
+_CAMERA_NAME = re.compile(r"^cam\d+$")
+_TRIAL_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+FRAMES_CSV_COLUMNS = ("frame", "t_device_s", "t_host_s")
+
+
+def _read_json(path: Path, what: str) -> dict:
+    if not path.is_file():
+        raise InputError(f"missing {what}", source=str(path))
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise FormatError(f"{what} is not valid JSON ({e.msg})", source=str(path), line=e.lineno) from e
+
+
+@dataclass(frozen=True)
+class DepthFrames:
+    """The frames.csv table of a stream: frame (N,) int64, t_device_s (N,), t_host_s (N,) float64."""
+
+    frame: np.ndarray
+    t_device_s: np.ndarray
+    t_host_s: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+
+class DepthStream:
+    """One camera's depth recording: ``<dir>/depth/NNNNNN.png`` plus ``<dir>/frames.csv``.
+
+    Frames are appended with `write_frame`; `close()` writes frames.csv atomically (a stream
+    without frames.csv is incomplete and fails `validate`).
+    """
+
+    def __init__(self, path: str | Path, intrinsics: CameraIntrinsics | None = None):
+        self.path = Path(path)
+        self.intrinsics = intrinsics
+        self._rows: list[tuple[int, float, float]] = []
+
+    @property
+    def depth_dir(self) -> Path:
+        return self.path / "depth"
+
+    def frame_path(self, frame: int) -> Path:
+        return self.depth_dir / f"{frame:06d}.png"
+
+    def write_frame(self, frame: int, depth_mm: np.ndarray, t_device_s: float, t_host_s: float) -> None:
+        """Write one depth image (H, W) uint16 millimetres; timestamps in seconds on each clock."""
+        if depth_mm.dtype != np.uint16 or depth_mm.ndim != 2:
+            raise InputError(f"depth frame must be a 2-D uint16 array in mm, got {depth_mm.dtype} {depth_mm.shape}")
+        if self.intrinsics is not None and depth_mm.shape != (self.intrinsics.height, self.intrinsics.width):
+            raise InputError(f"depth frame {depth_mm.shape} does not match camera "
+                             f"{self.intrinsics.height}×{self.intrinsics.width}", source=str(self.path))
+        ok, png = cv2.imencode(".png", depth_mm)
+        if not ok:
+            raise OSError(f"could not encode frame {frame} of {self.path}")
+        atomic.write_bytes(self.frame_path(frame), png.tobytes(), overwrite=False)
+        self._rows.append((int(frame), float(t_device_s), float(t_host_s)))
+
+    def close(self) -> None:
+        """Write frames.csv (atomically) for the frames written so far."""
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(FRAMES_CSV_COLUMNS)
+        for frame, t_dev, t_host in sorted(self._rows):
+            w.writerow([frame, repr(t_dev), repr(t_host)])
+        atomic.write_text(self.path / "frames.csv", buf.getvalue())
+
+    def frames(self) -> DepthFrames:
+        """Read frames.csv; raises FormatError naming the file and line on bad rows."""
+        path = self.path / "frames.csv"
+        if not path.is_file():
+            raise InputError("missing frames.csv (stream not closed or not recorded)", source=str(path))
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+        if not rows or tuple(rows[0]) != FRAMES_CSV_COLUMNS:
+            raise FormatError(f"header must be {','.join(FRAMES_CSV_COLUMNS)}", source=str(path), line=1)
+        frame, t_dev, t_host = [], [], []
+        for line_no, row in enumerate(rows[1:], start=2):
+            try:
+                frame.append(int(row[0]))
+                t_dev.append(float(row[1]))
+                t_host.append(float(row[2]))
+            except (ValueError, IndexError) as e:
+                raise FormatError(f"bad row {row!r}: expected frame,t_device_s,t_host_s", source=str(path),
+                                  line=line_no) from e
+        out = DepthFrames(np.array(frame, dtype=np.int64), np.array(t_dev), np.array(t_host))
+        if len(out) > 1 and np.any(np.diff(out.frame) <= 0):
+            raise FormatError("frame indices must be strictly increasing", source=str(path))
+        return out
+
+    def read_frame(self, frame: int) -> np.ndarray:
+        """Read one frame as (H, W) uint16 millimetres; raises FormatError for a wrong PNG type."""
+        return read_depth_png(self.frame_path(frame), self.intrinsics)
+
+    def validate(self) -> DepthFrames:
+        """Check frames.csv and that every listed PNG exists; returns the frames table."""
+        table = self.frames()
+        missing = [int(i) for i in table.frame if not self.frame_path(int(i)).is_file()]
+        if missing:
+            raise InputError(f"{len(missing)} depth frames listed in frames.csv are missing "
+                             f"(first: {self.frame_path(missing[0]).name})", source=str(self.path))
+        if len(table):
+            self.read_frame(int(table.frame[0]))
+        return table
+
+
+def read_depth_png(path: Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
+    """Read a 16-bit single-channel depth PNG; (H, W) uint16 millimetres."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("missing depth frame", source=str(path))
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FormatError("not a readable image (corrupt or truncated PNG?)", source=str(path))
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise FormatError(f"expected a single-channel 16-bit PNG in mm, got {img.dtype} with shape {img.shape}",
+                          source=str(path))
+    if intrinsics is not None and img.shape != (intrinsics.height, intrinsics.width):
+        raise FormatError(f"image is {img.shape[1]}×{img.shape[0]}, camera is {intrinsics.width}×{intrinsics.height}",
+                          source=str(path))
+    return img
+
+
+class Trial:
+    """A trial directory inside a session; see the module docstring for its contents."""
+
+    def __init__(self, session: "Session", trial_id: str):
+        self.session = session
+        self.trial_id = trial_id
+        self.path = session.path / "trials" / trial_id
+
+    @property
+    def meta(self) -> dict:
+        return _read_json(self.path / "trial.json", "trial.json")
+
+    def update_meta(self, **fields) -> None:
+        """Merge fields into trial.json (atomic rewrite)."""
+        meta = self.meta
+        meta.update(fields)
+        atomic.write_json(self.path / "trial.json", meta)
+
+    def kinect(self, camera: str) -> DepthStream:
+        return DepthStream(self.path / "kinect" / camera, self.session.intrinsics(camera))
+
+    @property
+    def wearable_dir(self) -> Path:
+        return self.path / "wearable"
+
+    @property
+    def packets_path(self) -> Path:
+        return self.wearable_dir / "packets.bin"
+
+    @property
+    def imu_path(self) -> Path:
+        return self.wearable_dir / "imu.npz"
+
+    @property
+    def gt_dir(self) -> Path:
+        return self.path / "gt"
+
+    @property
+    def eval_dir(self) -> Path:
+        return self.path / "eval"
+
+    @property
+    def rrd_path(self) -> Path:
+        return self.path / "trial.rrd"
+
+    def validate(self) -> None:
+        """Check trial.json and every camera stream; raises InputError naming what is wrong."""
+        self.meta
+        for cam in self.session.camera_names:
+            stream = self.kinect(cam)
+            if not stream.path.is_dir():
+                raise InputError(f"trial has no recording for camera {cam}", source=str(stream.path))
+            stream.validate()
+
+
+class Session:
+    """A studio session: fixed cameras, a calibration, trials.  Use `create` or `open`."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    # -- creation and opening -------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, cameras: dict[str, CameraIntrinsics], *, garment: str | None = None,
+               extra: dict | None = None) -> "Session":
+        """Create a new session directory; refuses to touch an existing session.json."""
+        path = Path(path)
+        if (path / "session.json").exists():
+            raise FileExistsError(f"{path} already holds a session; choose a new directory")
+        if not cameras:
+            raise InputError("a session needs at least one camera")
+        for name in cameras:
+            if not _CAMERA_NAME.match(name):
+                raise InputError(f"camera names are cam0, cam1, …; got {name!r}")
+        session = cls(path)
+        for name, intr in cameras.items():
+            atomic.write_json(session.path / "cameras" / f"{name}.json", intr.to_dict())
+        meta = {
+            "format": SESSION_FORMAT,
+            "version": SESSION_VERSION,
+            "cameras": sorted(cameras, key=lambda c: int(c[3:])),
+            "garment": garment,
+            "software_version": gtcapture.__version__,
+            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+        meta.update(extra or {})
+        atomic.write_json(session.path / "session.json", meta, overwrite=False)
+        return session
+
+    @classmethod
+    def open(cls, path: str | Path) -> "Session":
+        """Open and check an existing session (session.json and every camera's intrinsics)."""
+        session = cls(path)
+        meta = session.meta
+        if meta.get("format") != SESSION_FORMAT:
+            raise FormatError(f"not a gtcapture session (format={meta.get('format')!r})",
+                              source=str(session.path / "session.json"))
+        for cam in session.camera_names:
+            session.intrinsics(cam)
+        return session
+
+    @property
+    def meta(self) -> dict:
+        return _read_json(self.path / "session.json", "session.json")
+
+    @property
+    def camera_names(self) -> list[str]:
+        return list(self.meta["cameras"])
+
+    def intrinsics(self, camera: str) -> CameraIntrinsics:
+        path = self.path / "cameras" / f"{camera}.json"
+        if camera not in self.camera_names:
+            raise InputError(f"session has no camera {camera!r} (cameras: {self.camera_names})",
+                             source=str(self.path / "session.json"))
+        return CameraIntrinsics.from_dict(_read_json(path, f"intrinsics of {camera}"), source=str(path))
+
+    # -- recordings ---------------------------------------------------------------------------
+    def board(self, camera: str) -> DepthStream:
+        return DepthStream(self.path / "calibration" / "board" / camera, self.intrinsics(camera))
+
+    def background(self, camera: str) -> DepthStream:
+        return DepthStream(self.path / "background" / camera, self.intrinsics(camera))
+
+    @property
+    def truth_dir(self) -> Path:
+        return self.path / "truth"
+
+    # -- trials -------------------------------------------------------------------------------
+    def create_trial(self, trial_id: str, **meta) -> Trial:
+        if not _TRIAL_ID.match(trial_id):
+            raise InputError(f"trial ids are letters, digits, '_', '-', '.'; got {trial_id!r}")
+        trial = Trial(self, trial_id)
+        atomic.write_json(trial.path / "trial.json", {"trial_id": trial_id, **meta}, overwrite=False)
+        return trial
+
+    def trial(self, trial_id: str) -> Trial:
+        trial = Trial(self, trial_id)
+        if not (trial.path / "trial.json").is_file():
+            raise InputError(f"no trial {trial_id!r} (have: {self.trial_ids()})", source=str(self.path))
+        return trial
+
+    def trial_ids(self) -> list[str]:
+        trials = self.path / "trials"
+        return sorted(p.name for p in trials.iterdir() if (p / "trial.json").is_file()) if trials.is_dir() else []
+
+    # -- calibration --------------------------------------------------------------------------
+    @property
+    def calibration_path(self) -> Path:
+        return self.path / "calibration.json"
+
+    def read_calibration(self) -> dict[str, np.ndarray]:
+        """T_world_cam (4, 4) float64 metres per camera from calibration.json."""
+        return read_extrinsics(self.calibration_path, self.camera_names)
+
+    def validate(self) -> None:
+        """Check the whole session: cameras, board and background streams present, every trial."""
+        for cam in self.camera_names:
+            board = self.board(cam)
+            if board.path.exists():
+                board.validate()
+            bg = self.background(cam)
+            if bg.path.exists():
+                bg.validate()
+        for tid in self.trial_ids():
+            self.trial(tid).validate()
+
+
+def extrinsics_to_json(T_world_cam: dict[str, np.ndarray]) -> dict:
+    """{cam: {"T_world_cam": 4×4 nested list}} after validating each transform."""
+    return {cam: {"T_world_cam": check_transform(T, f"T_world_{cam}").tolist()} for cam, T in T_world_cam.items()}
+
+
+def read_extrinsics(path: Path, cameras: list[str] | None = None) -> dict[str, np.ndarray]:
+    """Read {"cameras": {cam: {"T_world_cam": …}}} (calibration.json or truth/extrinsics.json)."""
+    data = _read_json(Path(path), "calibration")
+    cams = data.get("cameras")
+    if not isinstance(cams, dict):
+        raise FormatError('expected a "cameras" object', source=str(path))
+    out = {}
+    for cam in cameras or sorted(cams):
+        if cam not in cams:
+            raise InputError(f"no extrinsics for camera {cam}", source=str(path))
+        try:
+            out[cam] = check_transform(np.array(cams[cam]["T_world_cam"], dtype=np.float64), f"T_world_{cam}")
+        except (KeyError, TypeError, ValueError) as e:
+            raise FormatError(f"camera {cam}: T_world_cam must be a 4×4 rigid transform ({e})", source=str(path)) from e
+    return out
