@@ -1,0 +1,516 @@
+"""BVH motion files: read, write, and forward kinematics for all frames at once.
+
+Format (Biovision, as used by CMU, Bandai Namco, Mixamo, iPi; details and traps in docs/bvh.md):
+
+- ``HIERARCHY`` then one or more ``ROOT name { ... }`` blocks; inside a joint block, ``OFFSET x y
+  z`` (the joint's position in its parent's frame, file units), ``CHANNELS n <names>`` and
+  nested ``JOINT name { ... }`` or ``End Site { OFFSET ... }`` blocks.  Names are the rest of
+  the line, so they may hold spaces or colons (``mixamorig:Hips``).
+- ``MOTION``, ``Frames: F``, ``Frame Time: dt`` (seconds), then F lines with one value per
+  channel, joints in hierarchy order, each joint's channels in its own order.
+- Channels are ``X/Y/Zposition`` (file units) and ``X/Y/Zrotation`` (degrees).  A joint's local
+  rotation is the product of its rotation channels in the order listed:
+  ``Zrotation Xrotation Yrotation`` means ``R = Rz(z) Rx(x) Ry(y)`` (intrinsic "ZXY" in scipy).
+- Position channels, on any joint, REPLACE the matching OFFSET component (Bandai Namco files
+  put 6 channels on every joint whose position values repeat the OFFSET); they are a
+  translation in the parent's frame.
+- World: ``R_world_j = R_world_parent R_local_j``, ``p_j = p_parent + R_world_parent t_j``.
+
+The parser is hand-written (line based) because no maintained library reads names with spaces,
+position channels on every joint and reports the file line of an error; bvhio is used in the
+tests as the independent reference for forward kinematics.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from gtcapture import atomic
+from gtcapture.errors import FormatError, InputError
+
+POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
+ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
+_AXIS = {"X": 0, "Y": 1, "Z": 2}
+
+
+@dataclass(frozen=True, eq=False)
+class BvhSkeleton:
+    """A BVH hierarchy.
+
+    names : tuple[str] (J,), joint names in file order (parents before children).
+    parents : (J,) int64, parent index, -1 for a root.
+    offsets : (J, 3) float64, OFFSET of each joint in its parent's frame, file units.
+    channels : tuple of per-joint channel-name tuples, e.g. ("Zrotation", "Xrotation", "Yrotation").
+    end_sites : {joint index: (3,) float64 End Site OFFSET in that joint's frame, file units}.
+    """
+
+    names: tuple[str, ...]
+    parents: np.ndarray
+    offsets: np.ndarray
+    channels: tuple[tuple[str, ...], ...]
+    end_sites: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self):
+        names = tuple(str(n) for n in self.names)
+        parents = np.asarray(self.parents, dtype=np.int64)
+        offsets = np.asarray(self.offsets, dtype=np.float64)
+        channels = tuple(tuple(str(c) for c in ch) for ch in self.channels)
+        J = len(names)
+        if parents.shape != (J,) or offsets.shape != (J, 3) or len(channels) != J:
+            raise InputError(
+                f"skeleton arrays disagree: {J} names, parents {parents.shape}, "
+                f"offsets {offsets.shape}, {len(channels)} channel lists (expected (J,), (J, 3), J)"
+            )
+        if len(set(names)) != J:
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise InputError(f"duplicate joint names {dup}")
+        for j, p in enumerate(parents):
+            if not -1 <= p < j:
+                raise InputError(f"joint {names[j]!r}: parent index {p} must be -1 or an earlier joint")
+        for j, ch in enumerate(channels):
+            for c in ch:
+                if c not in POSITION_CHANNELS + ROTATION_CHANNELS:
+                    raise InputError(f"joint {names[j]!r}: unknown channel {c!r}")
+            if len(set(ch)) != len(ch):
+                raise InputError(f"joint {names[j]!r}: repeated channel in {ch}")
+        if not np.all(np.isfinite(offsets)):
+            raise InputError("skeleton offsets contain NaN or infinite values")
+        ends = {}
+        for j, v in self.end_sites.items():
+            v = np.asarray(v, dtype=np.float64)
+            if not 0 <= int(j) < J or v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise InputError(f"end site {j}: expected a joint index < {J} and a finite (3,) offset")
+            ends[int(j)] = v
+        object.__setattr__(self, "names", names)
+        object.__setattr__(self, "parents", parents)
+        object.__setattr__(self, "offsets", offsets)
+        object.__setattr__(self, "channels", channels)
+        object.__setattr__(self, "end_sites", ends)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.names)
+
+    @property
+    def n_channels(self) -> int:
+        return sum(len(ch) for ch in self.channels)
+
+    def channel_starts(self) -> np.ndarray:
+        """(J,) int64, column of each joint's first channel in the motion matrix."""
+        sizes = np.array([len(ch) for ch in self.channels], dtype=np.int64)
+        return np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+
+    def index(self, name: str) -> int:
+        """Index of joint `name`; InputError listing the joints if absent."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise InputError(f"no joint {name!r} in skeleton; joints: {list(self.names)}") from None
+
+    def rotation_order(self, j: int) -> str:
+        """Rotation channel axes of joint j in file order, e.g. "ZXY" ("" if it has none)."""
+        return "".join(c[0] for c in self.channels[j] if c in ROTATION_CHANNELS)
+
+
+@dataclass(eq=False)
+class Bvh:
+    """A BVH motion: skeleton, frame time (s) and raw channel values.
+
+    motion : (F, C) float64, one row per frame, columns in hierarchy/channel order; positions in
+        file units, rotations in degrees.
+    """
+
+    skeleton: BvhSkeleton
+    frame_time_s: float
+    motion: np.ndarray
+
+    def __post_init__(self):
+        self.motion = np.asarray(self.motion, dtype=np.float64)
+        C = self.skeleton.n_channels
+        if self.motion.ndim != 2 or self.motion.shape[1] != C:
+            raise InputError(f"motion must have shape (F, {C}) for this skeleton, got {self.motion.shape}")
+        if not np.all(np.isfinite(self.motion)):
+            raise InputError("motion contains NaN or infinite values")
+        if not (np.isfinite(self.frame_time_s) and self.frame_time_s > 0):
+            raise InputError(f"frame_time_s must be a positive number of seconds, got {self.frame_time_s}")
+        self.frame_time_s = float(self.frame_time_s)
+
+    @property
+    def n_frames(self) -> int:
+        return self.motion.shape[0]
+
+    @property
+    def frame_rate_hz(self) -> float:
+        return 1.0 / self.frame_time_s
+
+    def channel(self, j: int, name: str) -> np.ndarray | None:
+        """(F,) values of channel `name` of joint j, or None if the joint lacks it."""
+        ch = self.skeleton.channels[j]
+        if name not in ch:
+            return None
+        return self.motion[:, self.skeleton.channel_starts()[j] + ch.index(name)]
+
+    def local_rotations(self) -> np.ndarray:
+        """(F, J, 3, 3) float64, R_parent_joint: rotation channels multiplied in file order."""
+        F, J = self.n_frames, self.skeleton.n_joints
+        R = np.broadcast_to(np.eye(3), (F, J, 3, 3)).copy()
+        for j in range(J):
+            order = self.skeleton.rotation_order(j)
+            if not order:
+                continue
+            angles = np.stack([self.channel(j, a + "rotation") for a in order], axis=1)
+            if len(set(order)) == len(order):
+                # Uppercase = intrinsic: "ZXY" gives Rz @ Rx @ Ry, the BVH meaning.
+                R[:, j] = Rotation.from_euler(order, angles, degrees=True).as_matrix()
+            else:  # repeated axis (never seen in practice): compose channel by channel
+                rot = Rotation.identity(F)
+                for k, a in enumerate(order):
+                    rot = rot * Rotation.from_euler(a, angles[:, k], degrees=True)
+                R[:, j] = rot.as_matrix()
+        return R
+
+    def joint_translations(self) -> np.ndarray:
+        """(F, J, 3) float64, file units: each joint's translation in its parent's frame — the
+        OFFSET, with every component that has a position channel REPLACED by that channel."""
+        t = np.broadcast_to(self.skeleton.offsets, (self.n_frames, self.skeleton.n_joints, 3)).copy()
+        for j in range(self.skeleton.n_joints):
+            for axis, name in enumerate(POSITION_CHANNELS):
+                values = self.channel(j, name)
+                if values is not None:
+                    t[:, j, axis] = values
+        return t
+
+    @classmethod
+    def from_pose(
+        cls,
+        names,
+        parents,
+        offsets,
+        end_sites,
+        root_position: np.ndarray,
+        R_local: np.ndarray,
+        frame_time_s: float,
+        euler_order: str = "ZXY",
+    ) -> "Bvh":
+        """Build a Bvh from poses.
+
+        names (J,), parents (J,) int (-1 root), offsets (J, 3) file units, end_sites
+        {joint index or name: (3,)}; root_position (F, 3) file units; R_local (F, J, 3, 3)
+        R_parent_joint; frame_time_s seconds.  Roots get the 6 channels
+        X/Y/Zposition + rotations in `euler_order`; other joints get the 3 rotations.
+        """
+        order = euler_order.upper()
+        if sorted(order) != ["X", "Y", "Z"]:
+            raise InputError(f"euler_order must be a permutation of XYZ, got {euler_order!r}")
+        names = tuple(names)
+        parents = np.asarray(parents, dtype=np.int64)
+        ends = {(names.index(k) if isinstance(k, str) else int(k)): v for k, v in end_sites.items()}
+        rot_ch = tuple(a + "rotation" for a in order)
+        channels = tuple((POSITION_CHANNELS + rot_ch) if p < 0 else rot_ch for p in parents)
+        skeleton = BvhSkeleton(names, parents, offsets, channels, ends)
+        J = skeleton.n_joints
+        R_local = np.asarray(R_local, dtype=np.float64)
+        root_position = np.asarray(root_position, dtype=np.float64)
+        if R_local.ndim != 4 or R_local.shape[1:] != (J, 3, 3):
+            raise InputError(f"R_local must have shape (F, {J}, 3, 3), got {R_local.shape}")
+        F = R_local.shape[0]
+        n_roots = int(np.sum(parents < 0))
+        root_position = root_position.reshape(F, n_roots, 3) if root_position.ndim == 2 and n_roots == 1 \
+            else root_position
+        if root_position.shape != (F, n_roots, 3):
+            raise InputError(f"root_position must have shape ({F}, 3), got {root_position.shape}")
+        with warnings.catch_warnings():
+            # At gimbal lock scipy sets the third angle to 0; the rotation is still exact.
+            warnings.filterwarnings("ignore", message="Gimbal lock detected")
+            euler = Rotation.from_matrix(R_local.reshape(-1, 3, 3)).as_euler(order, degrees=True)
+        euler = euler.reshape(F, J, 3)
+        columns = []
+        r = 0
+        for j in range(J):
+            if parents[j] < 0:
+                columns.append(root_position[:, r])
+                r += 1
+            columns.append(euler[:, j])
+        return cls(skeleton, frame_time_s, np.concatenate(columns, axis=1))
+
+
+def forward_kinematics(bvh: Bvh) -> tuple[np.ndarray, np.ndarray]:
+    """World joint positions and orientations for every frame at once.
+
+    Returns positions (F, J, 3) float64 in file units and R_world_joint (F, J, 3, 3).
+    """
+    R_local = bvh.local_rotations()
+    t = bvh.joint_translations()
+    parents = bvh.skeleton.parents
+    pos = np.empty_like(t)
+    R_world = np.empty_like(R_local)
+    for j, p in enumerate(parents):  # parents come first, so one pass over joints suffices
+        if p < 0:
+            pos[:, j] = t[:, j]
+            R_world[:, j] = R_local[:, j]
+        else:
+            pos[:, j] = pos[:, p] + np.einsum("fab,fb->fa", R_world[:, p], t[:, j])
+            R_world[:, j] = R_world[:, p] @ R_local[:, j]
+    return pos, R_world
+
+
+def end_site_positions(bvh: Bvh, positions: np.ndarray, R_world: np.ndarray) -> dict[int, np.ndarray]:
+    """{joint index: (F, 3) world position of its End Site, file units} from forward_kinematics output."""
+    return {
+        j: positions[:, j] + np.einsum("fab,b->fa", R_world[:, j], off)
+        for j, off in bvh.skeleton.end_sites.items()
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+
+class _Lines:
+    """Non-blank lines with their 1-based numbers; names the file in errors."""
+
+    def __init__(self, text: str, source: str):
+        self.source = source
+        # splitlines handles LF, CRLF and lone CR line ends.
+        self.items = [(i + 1, s.strip()) for i, s in enumerate(text.splitlines()) if s.strip()]
+        self.pos = 0
+        self.last_line = len(text.splitlines())
+
+    def error(self, message: str, line: int | None = None) -> FormatError:
+        return FormatError(message, source=self.source, line=line)
+
+    def next(self, expecting: str) -> tuple[int, str]:
+        if self.pos >= len(self.items):
+            raise self.error(f"unexpected end of file, expected {expecting}", self.last_line)
+        item = self.items[self.pos]
+        self.pos += 1
+        return item
+
+
+def _floats(tokens: list[str], lines: _Lines, line: int, what: str) -> np.ndarray:
+    try:
+        values = np.array([float(t) for t in tokens], dtype=np.float64)
+    except ValueError:
+        bad = next(t for t in tokens if not _is_float(t))
+        raise lines.error(f"{what}: {bad!r} is not a number", line) from None
+    if not np.all(np.isfinite(values)):
+        raise lines.error(f"{what}: NaN or infinite value", line)
+    return values
+
+
+def _is_float(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _split_header(text: str, keyword: str) -> tuple[str, bool]:
+    """'JOINT name {' → ('name', True): the name is the rest of the line, maybe with spaces."""
+    rest = text[len(keyword):].strip()
+    opens = rest.endswith("{")
+    if opens:
+        rest = rest[:-1].rstrip()
+    return rest, opens
+
+
+def read_bvh(path: str | os.PathLike) -> Bvh:
+    """Read a BVH file.  Raises FormatError naming the file and line for a malformed file."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8", errors="replace")
+    return parse_bvh(text, source=str(path))
+
+
+def parse_bvh(text: str, source: str = "<string>") -> Bvh:
+    """Parse BVH text (see read_bvh); `source` names it in errors."""
+    lines = _Lines(text, source)
+    line, s = lines.next("HIERARCHY")
+    if s != "HIERARCHY":
+        raise lines.error(f"expected HIERARCHY, found {s[:40]!r}", line)
+
+    names: list[str] = []
+    parents: list[int] = []
+    offsets: list[np.ndarray] = []
+    channels: list[tuple[str, ...]] = []
+    end_sites: dict[int, np.ndarray] = {}
+    opened_at: dict[int, int] = {}
+
+    def expect_open(has_open: bool, what: str):
+        if has_open:
+            return
+        ln, tok = lines.next(f"'{{' after {what}")
+        if tok != "{":
+            raise lines.error(f"expected '{{' after {what}, found {tok[:40]!r}", ln)
+
+    def parse_joint(name: str, parent: int, header_line: int, has_open: bool):
+        expect_open(has_open, f"joint {name!r}")
+        j = len(names)
+        names.append(name)
+        parents.append(parent)
+        offsets.append(None)
+        channels.append(())
+        opened_at[j] = header_line
+        while True:
+            ln, tok = lines.next(f"'}}' closing joint {name!r} opened on line {header_line}")
+            words = tok.split()
+            key = words[0]
+            if key == "OFFSET":
+                if len(words) != 4:
+                    raise lines.error(f"OFFSET of {name!r} needs 3 numbers, got {len(words) - 1}", ln)
+                offsets[j] = _floats(words[1:], lines, ln, f"OFFSET of {name!r}")
+            elif key == "CHANNELS":
+                if len(words) < 2 or not words[1].isdigit():
+                    raise lines.error(f"CHANNELS of {name!r} must start with a count", ln)
+                n = int(words[1])
+                chans = tuple(words[2:])
+                if len(chans) != n:
+                    raise lines.error(f"CHANNELS of {name!r} says {n} but lists {len(chans)}", ln)
+                for c in chans:
+                    if c not in POSITION_CHANNELS + ROTATION_CHANNELS:
+                        raise lines.error(
+                            f"unknown channel {c!r} on {name!r}; known: "
+                            f"{', '.join(POSITION_CHANNELS + ROTATION_CHANNELS)}", ln)
+                if len(set(chans)) != n:
+                    raise lines.error(f"repeated channel in CHANNELS of {name!r}", ln)
+                channels[j] = chans
+            elif key == "JOINT":
+                child, child_open = _split_header(tok, "JOINT")
+                if not child:
+                    raise lines.error("JOINT without a name", ln)
+                if child in names:
+                    raise lines.error(f"duplicate joint name {child!r}", ln)
+                parse_joint(child, j, ln, child_open)
+            elif key == "End":
+                rest, end_open = _split_header(tok, "End")
+                if rest != "Site":
+                    raise lines.error(f"expected 'End Site', found {tok[:40]!r}", ln)
+                if j in end_sites:
+                    raise lines.error(f"second End Site in joint {name!r}", ln)
+                expect_open(end_open, "End Site")
+                ln2, tok2 = lines.next("OFFSET of End Site")
+                w2 = tok2.split()
+                if w2[0] != "OFFSET" or len(w2) != 4:
+                    raise lines.error(f"End Site of {name!r} needs 'OFFSET x y z', found {tok2[:40]!r}", ln2)
+                end_sites[j] = _floats(w2[1:], lines, ln2, f"End Site OFFSET of {name!r}")
+                ln3, tok3 = lines.next(f"'}}' closing End Site of {name!r}")
+                if tok3 != "}":
+                    raise lines.error(f"expected '}}' closing End Site of {name!r}, found {tok3[:40]!r}", ln3)
+            elif tok == "}":
+                if offsets[j] is None:
+                    raise lines.error(f"joint {name!r} (line {header_line}) has no OFFSET", ln)
+                return
+            elif key in ("MOTION", "ROOT"):
+                raise lines.error(
+                    f"unbalanced braces: {key} inside joint {name!r} opened on line {header_line}", ln)
+            else:
+                raise lines.error(f"unexpected {tok[:40]!r} in joint {name!r}", ln)
+
+    line, s = lines.next("ROOT")
+    while True:
+        if s.split()[0] == "ROOT":
+            root, root_open = _split_header(s, "ROOT")
+            if not root:
+                raise lines.error("ROOT without a name", line)
+            if root in names:
+                raise lines.error(f"duplicate joint name {root!r}", line)
+            parse_joint(root, -1, line, root_open)
+        elif s == "MOTION":
+            break
+        elif s == "}":
+            raise lines.error("unbalanced braces: '}' with no open joint", line)
+        else:
+            raise lines.error(f"expected ROOT or MOTION, found {s[:40]!r}", line)
+        line, s = lines.next("MOTION")
+    if not names:
+        raise lines.error("no ROOT joint before MOTION", line)
+
+    line, s = lines.next("'Frames: N'")
+    key, _, value = s.partition(":")
+    if key.strip() != "Frames" or not value.strip().isdigit():
+        raise lines.error(f"expected 'Frames: <count>', found {s[:40]!r}", line)
+    n_frames = int(value)
+    line, s = lines.next("'Frame Time: dt'")
+    key, _, value = s.partition(":")
+    if key.split() != ["Frame", "Time"]:
+        raise lines.error(f"expected 'Frame Time: <seconds>', found {s[:40]!r}", line)
+    frame_time = _floats(value.split(), lines, line, "Frame Time")
+    if frame_time.shape != (1,) or frame_time[0] <= 0:
+        raise lines.error(f"Frame Time must be one positive number of seconds, found {value.strip()!r}", line)
+
+    n_channels = sum(len(c) for c in channels)
+    data = lines.items[lines.pos:]
+    if len(data) != n_frames:
+        where = data[n_frames][0] if len(data) > n_frames else lines.last_line
+        raise lines.error(
+            f"'Frames: {n_frames}' but the file has {len(data)} motion lines"
+            + (" (truncated MOTION section?)" if len(data) < n_frames else ""), where)
+    motion = np.empty((n_frames, n_channels), dtype=np.float64)
+    for f, (ln, row) in enumerate(data):
+        tokens = row.split()
+        if len(tokens) != n_channels:
+            raise lines.error(f"frame {f} has {len(tokens)} values, the hierarchy has {n_channels} channels", ln)
+        motion[f] = _floats(tokens, lines, ln, f"frame {f}")
+    skeleton = BvhSkeleton(tuple(names), np.array(parents), np.array(offsets), tuple(channels), end_sites)
+    return Bvh(skeleton, float(frame_time[0]), motion)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+def _num(v: float) -> str:
+    # repr is the shortest string that parses back to the same float: exact round trip.
+    return repr(float(v)) if v != 0 else "0"
+
+
+def format_bvh(bvh: Bvh) -> str:
+    """The BVH text of `bvh` (tabs, LF line ends), keeping names, order and channels."""
+    sk = bvh.skeleton
+    children: dict[int, list[int]] = {j: [] for j in range(sk.n_joints)}
+    for j, p in enumerate(sk.parents):
+        if p >= 0:
+            children[int(p)].append(j)
+    out = ["HIERARCHY"]
+
+    def write_joint(j: int, depth: int):
+        ind = "\t" * depth
+        out.append(f"{ind}{'ROOT' if sk.parents[j] < 0 else 'JOINT'} {sk.names[j]}")
+        out.append(ind + "{")
+        out.append(f"{ind}\tOFFSET " + " ".join(_num(v) for v in sk.offsets[j]))
+        if sk.channels[j]:
+            out.append(f"{ind}\tCHANNELS {len(sk.channels[j])} " + " ".join(sk.channels[j]))
+        for c in children[j]:
+            write_joint(c, depth + 1)
+        if j in sk.end_sites:
+            out.append(f"{ind}\tEnd Site")
+            out.append(f"{ind}\t{{")
+            out.append(f"{ind}\t\tOFFSET " + " ".join(_num(v) for v in sk.end_sites[j]))
+            out.append(f"{ind}\t}}")
+        out.append(ind + "}")
+
+    order = [j for j in range(sk.n_joints) if sk.parents[j] < 0]
+    for r in order:
+        write_joint(r, 0)
+    # Writing depth-first must reproduce the stored order, otherwise the motion columns would
+    # no longer match the hierarchy.
+    written = [ln.split(None, 1)[1] for ln in out if ln.lstrip().startswith(("ROOT ", "JOINT "))]
+    if tuple(written) != sk.names:
+        raise InputError("joint order is not depth-first (each joint's subtree contiguous); "
+                         "BVH cannot store it")
+    out.append("MOTION")
+    out.append(f"Frames: {bvh.n_frames}")
+    out.append(f"Frame Time: {_num(bvh.frame_time_s)}")
+    out.extend(" ".join(_num(v) for v in row) for row in bvh.motion.tolist())
+    return "\n".join(out) + "\n"
+
+
+def write_bvh(path: str | os.PathLike, bvh: Bvh, *, overwrite: bool = False) -> Path:
+    """Write `bvh` to `path` atomically; FileExistsError if it exists and not overwrite."""
+    return atomic.write_text(path, format_bvh(bvh), overwrite=overwrite)
