@@ -191,3 +191,19 @@ def segment_index(name: str) -> int:
         return JOINT_NAMES.index(name)
     except ValueError:
         raise InputError(f"unknown joint {name!r}; the body model has {list(JOINT_NAMES)}") from None
+
+
+def paper_joint_rotations(R_world_joint: np.ndarray, joint_names: tuple[str, ...] = JOINT_NAMES) -> np.ndarray:
+    """The paper's 12 joint angles from world joint orientations (forward kinematics of a BVH).
+
+    R_world_joint : (F, J, 3, 3) world orientation of every joint (= segment frame seg_<joint>).
+    joint_names : the J names in that array's order (must include every SEGMENTS name).
+    Returns R_parent_child (F, 12, 3, 3) in PAPER_JOINTS order: R_world_parentᵀ R_world_child.
+    """
+    missing = [s for s in SEGMENTS if s not in joint_names]
+    if missing:
+        raise InputError(f"skeleton lacks the tracked segments {missing}; expected the body model's joint names")
+    index = {n: i for i, n in enumerate(joint_names)}
+    parent = R_world_joint[:, [index[j.parent] for j in PAPER_JOINTS]]
+    child = R_world_joint[:, [index[j.child] for j in PAPER_JOINTS]]
+    return np.swapaxes(parent, -1, -2) @ child
