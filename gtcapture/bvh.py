@@ -268,6 +268,43 @@ def end_site_positions(bvh: Bvh, positions: np.ndarray, R_world: np.ndarray) -> 
     }
 
 
+# Length units seen in BVH files, metres per file unit.  CMU's converted files keep the ASF
+# "length 0.45" scale: one unit is 1/0.45 inch (CMU mocap FAQ), i.e. 0.0254 / 0.45 m.
+UNITS_M: dict[str, float] = {
+    "m": 1.0,
+    "cm": 0.01,
+    "mm": 0.001,
+    "inch": 0.0254,
+    "cmu": 0.0254 / 0.45,
+}
+_PLAUSIBLE_HEIGHT_M = (0.8, 2.6)  # joint extent of a standing adult (no head top: a bit short)
+_TYPICAL_HEIGHT_M = 1.6
+
+
+def vertical_extent(bvh: Bvh) -> float:
+    """Standing-height estimate in file units: the extent along +y (BVH up) of all joints and
+    End Sites, median over frames.  Lacks the head top when the file has no head End Site."""
+    pos, R = forward_kinematics(bvh)
+    ends = end_site_positions(bvh, pos, R)
+    y = np.concatenate([pos[:, :, 1]] + [e[:, 1:2] for e in ends.values()], axis=1)
+    return float(np.median(y.max(axis=1) - y.min(axis=1)))
+
+
+def guess_unit(height: float) -> tuple[str, float]:
+    """(unit name, metres per unit) for a body `height` in file units: the unit of UNITS_M that
+    makes the height plausible (0.8–2.6 m), nearest to 1.6 m in ratio.  InputError if none does."""
+    best = None
+    for name, m in UNITS_M.items():
+        h_m = height * m
+        if _PLAUSIBLE_HEIGHT_M[0] <= h_m <= _PLAUSIBLE_HEIGHT_M[1]:
+            score = abs(np.log(h_m / _TYPICAL_HEIGHT_M))
+            if best is None or score < best[0]:
+                best = (score, name, m)
+    if best is None:
+        raise InputError(f"body height {height:.4g} file units is implausible in any of {list(UNITS_M)}")
+    return best[1], best[2]
+
+
 # ---------------------------------------------------------------------------------------------
 # Reading
 

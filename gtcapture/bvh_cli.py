@@ -1,0 +1,68 @@
+"""`gtcapture bvh FILE`: summarise a BVH file and optionally export world joint positions."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+
+from gtcapture import atomic
+from gtcapture.bvh import Bvh, forward_kinematics, guess_unit, read_bvh, vertical_extent
+from gtcapture.errors import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bvh", help="summarise a BVH file; --positions writes world joint positions")
+    p.add_argument("file", help="BVH file")
+    p.add_argument("--positions", metavar="OUT.csv",
+                   help="write world joint positions, one row per frame, columns <joint>_x/_y/_z (file units)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT.csv if it exists")
+    p.set_defaults(func=run)
+
+
+def summary(bvh: Bvh) -> str:
+    """Human-readable summary: joints, frames, frame rate, channel orders, units guess, height."""
+    sk = bvh.skeleton
+    lines = [
+        f"joints: {sk.n_joints} ({sk.n_channels} channels, {len(sk.end_sites)} end sites)",
+        f"frames: {bvh.n_frames}, frame time {bvh.frame_time_s:.6g} s "
+        f"({bvh.frame_rate_hz:.4g} fps), duration {bvh.n_frames * bvh.frame_time_s:.3f} s",
+    ]
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for name, ch in zip(sk.names, sk.channels):
+        groups.setdefault(ch, []).append(name)
+    lines.append("channel orders:")
+    for ch, names in groups.items():
+        shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
+        lines.append(f"  {' '.join(ch) or '(none)'}: {len(names)} joints ({shown})")
+    height = vertical_extent(bvh)
+    try:
+        unit, m = guess_unit(height)
+        guess = f"{unit} (body height {height:.4g} units = {height * m:.2f} m)"
+    except InputError:
+        guess = f"unknown (body height {height:.4g} units fits none of m, cm, mm, inch, cmu)"
+    lines.append(f"body height (joint extent along +y, median over frames): {height:.4g} file units")
+    lines.append(f"units guess: {guess}")
+    lines.append("root: " + ", ".join(sk.names[j] for j in range(sk.n_joints) if sk.parents[j] < 0))
+    return "\n".join(lines)
+
+
+def positions_csv(bvh: Bvh) -> str:
+    """World joint positions as CSV text: header <joint>_x,<joint>_y,<joint>_z…, one row per frame."""
+    pos, _ = forward_kinematics(bvh)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([f"{n}_{a}" for n in bvh.skeleton.names for a in "xyz"])
+    for row in pos.reshape(bvh.n_frames, -1).tolist():
+        w.writerow([repr(v) for v in row])
+    return buf.getvalue()
+
+
+def run(args: argparse.Namespace) -> int:
+    bvh = read_bvh(args.file)
+    print(f"{args.file}")
+    print(summary(bvh))
+    if args.positions:
+        atomic.write_text(args.positions, positions_csv(bvh), overwrite=args.overwrite)
+        print(f"wrote {bvh.n_frames} frames x {bvh.skeleton.n_joints} joints to {args.positions}")
+    return 0
