@@ -1,0 +1,157 @@
+"""Tables (csv), figures (png) and a readable report.md of one trial's or a session's errors.
+
+Pure functions build the tables from arrays; `write_trial_report` and `write_motion_table` are
+the I/O edge.  Figures are drawn with matplotlib's Agg backend (no screen needed).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from eval.metrics import (EULER_ORDER, angle_norm_profile_deg, error_correlation, error_vs_speed,  # noqa: E402
+                          joint_errors, joint_speed_dps, summary_by_joint)
+from gtcapture import atomic  # noqa: E402
+from gtcapture.body import PAPER_JOINTS  # noqa: E402
+
+JOINT_LABELS = tuple(j.name for j in PAPER_JOINTS)
+
+
+@dataclass
+class TrialErrors:
+    """Errors of one trial on the ground truth's frame times.
+
+    t_s : (N,) s, trial clock.  q_gt, q_est : (N, 12, 4) xyzw joint rotations (PAPER_JOINTS).
+    lag_s : estimated lag of the estimate behind the ground truth; lag_corr its peak correlation.
+    """
+
+    t_s: np.ndarray
+    q_gt: np.ndarray
+    q_est: np.ndarray
+    lag_s: float
+    lag_corr: float
+    motion: str = ""
+
+    def __post_init__(self):
+        e = joint_errors(self.q_gt, self.q_est)
+        self.euler_norm_deg = e["euler_norm_deg"]
+        self.geodesic_deg = e["geodesic_deg"]
+        self.speed_dps = joint_speed_dps(self.t_s, self.q_gt)
+
+
+def _csv(header: list[str], rows) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for row in rows:
+        w.writerow([f"{v:.4f}" if isinstance(v, (float, np.floating)) else v for v in row])
+    return buf.getvalue()
+
+
+def per_joint_rows(err: TrialErrors) -> list[list]:
+    eul, geo = summary_by_joint(err.euler_norm_deg), summary_by_joint(err.geodesic_deg)
+    return [[JOINT_LABELS[k], eul["mean"][k], eul["std"][k], eul["median"][k], eul["p95"][k],
+             geo["mean"][k], geo["std"][k], int(geo["n"][k])] for k in range(len(JOINT_LABELS))]
+
+
+PER_JOINT_HEADER = ["joint", f"euler_norm_mean_deg({EULER_ORDER})", "euler_norm_std_deg", "euler_norm_median_deg",
+                    "euler_norm_p95_deg", "geodesic_mean_deg", "geodesic_std_deg", "n"]
+
+
+def _figures(err: TrialErrors, out_dir: Path) -> list[str]:
+    names = []
+    summ = summary_by_joint(err.euler_norm_deg)
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    ax.bar(range(12), summ["mean"], yerr=summ["std"], capsize=3, color="#4c72b0")
+    ax.set_xticks(range(12), JOINT_LABELS, rotation=40, ha="right")
+    ax.set_ylabel("error, Euler norm (deg)")
+    ax.set_title("Joint-angle error per joint (cf. paper Fig. 7)")
+    fig.tight_layout()
+    names.append(_save(fig, out_dir / "per_joint.png"))
+
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    ax.plot(err.t_s - err.t_s[0], angle_norm_profile_deg(err.q_gt), label="ground truth")
+    ax.plot(err.t_s - err.t_s[0], angle_norm_profile_deg(err.q_est), label="garment IMUs")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("mean joint-angle norm (deg)")
+    ax.set_title("Over time (cf. paper Fig. 8)")
+    ax.legend()
+    fig.tight_layout()
+    names.append(_save(fig, out_dir / "profile.png"))
+
+    speed = error_vs_speed(err.euler_norm_deg, err.speed_dps)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    centres = np.where(np.isfinite(speed["hi"]), 0.5 * (speed["lo"] + speed["hi"]), speed["lo"] + 36)
+    ax.errorbar(centres, speed["mean"], yerr=speed["std"], fmt="o-", capsize=3)
+    ax.set_xlabel("joint speed (deg/s)")
+    ax.set_ylabel("error (deg)")
+    ax.set_title("Error against speed (cf. paper Fig. 9)")
+    fig.tight_layout()
+    names.append(_save(fig, out_dir / "speed.png"))
+
+    corr = error_correlation(err.euler_norm_deg)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    im = ax.imshow(corr, vmin=-1, vmax=1, cmap="RdBu_r")
+    ax.set_xticks(range(12), JOINT_LABELS, rotation=60, ha="right", fontsize=7)
+    ax.set_yticks(range(12), JOINT_LABELS, fontsize=7)
+    fig.colorbar(im, ax=ax)
+    ax.set_title("Correlation of joint errors (cf. paper Fig. 10)")
+    fig.tight_layout()
+    names.append(_save(fig, out_dir / "correlation.png"))
+    return names
+
+
+def _save(fig, path: Path) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic.write_bytes(path, buf.getvalue())
+    return path.name
+
+
+def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: list[str] = ()) -> Path:
+    """Write per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv, figures and report.md."""
+    out_dir = Path(out_dir)
+    rows = per_joint_rows(err)
+    atomic.write_text(out_dir / "per_joint.csv", _csv(PER_JOINT_HEADER, rows))
+    speed = error_vs_speed(err.euler_norm_deg, err.speed_dps)
+    atomic.write_text(out_dir / "error_vs_speed.csv", _csv(
+        ["speed_lo_dps", "speed_hi_dps", "error_mean_deg", "error_std_deg", "n"],
+        zip(speed["lo"], speed["hi"], speed["mean"], speed["std"], speed["n"])))
+    corr = error_correlation(err.euler_norm_deg)
+    atomic.write_text(out_dir / "error_correlation.csv",
+                      _csv(["joint", *JOINT_LABELS], ([JOINT_LABELS[i], *corr[i]] for i in range(12))))
+    atomic.write_text(out_dir / "profile.csv", _csv(
+        ["t_s", "gt_mean_angle_deg", "est_mean_angle_deg"],
+        zip(err.t_s, angle_norm_profile_deg(err.q_gt), angle_norm_profile_deg(err.q_est))))
+    figures = _figures(err, out_dir)
+    lines = [f"# {title}", "", *notes, "",
+             f"Time alignment: the estimate lags the ground truth by {err.lag_s * 1000:.1f} ms "
+             f"(speed-profile correlation {err.lag_corr:.3f}); errors are on {len(err.t_s)} ground-truth frames.", "",
+             f"Error = rotation R_gtᵀ R_est per joint, as the norm of its Euler angles ({EULER_ORDER}, the paper's "
+             "measure) and as the geodesic angle, degrees.", "",
+             "| joint | Euler norm mean | std | median | p95 | geodesic mean | std |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r[0]} | {r[1]:.1f} | {r[2]:.1f} | {r[3]:.1f} | {r[4]:.1f} | {r[5]:.1f} | {r[6]:.1f} |" for r in rows]
+    lines += ["", *[f"![{f}]({f})" for f in figures], ""]
+    return atomic.write_text(out_dir / "report.md", "\n".join(lines))
+
+
+def motion_table(trials: list[TrialErrors]) -> tuple[list[str], np.ndarray]:
+    """The paper's Table III: mean Euler-norm error per motion type (rows) and joint (columns)."""
+    motions = sorted({t.motion for t in trials})
+    table = np.array([np.nanmean(np.concatenate([t.euler_norm_deg for t in trials if t.motion == m]), axis=0)
+                      for m in motions])
+    return motions, table
+
+
+def write_motion_table(trials: list[TrialErrors], path: Path) -> Path:
+    motions, table = motion_table(trials)
+    return atomic.write_text(path, _csv(["motion", *JOINT_LABELS], ([m, *row] for m, row in zip(motions, table))))

@@ -1,0 +1,55 @@
+import numpy as np
+import rerun as rr
+from scipy.spatial.transform import Rotation
+
+from eval.report import TrialErrors, motion_table, write_motion_table, write_trial_report
+from eval.rerun_log import bone_strips, write_trial_recording
+from gtcapture.body import JOINT_NAMES, PARENT_INDEX, tpose_positions
+from gtcapture.camera import CameraIntrinsics
+from gtcapture.frames import make_transform
+
+
+def fake_trial(motion, offset_deg, n=300):
+    t = np.arange(n) / 30.0
+    rotvec = 0.5 * np.sin(t)[:, None, None] * np.ones((1, 12, 3))
+    q_gt = Rotation.from_rotvec(rotvec.reshape(-1, 3)).as_quat().reshape(n, 12, 4)
+    err = Rotation.from_euler("z", offset_deg, degrees=True)
+    q_est = (Rotation.from_quat(q_gt.reshape(-1, 4)) * err).as_quat().reshape(n, 12, 4)
+    return TrialErrors(t, q_gt, q_est, lag_s=0.01, lag_corr=0.99, motion=motion)
+
+
+def test_trial_report_files_and_values(tmp_path):
+    err = fake_trial("walking", 7.0)
+    write_trial_report(err, tmp_path, title="t")
+    text = (tmp_path / "per_joint.csv").read_text().splitlines()
+    assert text[0].startswith("joint,euler_norm_mean_deg(ZXY)")
+    assert len(text) == 13
+    assert float(text[1].split(",")[1]) == 7.0
+    for name in ("report.md", "per_joint.png", "profile.png", "speed.png", "correlation.png", "error_vs_speed.csv"):
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def test_motion_table_groups_by_motion(tmp_path):
+    trials = [fake_trial("boxing", 5.0), fake_trial("boxing", 15.0), fake_trial("walking", 2.0)]
+    motions, table = motion_table(trials)
+    assert motions == ["boxing", "walking"]
+    np.testing.assert_allclose(table[0], 10.0, atol=1e-9)
+    np.testing.assert_allclose(table[1], 2.0, atol=1e-9)
+    write_motion_table(trials, tmp_path / "table.csv")
+    assert (tmp_path / "table.csv").read_text().startswith("motion,Middle spine")
+
+
+def test_rerun_recording_is_readable(tmp_path):
+    n = 10
+    pos = np.repeat(tpose_positions()[None], n, axis=0)
+    assert bone_strips(pos[0], PARENT_INDEX).shape == (len(JOINT_NAMES) - 1, 2, 3)
+    cam = CameraIntrinsics(64, 48, 50, 50, 32, 24)
+    path = write_trial_recording(
+        tmp_path / "trial.rrd", t_s=np.arange(n) / 30, parents=PARENT_INDEX, positions_gt_m=pos,
+        positions_est_m=pos + 0.01, joint_labels=["Head", "Left shin"], errors_deg=np.ones((n, 2)),
+        cameras={"cam0": (cam, make_transform(np.eye(3), [0, 1, -3]))},
+        clouds_at=lambda f: {"cam0": np.random.default_rng(f).normal(size=(50, 3))})
+    schema = str(rr.chunk.RrdReader(str(path)).store().schema())
+    for entity in ("/world/ground_truth/skeleton", "/world/garment/skeleton", "/world/cam0/points", "/errors/Left_shin"):
+        assert entity in schema
+    assert not list(tmp_path.glob(".*.tmp"))
