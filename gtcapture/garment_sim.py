@@ -1,0 +1,406 @@
+"""Garment sensor synthesis: IMU (accelerometer, gyroscope, magnetometer) and IR proximity
+readings from densely sampled body motion, with the garment's sensor displacement.
+
+Kinematics.  The motion is sampled at `knot_rate_hz` (200 Hz); each sensor's world pose
+(segment pose ∘ its displaced mounting) is splined there — scipy RotationSpline for the
+orientation, CubicSpline for the position — and the splines are evaluated and differentiated
+analytically at the sensor rates (760 Hz): no finite differences of video-rate frames.
+- accelerometer: specific force a = R_world_imuᵀ (p̈ − g_world), reads +g upward at rest;
+- gyroscope: body angular rate ω in the sensor frame (RotationSpline's first derivative, which
+  scipy returns in the rotated frame);
+- magnetometer: R_world_imuᵀ R_earth_worldᵀ m_earth (+ an optional dipole disturbance), updated
+  at 100 Hz and held between updates.
+
+Site.  The paper's studio was at Microsoft Research, Redmond, WA (47.67° N, 122.12° W).  Normal
+gravity there from the WGS-84 Somigliana formula, ≈ 9.8076 m/s².  Main field (NOAA WMM2025,
+approximate for Redmond in 2025): total intensity ≈ 52.6 µT, inclination ≈ 67.5° (down),
+declination ≈ +15.0° (east of true north).  Earth frame = ENU with y = true north.
+
+Sensor model: ST LSM9DS0 (Xiao & Zarar Table I; values from the LSM9DS0 datasheet, DocID024763
+Rev 2, Table 3, where given): ranges ±2 g, ±245 °/s, ±2 gauss; sensitivities 0.061 mg/LSB,
+8.75 m°/s/LSB, 0.08 mgauss/LSB; gyro rate-noise density 0.03 °/s/√Hz; typical zero-g offset
+±60 mg and zero-rate level ±10 °/s (we draw smaller per-sensor residual biases, as after a
+factory trim — our assumption, documented in docs/simulator.md); accelerometer noise density
+and magnetometer noise are not in the datasheet: 150 µg/√Hz and 0.5 µT RMS are our
+assumptions, typical of this class of MEMS sensors.  Noise is white at the output rate
+(σ = density · √(rate/2)).
+
+Garment displacement (DisplacementModel): each IMU's mounting R_seg_imu(t), p_seg_imu(t)
+departs from the nominal one by three motion-driven terms, all in the segment frame:
+1. fabric lag — a backlash (play) between limb and fabric: the sensor stays put until the limb
+   has turned by the play angle, then is dragged along; when the limb stops, the sensor stops
+   at once, offset by up to the play (hysteresis, paper Sec. IV-A, Fig. 8 discussion);
+2. drift — an Ornstein–Uhlenbeck random walk whose driving noise scales with the segment's
+   angular speed (faster motion, more slip; paper Fig. 9), mostly a twist of the sleeve about
+   the bone, smaller tilts and a slide along the bone;
+3. slips — sudden jumps, a Poisson process whose rate grows with the angular speed above a
+   threshold, smoothed over ~0.1 s.
+Driving noise is shared within a garment piece (hat, jacket, pants, gloves, shoes) with the
+correlation exp(−distance / correlation_length_m) between nominal positions, so neighbours on
+the same fabric move together (paper Fig. 10).  Amplitudes scale per segment: largest on the
+upper limbs, smallest on the hat (paper Fig. 11).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.signal import lfilter
+from scipy.spatial.transform import Rotation, RotationSpline
+
+from fusion.garment import Garment, segment_bones_m
+from fusion.samples import GarmentSamples
+from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, SEGMENTS, BodyDimensions, tpose_positions
+from gtcapture.errors import InputError
+from gtcapture.frames import R_EARTH_BODY_TPOSE
+from gtcapture.motion import Motion, body_pose_world
+
+_DEG = np.pi / 180.0
+_IDX = {name: i for i, name in enumerate(JOINT_NAMES)}
+
+
+def normal_gravity_mps2(latitude_deg: float) -> float:
+    """WGS-84 normal gravity on the ellipsoid (Somigliana formula, NIMA TR8350.2 Eq. 4-1)."""
+    s2 = np.sin(np.radians(latitude_deg)) ** 2
+    return float(9.7803253359 * (1.0 + 0.00193185265241 * s2) / np.sqrt(1.0 - 0.00669437999013 * s2))
+
+
+@dataclass(frozen=True)
+class Site:
+    """Gravity and geomagnetic field of the studio.  Defaults: Redmond, WA (see module docstring)."""
+
+    latitude_deg: float = 47.67
+    field_total_uT: float = 52.6
+    inclination_deg: float = 67.5
+    declination_deg: float = 15.0
+
+    @property
+    def gravity_mps2(self) -> float:
+        return normal_gravity_mps2(self.latitude_deg)
+
+    @property
+    def m_earth_uT(self) -> np.ndarray:
+        """(3,) field in ENU, µT: horizontal part points to magnetic north, vertical part down."""
+        inc, dec = np.radians(self.inclination_deg), np.radians(self.declination_deg)
+        h = self.field_total_uT * np.cos(inc)
+        return np.array([h * np.sin(dec), h * np.cos(dec), -self.field_total_uT * np.sin(inc)])
+
+
+@dataclass(frozen=True)
+class MagneticDipole:
+    """A local disturbance: a magnetic dipole (steel furniture, a rack) at position_world_m (3,)
+    with moment_Am2 (3,) in the world frame.  B = μ0/4π · (3 r̂(m·r̂) − m) / r³."""
+
+    position_world_m: tuple[float, float, float]
+    moment_Am2: tuple[float, float, float]
+
+    def field_world_uT(self, p_world_m: np.ndarray) -> np.ndarray:
+        r = np.asarray(p_world_m) - np.asarray(self.position_world_m)
+        d = np.maximum(np.linalg.norm(r, axis=-1, keepdims=True), 0.05)
+        rh = r / d
+        m = np.asarray(self.moment_Am2, float)
+        return 1e-7 * (3.0 * rh * (rh @ m)[..., None] - m) / d**3 * 1e6
+
+
+@dataclass(frozen=True)
+class ImuNoiseModel:
+    """LSM9DS0 error model (module docstring).  Units: g, °/s, gauss as in the datasheet."""
+
+    acc_range_g: float = 2.0
+    gyr_range_dps: float = 245.0
+    mag_range_gauss: float = 2.0
+    acc_lsb_mg: float = 0.061
+    gyr_lsb_mdps: float = 8.75
+    mag_lsb_mgauss: float = 0.08
+    gyr_noise_dps_rthz: float = 0.03
+    acc_noise_ug_rthz: float = 150.0
+    mag_noise_uT: float = 0.5
+    gyr_bias_sigma_dps: float = 0.5
+    acc_bias_sigma_mg: float = 20.0
+    mag_bias_sigma_uT: float = 1.0
+
+
+@dataclass(frozen=True)
+class DisplacementModel:
+    """Garment displacement parameters (module docstring; tuned in docs/simulator.md).
+
+    segment_gain : per segment, multiplies every displacement term.
+    play_twist_deg / play_tilt_deg : backlash about the bone / perpendicular to it, at gain 1.
+    drift_twist / drift_tilt : OU driving noise, °/√s at drive 1; drift_slide_m: m/√s.
+    drift_tau_s : OU relaxation time.  drive = drive_rest + |ω_segment| / drive_ref_dps.
+    slip_rate_hz : Poisson rate per unit of drive above slip_threshold; slip_twist_deg,
+        slip_tilt_deg: σ of a jump; slip_smooth_s: time constant of the jump's onset.
+    correlation_length_m : within-piece correlation length of the driving noise.
+    """
+
+    segment_gain: dict[str, float] = field(default_factory=lambda: {
+        "Head": 0.05, "MiddleSpine": 0.3, "Hip": 0.25,
+        "LShoulder": 1.0, "RShoulder": 1.0, "LForearm": 1.0, "RForearm": 1.0, "LHand": 0.4, "RHand": 0.4,
+        "LThigh": 0.4, "RThigh": 0.4, "LShin": 0.4, "RShin": 0.4, "LFoot": 0.15, "RFoot": 0.15,
+    })
+    play_twist_deg: float = 15.0
+    play_tilt_deg: float = 6.0
+    drift_twist: float = 5.0
+    drift_tilt: float = 2.0
+    drift_slide_m: float = 0.004
+    drift_tau_s: float = 20.0
+    drive_rest: float = 0.1
+    drive_ref_dps: float = 90.0
+    slip_rate_hz: float = 0.3
+    slip_threshold: float = 1.0
+    slip_twist_deg: float = 12.0
+    slip_tilt_deg: float = 4.0
+    slip_smooth_s: float = 0.08
+    correlation_length_m: float = 0.3
+
+
+@dataclass
+class GarmentTruth:
+    """What the garment really did, on true time.
+
+    samples, clean : GarmentSamples as the sensors read them / without noise, bias, quantisation
+        and saturation.
+    t_s : (M,) truth time grid (truth_rate_hz); q_world_seg (M, 13, 4) in SEGMENTS order,
+    q_world_imu (M, I, 4), q_seg_imu (M, I, 4) xyzw; p_seg_imu_m (M, I, 3);
+    q_parent_child (M, 12, 4) in PAPER_JOINTS order.  R_earth_world (3, 3).
+    """
+
+    samples: GarmentSamples
+    clean: GarmentSamples
+    t_s: np.ndarray
+    q_world_seg: np.ndarray
+    q_world_imu: np.ndarray
+    q_seg_imu: np.ndarray
+    p_seg_imu_m: np.ndarray
+    q_parent_child: np.ndarray
+    R_earth_world: np.ndarray
+    bias: dict
+
+
+def _local_bases(garment: Garment, dims: BodyDimensions) -> np.ndarray:
+    """(I, 3, 3) columns (bone axis u, a, b) in each IMU's segment frame."""
+    bones = segment_bones_m(dims)
+    out = []
+    for m in garment.imus:
+        u = bones[m.segment] / np.linalg.norm(bones[m.segment])
+        a = np.cross(u, [0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.cross(u, [1.0, 0.0, 0.0])
+        a /= np.linalg.norm(a)
+        out.append(np.column_stack([u, a, np.cross(u, a)]))
+    return np.array(out)
+
+
+def _piece_cholesky(garment: Garment, dims: BodyDimensions, length_m: float) -> np.ndarray:
+    """(I, I) mixing matrix L (block-diagonal by garment piece) with L Lᵀ = exp(−d/ℓ) within a piece."""
+    tpose = tpose_positions(dims)
+    pos = np.array([tpose[_IDX[m.segment]] for m in garment.imus]) + garment.nominal_positions_seg(dims)
+    piece = {c.id: c.piece for c in garment.cpus}
+    pieces = np.array([piece[m.cpu] for m in garment.imus])
+    n = len(garment.imus)
+    L = np.zeros((n, n))
+    for p in np.unique(pieces):
+        idx = np.flatnonzero(pieces == p)
+        d = np.linalg.norm(pos[idx, None] - pos[None, idx], axis=-1)
+        C = np.exp(-d / length_m) + 1e-9 * np.eye(len(idx))
+        L[np.ix_(idx, idx)] = np.linalg.cholesky(C)
+    return L
+
+
+def garment_displacement(t_s: np.ndarray, R_world_joint: np.ndarray, garment: Garment, dims: BodyDimensions,
+                         model: DisplacementModel, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Displaced mountings on a uniform time grid.
+
+    t_s : (N,) uniform, s.  R_world_joint : (N, J, 3, 3) body-model joint orientations.
+    Returns R_seg_imu (N, I, 3, 3) and p_seg_imu_m (N, I, 3).
+    """
+    n, n_imu = len(t_s), len(garment.imus)
+    dt = float(t_s[1] - t_s[0])
+    seg = np.array([_IDX[m.segment] for m in garment.imus])
+    gain = np.array([model.segment_gain.get(m.segment, 1.0) for m in garment.imus])
+    B = _local_bases(garment, dims)
+    L = _piece_cholesky(garment, dims, model.correlation_length_m)
+    # segment increments over each step, in the segment frame: R_{n}ᵀ R_{n−1}
+    R_seg = R_world_joint[:, seg]  # (N, I, 3, 3)
+    step = np.swapaxes(R_seg[1:], -1, -2) @ R_seg[:-1]
+    step_rv = np.concatenate([np.zeros((1, n_imu, 3)),
+                              Rotation.from_matrix(step.reshape(-1, 3, 3)).as_rotvec().reshape(n - 1, n_imu, 3)])
+    omega_dps = np.linalg.norm(step_rv, axis=-1) / dt / _DEG
+    drive = model.drive_rest + omega_dps / model.drive_ref_dps  # (N, I)
+    step_local = np.einsum("kji,nkj->nki", B, step_rv)  # in (u, a, b)
+
+    # 1. fabric lag: backlash in the local basis, a box of half-widths (twist, tilt, tilt)
+    play = np.outer(gain, [model.play_twist_deg, model.play_tilt_deg, model.play_tilt_deg]) * _DEG
+    lag = np.zeros((n, n_imu, 3))
+    e = np.zeros((n_imu, 3))
+    for i in range(1, n):  # sequential by nature (hysteresis); vectorised over sensors
+        e = np.clip(e + step_local[i], -play, play)
+        lag[i] = e
+
+    # 2. drift (OU, motion-driven) and 3. slips, with within-piece correlated driving noise
+    sig = np.array([model.drift_twist * _DEG, model.drift_tilt * _DEG, model.drift_tilt * _DEG, model.drift_slide_m])
+    xi = rng.standard_normal((n, 4, n_imu)) @ L.T  # (N, 4, I), correlated across sensors
+    incr = np.sqrt(dt) * sig[None, :, None] * xi * (gain * drive)[:, None, :]
+    p_slip = model.slip_rate_hz * np.clip(drive - model.slip_threshold, 0.0, None) * dt * gain
+    events = rng.random((n, n_imu)) < p_slip
+    jumps = rng.standard_normal((n, 4, n_imu)) * np.array(
+        [model.slip_twist_deg * _DEG, model.slip_tilt_deg * _DEG, model.slip_tilt_deg * _DEG, 0.0])[None, :, None]
+    C = L @ L.T
+    incr += np.einsum("nci,ik->nck", jumps * events[:, None, :], C) * gain[None, None, :]
+    a = 1.0 - dt / model.drift_tau_s
+    drift = lfilter([1.0], [1.0, -a], incr, axis=0)
+    # smooth the onset (critically damped 2nd order), so the sensor moves, not teleports
+    b = np.exp(-dt / model.slip_smooth_s)
+    drift = lfilter([(1.0 - b) ** 2], [1.0, -2.0 * b, b * b], drift, axis=0)
+    drift = np.swapaxes(drift, 1, 2)  # (N, I, 4)
+
+    disp_local = lag + drift[..., :3]
+    disp_seg = np.einsum("kij,nkj->nki", B, disp_local)
+    R_seg_imu0 = np.array([m.R_seg_imu for m in garment.imus])
+    R_disp = Rotation.from_rotvec(disp_seg.reshape(-1, 3)).as_matrix().reshape(n, n_imu, 3, 3)
+    R_seg_imu = R_disp @ R_seg_imu0
+    # position: the sleeve turns about the bone with the twist and slides along it
+    p0 = garment.nominal_positions_seg(dims)
+    twist = disp_local[..., 0]
+    u = B[:, :, 0]
+    R_twist = Rotation.from_rotvec((twist[..., None] * u[None]).reshape(-1, 3)).as_matrix().reshape(n, n_imu, 3, 3)
+    p = np.einsum("nkij,kj->nki", R_twist, p0) + drift[..., 3:4] * u[None]
+    return R_seg_imu, p
+
+
+def _quantise_saturate(x: np.ndarray, lsb: float, full_scale: float) -> np.ndarray:
+    return np.clip(np.round(x / lsb) * lsb, -full_scale, full_scale)
+
+
+def simulate_garment(motion: Motion, garment: Garment, rng: np.random.Generator, *,
+                     displacement: DisplacementModel | None = DisplacementModel(),
+                     noise: ImuNoiseModel = ImuNoiseModel(), site: Site = Site(),
+                     dipole: MagneticDipole | None = None, knot_rate_hz: float = 200.0,
+                     truth_rate_hz: float = 100.0, ir_distance=None) -> GarmentTruth:
+    """Synthesise every garment sensor over the whole motion.
+
+    displacement : None → sensors rigidly at their nominal mountings.
+    ir_distance : callable(t_s (M,), R_world_joint (M, J, 3, 3), p_world_joint (M, J, 3)) →
+        ir_mm (M, R) float (NaN = nothing in range), e.g. BodySurface.ir_distances; None → no
+        IR readings (all NaN, invalid).
+    """
+    dims = motion.dims
+    if motion.duration_s < 1.0:
+        raise InputError(f"motion too short to simulate ({motion.duration_s:.2f} s < 1 s)")
+    t_knot = np.arange(0.0, motion.duration_s + 0.5 / knot_rate_hz, 1.0 / knot_rate_hz)
+    root, R_local = motion.pose(t_knot)
+    p_joint, R_joint = body_pose_world(dims, root, R_local)
+    seg = np.array([_IDX[m.segment] for m in garment.imus])
+    n_imu = len(seg)
+    if displacement is None:
+        R_seg_imu = np.broadcast_to(np.array([m.R_seg_imu for m in garment.imus]), (len(t_knot), n_imu, 3, 3))
+        p_seg_imu = np.broadcast_to(garment.nominal_positions_seg(dims), (len(t_knot), n_imu, 3))
+    else:
+        R_seg_imu, p_seg_imu = garment_displacement(t_knot, R_joint, garment, dims, displacement, rng)
+    R_world_imu = R_joint[:, seg] @ R_seg_imu
+    p_world_imu = p_joint[:, seg] + np.einsum("nkij,nkj->nki", R_joint[:, seg], p_seg_imu)
+
+    rot_splines = [RotationSpline(t_knot, Rotation.from_matrix(R_world_imu[:, k])) for k in range(n_imu)]
+    pos_spline = CubicSpline(t_knot, p_world_imu.reshape(len(t_knot), -1), axis=0)
+
+    rate = garment.rates_hz["gyr"]
+    t = np.arange(0.0, motion.duration_s, 1.0 / rate)
+    R_wi = np.stack([sp(t).as_matrix() for sp in rot_splines], axis=1)  # (N, I, 3, 3)
+    gyr = np.stack([sp(t, 1) for sp in rot_splines], axis=1)  # rad/s in imu frame
+    p_dd = pos_spline(t, 2).reshape(len(t), n_imu, 3)
+    g_world = np.array([0.0, -site.gravity_mps2, 0.0])
+    acc = np.einsum("nkji,nkj->nki", R_wi, p_dd - g_world)
+
+    R_earth_world = R_EARTH_BODY_TPOSE.copy()
+    t_mag = np.arange(0.0, motion.duration_s, 1.0 / garment.rates_hz["mag"])
+    R_wi_mag = np.stack([sp(t_mag).as_matrix() for sp in rot_splines], axis=1)
+    m_world = np.broadcast_to(R_earth_world.T @ site.m_earth_uT, (len(t_mag), n_imu, 3)).copy()
+    if dipole is not None:
+        m_world += dipole.field_world_uT(pos_spline(t_mag).reshape(len(t_mag), n_imu, 3))
+    mag_at_update = np.einsum("nkji,nkj->nki", R_wi_mag, m_world)
+    held = np.clip(np.searchsorted(t_mag, t + 1e-12, side="right") - 1, 0, len(t_mag) - 1)
+    mag = mag_at_update[held]
+
+    # IR proximity at its own rate
+    t_ir = np.arange(0.0, motion.duration_s, 1.0 / garment.rates_hz["ir"])
+    n_ir = len(garment.ir_sensors)
+    if ir_distance is None:
+        ir_mm = np.full((len(t_ir), n_ir), np.nan)
+    else:
+        root_ir, R_local_ir = motion.pose(t_ir)
+        p_ir, R_ir = body_pose_world(dims, root_ir, R_local_ir)
+        ir_mm = ir_distance(t_ir, R_ir, p_ir)
+    ir_valid = np.isfinite(ir_mm)
+
+    valid = np.ones((len(t), n_imu), bool)
+    clean = GarmentSamples(t, acc, gyr, mag, valid, t_ir, ir_mm, ir_valid)
+
+    g0 = 9.80665  # datasheet units: 1 g = standard gravity (ISO 80000-3)
+    acc_bias = rng.normal(0.0, noise.acc_bias_sigma_mg * 1e-3 * g0, (n_imu, 3))
+    gyr_bias = rng.normal(0.0, noise.gyr_bias_sigma_dps * _DEG, (n_imu, 3))
+    mag_bias = rng.normal(0.0, noise.mag_bias_sigma_uT, (n_imu, 3))
+    acc_sigma = noise.acc_noise_ug_rthz * 1e-6 * g0 * np.sqrt(rate / 2.0)
+    gyr_sigma = noise.gyr_noise_dps_rthz * _DEG * np.sqrt(rate / 2.0)
+    acc_n = acc + acc_bias + rng.normal(0.0, acc_sigma, acc.shape)
+    gyr_n = gyr + gyr_bias + rng.normal(0.0, gyr_sigma, gyr.shape)
+    mag_n = (mag_at_update + mag_bias + rng.normal(0.0, noise.mag_noise_uT, mag_at_update.shape))[held]
+    acc_n = _quantise_saturate(acc_n, noise.acc_lsb_mg * 1e-3 * g0, noise.acc_range_g * g0)
+    gyr_n = _quantise_saturate(gyr_n, noise.gyr_lsb_mdps * 1e-3 * _DEG, noise.gyr_range_dps * _DEG)
+    mag_n = _quantise_saturate(mag_n, noise.mag_lsb_mgauss * 1e-4 * 100.0, noise.mag_range_gauss * 100.0)
+    ir_n = np.where(ir_valid, np.round(ir_mm), np.nan)
+    samples = GarmentSamples(t, acc_n, gyr_n, mag_n, valid, t_ir, ir_n, ir_valid)
+
+    # truth on a coarser grid
+    t_tr = np.arange(0.0, motion.duration_s, 1.0 / truth_rate_hz)
+    root_tr, R_local_tr = motion.pose(t_tr)
+    _, R_joint_tr = body_pose_world(dims, root_tr, R_local_tr)
+    R_wi_tr = np.stack([sp(t_tr).as_matrix() for sp in rot_splines], axis=1)
+    R_si_tr = np.swapaxes(R_joint_tr[:, seg], -1, -2) @ R_wi_tr
+    p_si_tr = CubicSpline(t_knot, p_seg_imu.reshape(len(t_knot), -1), axis=0)(t_tr).reshape(len(t_tr), n_imu, 3)
+    segs = np.array([_IDX[s] for s in SEGMENTS])
+    R_ws = R_joint_tr[:, segs]
+    joints = joint_rotations(R_ws)
+
+    def q(R):
+        return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(R.shape[:-2] + (4,))
+
+    return GarmentTruth(samples, clean, t_tr, q(R_ws), q(R_wi_tr), q(R_si_tr), p_si_tr, q(joints),
+                        R_earth_world, {"acc_mps2": acc_bias, "gyr_radps": gyr_bias, "mag_uT": mag_bias})
+
+
+def joint_rotations(R_world_seg: np.ndarray) -> np.ndarray:
+    """(N, 13, 3, 3) segment orientations in SEGMENTS order → (N, 12, 3, 3) paper joint angles
+    R_parentᵀ R_child in PAPER_JOINTS order."""
+    s = {name: i for i, name in enumerate(SEGMENTS)}
+    par = [s[j.parent] for j in PAPER_JOINTS]
+    chi = [s[j.child] for j in PAPER_JOINTS]
+    return np.swapaxes(R_world_seg[:, par], -1, -2) @ R_world_seg[:, chi]
+
+
+def baseline_joint_errors(truth: GarmentTruth, garment: Garment, *, calib_window_s: tuple[float, float] = (1.0, 2.5),
+                          imu_of_segment: dict[str, int] | None = None, euler_order: str = "ZXY") -> dict:
+    """The error the paper's baseline (T-pose calibration, one IMU per segment, Eq. 2) would make
+    with PERFECT orientation filters: it isolates the garment-displacement error.
+
+    Calibration takes R_seg_imu = R_world_imu at the T-pose (mean over calib_window_s), assuming
+    every segment world-aligned there; then R_world_seg(t) = R_world_imu(t) R_seg_imuᵀ and Eq. 2.
+    imu_of_segment : segment → IMU id; default: the first IMU with role "segment" on the segment.
+    Returns {joint name: {"euler_norm_deg": mean ‖Euler(R_trueᵀ R_est)‖, "geodesic_deg": mean
+    angle}} over the samples after the calibration window.
+    """
+    if imu_of_segment is None:
+        imu_of_segment = {s: next(m.id for m in garment.imus if m.segment == s and m.role == "segment")
+                          for s in SEGMENTS}
+    ids = [imu_of_segment[s] for s in SEGMENTS]
+    R_wi = Rotation.from_quat(truth.q_world_imu[:, ids].reshape(-1, 4)).as_matrix().reshape(-1, len(ids), 3, 3)
+    win = (truth.t_s >= calib_window_s[0]) & (truth.t_s <= calib_window_s[1])
+    R_cal = np.array([Rotation.from_matrix(R_wi[win, k]).mean().as_matrix() for k in range(len(ids))])
+    R_ws_est = R_wi @ np.swapaxes(R_cal, -1, -2)[None]
+    est = joint_rotations(R_ws_est)
+    true = Rotation.from_quat(truth.q_parent_child.reshape(-1, 4)).as_matrix().reshape(est.shape)
+    after = truth.t_s > calib_window_s[1]
+    err = Rotation.from_matrix((np.swapaxes(true, -1, -2) @ est)[after].reshape(-1, 3, 3))
+    eul = np.linalg.norm(err.as_euler(euler_order, degrees=True), axis=-1).reshape(-1, len(PAPER_JOINTS))
+    geo = np.degrees(err.magnitude()).reshape(-1, len(PAPER_JOINTS))
+    return {j.name: {"euler_norm_deg": float(eul[:, i].mean()), "geodesic_deg": float(geo[:, i].mean())}
+            for i, j in enumerate(PAPER_JOINTS)}
