@@ -1,0 +1,222 @@
+"""Kinect depth-sensor noise models: pure functions over arrays (no geometry, no I/O).
+
+The simulator (gtcapture.kinect_sim) ray-casts a clean depth image and hands each pixel's
+depth z (metres, along the optical axis), incidence angle θ (between the surface normal and
+the viewing ray) and, at depth edges, the depth behind the edge to `apply_depth_noise`.
+
+Published models used (docs/kinect-sim.md has the whole story):
+
+- Kinect v1 (PrimeSense structured light) axial noise, C. V. Nguyen, S. Izadi, D. Lovell,
+  "Modeling Kinect Sensor Noise for Improved 3D Reconstruction and Tracking", 3DIMPVT 2012,
+  Eq. (the fitted models of Sec. 4):
+      σ_z(z, θ) = 0.0012 + 0.0019 (z − 0.4)²  m                 for θ ≤ 60°
+                  + 0.0001 θ² / (√z (π/2 − θ)²)  m               added beyond 60°
+  and lateral noise σ_L(θ) = 0.8 + 0.035 θ / (π/2 − θ) px.
+- Kinect v1 disparity quantisation: the sensor measures an 11-bit disparity; depth follows
+  z = 351.3 / (1092.5 − d) m (NYU Depth v2 toolbox, the conversion used for its raw frames),
+  so one disparity step is Δz ≈ z² / 351.3 (≈ 3 mm at 1 m, ≈ 7 cm at 5 m, the resolution
+  reported by K. Khoshelham, S. Oude Elberink, "Accuracy and Resolution of Kinect Depth Data
+  for Indoor Mapping Applications", Sensors 12(2):1437, 2012).
+- Kinect v2 (time of flight) axial noise, P. Fankhauser, M. Bloesch, D. Rodriguez, R. Kaestner,
+  M. Hutter, R. Siegwart, "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling",
+  ICAR 2015 (indoor model):
+      σ_z(z, θ) = 1.5 − 0.5 z + 0.3 z² + 0.1 z^{3/2} θ² / (π/2 − θ)²  mm,
+  i.e. ≈ 1.3 mm at 1 m and ≈ 2.7 mm at 3 m, growing at grazing angles.  Its lateral noise is
+  about one pixel and does not grow with distance; we reuse Nguyen's σ_L(θ) form for it.
+- Flying (mixed) pixels at depth discontinuities are characteristic of time of flight, missing
+  data at edges and in projector shadows of structured light: H. Sarbolandi, D. Lefloch,
+  A. Kolb, "Kinect Range Sensing: Structured-Light versus Time-of-Flight Kinect", CVIU 139,
+  2015.  Their rates below are our choice (the papers describe them, they do not fit a rate).
+
+The published σ_z were measured on the sensors' quantised output, so they already contain the
+quantisation: the Gaussian part we add is reduced so that Gaussian + quantisation has exactly
+the published variance (`gaussian_sigma_m`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gtcapture.errors import InputError
+
+HALF_PI = np.pi / 2.0
+# Output unit of the layout's PNGs: rounding to 1 mm adds 1/12 mm² of variance.
+OUTPUT_STEP_M = 0.001
+# Nguyen et al. 2012: the hyperbolic angle term applies beyond 60°.
+NGUYEN_ANGLE_TERM_FROM_RAD = np.deg2rad(60.0)
+# NYU Depth v2 toolbox raw-disparity conversion: z = NYU_DEPTH_NUM_M / (NYU_DISPARITY_OFFSET − d).
+NYU_DEPTH_NUM_M = 351.3
+NYU_DISPARITY_OFFSET = 1092.5
+
+
+@dataclass(frozen=True)
+class DepthNoiseModel:
+    """Parameters of one sensor's noise model.
+
+    z_min_m, z_max_m : working range; outside it the sensor reports no reading.
+    grazing_start_rad, grazing_full_rad : the dropout probability ramps from 0 to 1 between
+        these incidence angles (both sensors return almost nothing beyond ≈ 80°, Nguyen 2012
+        Fig. 6 / Fankhauser 2015 Fig. 9).
+    random_dropout : probability of a missing pixel anywhere (speckle, low IR return).
+    flying_pixel_prob : probability that a pixel on a depth edge reads a mix of the foreground
+        and background depths (time of flight) instead of either.
+    edge_dropout_prob : probability that an edge pixel reports nothing.
+    disparity_quantised : v1's depth comes from a quantised disparity (Khoshelham 2012).
+    projector_baseline_m : distance from the camera to the IR projector along the camera's
+        x axis; points the projector cannot see are missing (v1 shadows; 7.5 cm, Khoshelham
+        2012).  0 disables shadowing (v2: the illuminator sits beside the lens).
+    """
+
+    name: str
+    z_min_m: float
+    z_max_m: float
+    grazing_start_rad: float
+    grazing_full_rad: float
+    random_dropout: float
+    flying_pixel_prob: float
+    edge_dropout_prob: float
+    disparity_quantised: bool
+    projector_baseline_m: float
+
+
+NOISE_MODELS: dict[str, DepthNoiseModel] = {
+    # Kinect for Windows v1 default range 0.8–4.0 m (Microsoft Kinect for Windows SDK 1.8 docs).
+    "v1": DepthNoiseModel("v1", z_min_m=0.8, z_max_m=4.0,
+                          grazing_start_rad=np.deg2rad(70.0), grazing_full_rad=np.deg2rad(84.0),
+                          random_dropout=0.002, flying_pixel_prob=0.1, edge_dropout_prob=0.3,
+                          disparity_quantised=True, projector_baseline_m=0.075),
+    # Kinect v2: 0.5–4.5 m (Microsoft Kinect for Windows v2 specification; Fankhauser 2015).
+    "v2": DepthNoiseModel("v2", z_min_m=0.5, z_max_m=4.5,
+                          grazing_start_rad=np.deg2rad(70.0), grazing_full_rad=np.deg2rad(85.0),
+                          random_dropout=0.001, flying_pixel_prob=0.5, edge_dropout_prob=0.1,
+                          disparity_quantised=False, projector_baseline_m=0.0),
+}
+
+
+def noise_model(model: str) -> DepthNoiseModel:
+    """The DepthNoiseModel of "v1" or "v2"; raises InputError for anything else."""
+    if model not in NOISE_MODELS:
+        raise InputError(f"unknown Kinect model {model!r}; expected one of {sorted(NOISE_MODELS)}")
+    return NOISE_MODELS[model]
+
+
+def _angle_ratio(theta_rad: np.ndarray) -> np.ndarray:
+    """θ / (π/2 − θ), kept finite at θ → 90° (those pixels drop out anyway)."""
+    theta = np.clip(theta_rad, 0.0, HALF_PI - 1e-3)
+    return theta / (HALF_PI - theta)
+
+
+def nguyen_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """Kinect v1 axial σ_z (m) at depth z (m) and incidence θ (rad), Nguyen et al. 2012."""
+    z = np.asarray(z_m, dtype=np.float64)
+    theta = np.asarray(theta_rad, dtype=np.float64)
+    base = 0.0012 + 0.0019 * (z - 0.4) ** 2
+    angle = 0.0001 * _angle_ratio(theta) ** 2 / np.sqrt(np.maximum(z, 1e-6))
+    return base + np.where(theta > NGUYEN_ANGLE_TERM_FROM_RAD, angle, 0.0)
+
+
+def fankhauser_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """Kinect v2 axial σ_z (m) at depth z (m) and incidence θ (rad), Fankhauser et al. 2015."""
+    z = np.asarray(z_m, dtype=np.float64)
+    sigma_mm = 1.5 - 0.5 * z + 0.3 * z ** 2 + 0.1 * z ** 1.5 * _angle_ratio(np.asarray(theta_rad)) ** 2
+    return sigma_mm * 1e-3
+
+
+def axial_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """The published axial σ_z (m) of the sensor: what a plane-fit depth residual shows."""
+    if model.name == "v1":
+        return nguyen_axial_sigma_m(z_m, theta_rad)
+    return fankhauser_axial_sigma_m(z_m, theta_rad)
+
+
+def lateral_sigma_px(model: DepthNoiseModel, theta_rad: np.ndarray) -> np.ndarray:
+    """Lateral σ_L (px) of edge positions, Nguyen et al. 2012 (reused for v2, see module doc)."""
+    return 0.8 + 0.035 * _angle_ratio(np.asarray(theta_rad, dtype=np.float64))
+
+
+def v1_disparity_from_depth(z_m: np.ndarray) -> np.ndarray:
+    """Continuous Kinect v1 raw disparity for depth z (m) (NYU toolbox conversion, inverted)."""
+    return NYU_DISPARITY_OFFSET - NYU_DEPTH_NUM_M / np.asarray(z_m, dtype=np.float64)
+
+
+def v1_depth_from_disparity(disparity: np.ndarray) -> np.ndarray:
+    """Depth (m) for a Kinect v1 raw disparity value (NYU toolbox conversion)."""
+    return NYU_DEPTH_NUM_M / (NYU_DISPARITY_OFFSET - np.asarray(disparity, dtype=np.float64))
+
+
+def quantisation_step_m(model: DepthNoiseModel, z_m: np.ndarray) -> np.ndarray:
+    """Depth step (m) between adjacent raw values at depth z: one disparity step for v1."""
+    z = np.asarray(z_m, dtype=np.float64)
+    if model.disparity_quantised:
+        return z ** 2 / NYU_DEPTH_NUM_M
+    return np.full_like(z, OUTPUT_STEP_M)
+
+
+def gaussian_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """σ (m) of the Gaussian depth noise to add before quantising, so that Gaussian noise,
+    the sensor's quantisation and the 1 mm output rounding together have the published σ_z²."""
+    quant_var = OUTPUT_STEP_M ** 2 / 12.0
+    if model.disparity_quantised:
+        quant_var = quant_var + quantisation_step_m(model, z_m) ** 2 / 12.0
+    return np.sqrt(np.maximum(axial_sigma_m(model, z_m, theta_rad) ** 2 - quant_var, 0.0))
+
+
+def dropout_probability(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """Probability (H, W) that a pixel reports no reading: out of range → 1, a smooth ramp at
+    grazing incidence, and the model's random dropout rate everywhere."""
+    z = np.asarray(z_m, dtype=np.float64)
+    ramp = np.clip((np.asarray(theta_rad) - model.grazing_start_rad)
+                   / (model.grazing_full_rad - model.grazing_start_rad), 0.0, 1.0)
+    grazing = ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep
+    p = 1.0 - (1.0 - grazing) * (1.0 - model.random_dropout)
+    out_of_range = ~((z >= model.z_min_m) & (z <= model.z_max_m))
+    return np.where(out_of_range, 1.0, p)
+
+
+def depth_edges(z_m: np.ndarray, *, jump_m: float = 0.05) -> np.ndarray:
+    """Depth behind each edge pixel: (H, W) float64, the largest 4-neighbour depth exceeding
+    the pixel's by more than `jump_m` (inf where the neighbour is empty), NaN elsewhere.
+
+    z_m : (H, W) float metres, NaN = nothing hit.
+    """
+    z = np.where(np.isfinite(z_m), z_m, np.inf)
+    padded = np.pad(z, 1, mode="edge")
+    h, w = z.shape
+    neighbours = np.stack([padded[0:h, 1:w + 1], padded[2:h + 2, 1:w + 1],
+                           padded[1:h + 1, 0:w], padded[1:h + 1, 2:w + 2]])
+    far = neighbours.max(axis=0)
+    with np.errstate(invalid="ignore"):  # inf − inf where nothing is hit: not an edge anyway
+        is_edge = np.isfinite(z) & (far - z > jump_m)
+    return np.where(is_edge, far, np.nan)
+
+
+def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseModel,
+                      rng: np.random.Generator, *, behind_edge_m: np.ndarray | None = None) -> np.ndarray:
+    """Noisy depth (H, W) float64 metres from the clean one; 0 = no reading.
+
+    z_m : (H, W) float clean depth along the optical axis, NaN = nothing hit.
+    theta_rad : (H, W) incidence angle between surface normal and viewing ray.
+    behind_edge_m : (H, W) from `depth_edges` (NaN off edges); None = no edge effects.
+    Order: flying pixels at edges, Gaussian axial noise, quantisation (v1 disparity), dropouts
+    (range, grazing angle, random, edges), rounding to the 1 mm output step.
+    """
+    z = np.asarray(z_m, dtype=np.float64)
+    theta = np.nan_to_num(np.asarray(theta_rad, dtype=np.float64), nan=HALF_PI)
+    hit = np.isfinite(z)
+    z = np.where(hit, z, 0.0)
+    edge = np.zeros(z.shape, dtype=bool)
+    if behind_edge_m is not None:
+        edge = np.isfinite(behind_edge_m) | (np.isinf(behind_edge_m) & hit)
+        mixable = np.isfinite(behind_edge_m) & (rng.random(z.shape) < model.flying_pixel_prob)
+        mix = rng.random(z.shape)
+        z = np.where(mixable, z + mix * (np.nan_to_num(behind_edge_m, posinf=0.0) - z), z)
+    z_noisy = z + rng.standard_normal(z.shape) * gaussian_sigma_m(model, np.maximum(z, 1e-3), theta)
+    if model.disparity_quantised:
+        z_noisy = v1_depth_from_disparity(np.rint(v1_disparity_from_depth(np.maximum(z_noisy, 1e-3))))
+    drop = rng.random(z.shape) < dropout_probability(model, z_noisy, theta)
+    drop |= edge & (rng.random(z.shape) < model.edge_dropout_prob)
+    drop |= ~hit
+    z_noisy = np.round(z_noisy / OUTPUT_STEP_M) * OUTPUT_STEP_M
+    return np.where(drop, 0.0, z_noisy)

@@ -1,0 +1,410 @@
+"""Virtual Kinects: intrinsics, placement, free-running clocks, ray-cast depth with sensor noise.
+
+- `kinect_intrinsics("v2" | "v1")` — the nominal depth-camera model of each sensor.
+- `place_cameras` — cameras on a circle in front of the capture volume, looking at it
+  (T_world_cam, OpenCV optical frames: x right, y down, z forward; world +y up, floor y = 0).
+- `CameraClock` — each Kinect free-runs on its own oscillator (offset, drift, host-arrival
+  jitter, dropped frames): the two streams are not hardware-synchronised, as in the paper.
+- `DepthCamera.render` — depth by ray casting with open3d's `RaycastingScene` (Embree), then
+  the noise model of gtcapture.depth_noise.  The static studio is ray-cast once per camera
+  and cached; per frame only the dynamic meshes (the body, a board) are cast, and only over
+  their bounding rectangle in the image.
+- `record_stream` — renders a scene over time on a camera's clock into a layout DepthStream.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from gtcapture.camera import CameraIntrinsics
+from gtcapture.depth_formats import metres_to_mm
+from gtcapture.depth_noise import (DepthNoiseModel, apply_depth_noise, depth_edges, lateral_sigma_px,
+                                   noise_model)
+from gtcapture.errors import InputError
+from gtcapture.frames import check_transform, make_transform
+from gtcapture.layout import DepthStream
+from gtcapture.studio_scene import studio_scene
+
+# Kinect v2 depth: 512×424.  Factory IR focal lengths cluster at ≈ 365 px: libfreenect2's
+# default 365.456 px; iai_kinect2's per-device calibrations 364.8–366.9 px (../shared/data/
+# calibration/kinect_v2_iai).  Together with the 70.6° × 60° field of view of the spec.
+KINECT_V2_SIZE = (512, 424)
+KINECT_V2_FOCAL_PX = 365.0
+# Kinect v1 depth registered to colour: 640×480, f = 525 px (the ROS/OpenNI default used by
+# TUM RGB-D and PCL); the raw IR camera is ≈ 580 px (Khoshelham & Oude Elberink 2012).
+KINECT_V1_SIZE = (640, 480)
+KINECT_V1_FOCAL_PX = 525.0
+KINECT_RATE_HZ = 30.0
+# Ray-cast rays are padded by this many pixels around a dynamic mesh's projected bounding box
+# (covers lateral edge jitter, several σ_L).
+_ROI_PAD_PX = 4
+# Rays closer than this to the camera (m) are ignored when projecting dynamic meshes.
+_NEAR_M = 0.05
+
+
+def kinect_intrinsics(model: str = "v2") -> CameraIntrinsics:
+    """Nominal depth intrinsics of a Kinect "v2" (512×424, f ≈ 365 px) or "v1" (640×480, f = 525 px).
+
+    Principal point at the image centre ((W − 1)/2, (H − 1)/2); no distortion; depth in mm.
+    """
+    noise_model(model)  # validates the name
+    (w, h), f = (KINECT_V2_SIZE, KINECT_V2_FOCAL_PX) if model == "v2" else (KINECT_V1_SIZE, KINECT_V1_FOCAL_PX)
+    return CameraIntrinsics(width=w, height=h, fx=f, fy=f, cx=(w - 1) / 2.0, cy=(h - 1) / 2.0,
+                            depth_scale_m=0.001, model=f"kinect-{model}")
+
+
+def look_at(eye_world: np.ndarray, target_world: np.ndarray) -> np.ndarray:
+    """T_world_cam (4, 4) of an OpenCV camera at eye (3,) looking at target (3,), world +y up."""
+    eye = np.asarray(eye_world, dtype=np.float64)
+    z = np.asarray(target_world, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 1.0, 0.0])
+    if np.linalg.norm(x) < 1e-9:
+        raise InputError("a camera cannot look straight up or down (its x axis is undefined)")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)  # points down in the image, as OpenCV's y
+    return make_transform(np.column_stack([x, y, z]), eye)
+
+
+def _draw(value, rng: np.random.Generator | None, name: str) -> float:
+    """A scalar, or uniform in a (lo, hi) range (its middle without an rng)."""
+    lo, hi = (float(value), float(value)) if np.isscalar(value) else (float(value[0]), float(value[1]))
+    if hi < lo:
+        raise InputError(f"{name} range must be (low, high), got {value}")
+    return (lo + hi) / 2.0 if rng is None else float(rng.uniform(lo, hi))
+
+
+def place_cameras(n: int = 2, *, distance_m=(2.0, 3.5), separation_deg=(60.0, 90.0), height_m=(1.2, 2.0),
+                  target_world=(0.0, 1.0, 0.0), rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+    """Place n cameras in front of the capture volume (the +z side), all looking at target_world.
+
+    distance_m : horizontal distance to the target (m), scalar or (lo, hi) range.
+    separation_deg : azimuth between neighbouring cameras (deg), scalar or range; the fan is
+        centred on +z (the subject's front at the T-pose).
+    height_m : camera height above the floor (m), scalar or range.
+    rng : draws each range uniformly; None = the middle of every range (a nominal studio).
+    Returns {"cam0": T_world_cam0 (4, 4), ...}, OpenCV optical frames, metres.
+    """
+    if n < 1:
+        raise InputError(f"need at least one camera, got n={n}")
+    target = np.asarray(target_world, dtype=np.float64)
+    if target.shape != (3,):
+        raise InputError(f"target_world must be a 3-vector, got {target.shape}")
+    seps = [_draw(separation_deg, rng, "separation_deg") for _ in range(n - 1)]
+    azimuths = np.concatenate([[0.0], np.cumsum(seps)])
+    azimuths = np.deg2rad(azimuths - azimuths[-1] / 2.0)
+    out = {}
+    for i, az in enumerate(azimuths):
+        d = _draw(distance_m, rng, "distance_m")
+        eye = np.array([target[0] + d * np.sin(az), _draw(height_m, rng, "height_m"), target[2] + d * np.cos(az)])
+        out[f"cam{i}"] = look_at(eye, target)
+    return out
+
+
+@dataclass(frozen=True)
+class ClockSchedule:
+    """Frames a free-running camera delivered: frame (N,) int64 device counter (gaps = dropped
+    frames), t_true_s (N,) capture instants on the true clock, t_device_s (N,) the camera's own
+    timestamps, t_host_s (N,) arrival on the base station's clock (s); n_scheduled frames were
+    captured in all (delivered + dropped)."""
+
+    frame: np.ndarray
+    t_true_s: np.ndarray
+    t_device_s: np.ndarray
+    t_host_s: np.ndarray
+    n_scheduled: int
+
+
+@dataclass(frozen=True)
+class CameraClock:
+    """A camera's free-running clock.
+
+    offset_s : device clock reading at true time 0 (s).
+    drift_ppm : oscillator rate error; the device clock runs (1 + drift·1e-6) × true time, and
+        so does its frame period (frames come every 1/rate on the *device* clock).
+    jitter_s : σ of the host-arrival delay jitter (USB transfer, driver); half-normal.
+    drop_prob : probability a frame never reaches the host.
+    rate_hz : nominal frame rate (Kinect: 30 Hz).
+    latency_s : mean exposure-to-arrival latency on the host.
+    """
+
+    offset_s: float = 0.0
+    drift_ppm: float = 0.0
+    jitter_s: float = 0.0
+    drop_prob: float = 0.0
+    rate_hz: float = KINECT_RATE_HZ
+    latency_s: float = 0.0
+
+    def __post_init__(self):
+        if not self.rate_hz > 0:
+            raise InputError(f"rate_hz must be positive, got {self.rate_hz}")
+        if not 0.0 <= self.drop_prob < 1.0:
+            raise InputError(f"drop_prob must be in [0, 1), got {self.drop_prob}")
+        if self.jitter_s < 0 or self.latency_s < 0:
+            raise InputError("jitter_s and latency_s must be ≥ 0")
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, *, rate_hz: float = KINECT_RATE_HZ) -> "CameraClock":
+        """A plausible unsynchronised Kinect: offset up to 1000 s, ±50 ppm (a crystal's
+        tolerance), 2 ms arrival jitter, 20–40 ms latency, 0.5 % dropped frames."""
+        return cls(offset_s=float(rng.uniform(0.0, 1000.0)), drift_ppm=float(rng.uniform(-50.0, 50.0)),
+                   jitter_s=0.002, drop_prob=0.005, rate_hz=rate_hz, latency_s=float(rng.uniform(0.02, 0.04)))
+
+    def schedule(self, duration_s: float, rng: np.random.Generator, *, host_offset_s: float = 0.0) -> ClockSchedule:
+        """Frames captured during true time [0, duration_s): a random phase, one frame per device
+        period, some dropped.  host clock = true time + host_offset_s (+ latency and jitter)."""
+        if not duration_s > 0:
+            raise InputError(f"duration_s must be positive, got {duration_s}")
+        scale = 1.0 + self.drift_ppm * 1e-6
+        period_true_s = 1.0 / (self.rate_hz * scale)
+        phase_s = rng.uniform(0.0, period_true_s)
+        n = int(np.floor((duration_s - phase_s) / period_true_s)) + 1
+        frame = np.arange(n, dtype=np.int64)
+        t_true = phase_s + frame * period_true_s
+        keep = rng.random(n) >= self.drop_prob
+        t_host = t_true + host_offset_s + self.latency_s + np.abs(rng.standard_normal(n)) * self.jitter_s
+        t_device = self.offset_s + scale * t_true
+        # Arrival jitter could reorder frames on the host; a receiver stamps them in order.
+        t_host = np.maximum.accumulate(t_host)
+        return ClockSchedule(frame[keep], t_true[keep], t_device[keep], t_host[keep], n)
+
+    def frames(self, duration_s: float, rng: np.random.Generator, *,
+               host_offset_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t_true_s (N,), t_device_s (N,), t_host_s (N,)) of the delivered frames; see `schedule`."""
+        s = self.schedule(duration_s, rng, host_offset_s=host_offset_s)
+        return s.t_true_s, s.t_device_s, s.t_host_s
+
+    def to_dict(self) -> dict:
+        return {"offset_s": self.offset_s, "drift_ppm": self.drift_ppm, "jitter_s": self.jitter_s,
+                "drop_prob": self.drop_prob, "rate_hz": self.rate_hz, "latency_s": self.latency_s}
+
+
+def _mesh_arrays(meshes: list[trimesh.Trimesh]) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate meshes into one (V, 3) float32 vertex and (F, 3) uint32 face array."""
+    verts, faces, base = [], [], 0
+    for m in meshes:
+        verts.append(np.asarray(m.vertices, dtype=np.float32))
+        faces.append(np.asarray(m.faces, dtype=np.int64) + base)
+        base += len(m.vertices)
+    if not verts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    return np.concatenate(verts), np.concatenate(faces).astype(np.uint32)
+
+
+class _Scene:
+    """One open3d RaycastingScene (immutable once queried) over a list of meshes."""
+
+    def __init__(self, meshes: list[trimesh.Trimesh]):
+        self.vertices, faces = _mesh_arrays(meshes)
+        self.scene = None
+        if len(faces):
+            self.scene = o3d.t.geometry.RaycastingScene()
+            self.scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(faces))
+
+    def cast(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """rays (N, 6) float32 → t_hit (N,) float64 (inf = miss), normals (N, 3) float64."""
+        if self.scene is None:
+            return np.full(len(rays), np.inf), np.zeros((len(rays), 3))
+        ans = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
+        return ans["t_hit"].numpy().astype(np.float64), ans["primitive_normals"].numpy().astype(np.float64)
+
+    def occluded(self, rays: np.ndarray, tfar: np.ndarray) -> np.ndarray:
+        """(N,) bool: is something hit before each ray's tfar (per ray, in direction lengths)?"""
+        if self.scene is None or not len(rays):
+            return np.zeros(len(rays), dtype=bool)
+        t_hit, _ = self.cast(rays)
+        return t_hit < tfar
+
+
+class DepthCamera:
+    """A virtual Kinect at T_world_cam that renders noisy depth images of a world of meshes.
+
+    intrinsics : CameraIntrinsics (see `kinect_intrinsics`).
+    T_world_cam : (4, 4) OpenCV optical frame in the world, metres.
+    model : "v2" or "v1", selects the noise model (gtcapture.depth_noise).
+    static_world : meshes that never move, ray-cast once and cached; default the studio
+        (`studio_scene()`); pass [] for an empty world.  `render(meshes_world)` then adds the
+        moving meshes of the frame (the body, a board): do not pass the studio again there.
+    """
+
+    def __init__(self, intrinsics: CameraIntrinsics, T_world_cam: np.ndarray, model: str = "v2", *,
+                 static_world: list[trimesh.Trimesh] | None = None):
+        self.intrinsics = intrinsics
+        self.T_world_cam = check_transform(T_world_cam, "T_world_cam")
+        self.model = model
+        self.noise: DepthNoiseModel = noise_model(model)
+        self.static_world = studio_scene() if static_world is None else list(static_world)
+        self._dirs_cam = intrinsics.pixel_rays().reshape(-1, 3)  # (H·W, 3), z = 1
+        d_world = self._dirs_cam @ self.T_world_cam[:3, :3].T
+        self._unit_world = d_world / np.linalg.norm(d_world, axis=1, keepdims=True)
+        self._static_cache: tuple[_Scene, np.ndarray, np.ndarray] | None = None
+
+    # -- geometry ----------------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.intrinsics.height, self.intrinsics.width
+
+    def _rays(self, dirs_cam: np.ndarray) -> np.ndarray:
+        R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
+        return np.hstack([np.broadcast_to(t, dirs_cam.shape), dirs_cam @ R.T]).astype(np.float32)
+
+    def _static(self) -> tuple[_Scene, np.ndarray, np.ndarray]:
+        """The static scene, its depth (H·W,) m (inf = miss) and incidence (H·W,) rad, cached."""
+        if self._static_cache is None:
+            scene = _Scene(self.static_world)
+            t, n = scene.cast(self._rays(self._dirs_cam))
+            self._static_cache = (scene, t, self._incidence_rad(self._unit_world, n))
+        return self._static_cache
+
+    def _roi(self, vertices_world: np.ndarray) -> np.ndarray:
+        """Flat pixel indices of the padded bounding rectangle of the projected vertices."""
+        h, w = self.shape
+        R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
+        p_cam = (vertices_world.astype(np.float64) - t) @ R
+        if not len(p_cam) or np.all(p_cam[:, 2] < _NEAR_M):
+            return np.zeros(0, dtype=np.int64)
+        if np.any(p_cam[:, 2] < _NEAR_M):  # straddles the camera plane: cast everything
+            return np.arange(h * w)
+        intr = self.intrinsics
+        u = intr.fx * p_cam[:, 0] / p_cam[:, 2] + intr.cx
+        v = intr.fy * p_cam[:, 1] / p_cam[:, 2] + intr.cy
+        u0, u1 = int(max(np.floor(u.min()) - _ROI_PAD_PX, 0)), int(min(np.ceil(u.max()) + _ROI_PAD_PX, w - 1))
+        v0, v1 = int(max(np.floor(v.min()) - _ROI_PAD_PX, 0)), int(min(np.ceil(v.max()) + _ROI_PAD_PX, h - 1))
+        if u0 > u1 or v0 > v1:
+            return np.zeros(0, dtype=np.int64)
+        rows, cols = np.mgrid[v0:v1 + 1, u0:u1 + 1]
+        return (rows * w + cols).reshape(-1)
+
+    def _cast_all(self, scenes: list[_Scene], dirs_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest hit over all scenes: depth (N,) m (inf = miss) and world normals (N, 3)."""
+        rays = self._rays(dirs_cam)
+        t_best, n_best = np.full(len(rays), np.inf), np.zeros((len(rays), 3))
+        for s in scenes:
+            t, n = s.cast(rays)
+            closer = t < t_best
+            t_best[closer], n_best[closer] = t[closer], n[closer]
+        return t_best, n_best
+
+    def _clean(self, meshes_world: list[trimesh.Trimesh]) -> tuple[np.ndarray, np.ndarray, list[_Scene]]:
+        """Clean depth (H·W,) m (inf = miss), incidence (H·W,) rad, and the scenes used."""
+        static, t_static, theta_static = self._static()
+        t, theta = t_static.copy(), theta_static.copy()
+        scenes = [static]
+        if meshes_world:
+            dyn = _Scene(list(meshes_world))
+            roi = self._roi(dyn.vertices)
+            if len(roi):
+                t_dyn, n_dyn = dyn.cast(self._rays(self._dirs_cam[roi]))
+                closer = np.flatnonzero(t_dyn < t[roi])
+                t[roi[closer]] = t_dyn[closer]
+                theta[roi[closer]] = self._incidence_rad(self._unit_world[roi[closer]], n_dyn[closer])
+            scenes.append(dyn)
+        return t, theta, scenes
+
+    @staticmethod
+    def _incidence_rad(unit_world: np.ndarray, normals_world: np.ndarray) -> np.ndarray:
+        """Angle (N,) rad between unit viewing rays (N, 3) and surface normals (N, 3)."""
+        cos = np.abs(np.einsum("ij,ij->i", unit_world, normals_world))
+        return np.arccos(np.minimum(cos, 1.0))
+
+    # -- public -------------------------------------------------------------------------------
+    def render_clean(self, meshes_world: list[trimesh.Trimesh]) -> np.ndarray:
+        """Noise-free depth (H, W) float64 metres along the optical axis; NaN where nothing is hit
+        (static_world plus meshes_world, each a trimesh in world coordinates, metres)."""
+        t, _, _ = self._clean(meshes_world)
+        return np.where(np.isfinite(t), t, np.nan).reshape(self.shape)
+
+    def incidence_clean(self, meshes_world: list[trimesh.Trimesh]) -> np.ndarray:
+        """Incidence angle (H, W) rad between surface normal and viewing ray; NaN where nothing is hit."""
+        t, theta, _ = self._clean(meshes_world)
+        return np.where(np.isfinite(t), theta, np.nan).reshape(self.shape)
+
+    def render_m(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator) -> np.ndarray:
+        """Noisy depth (H, W) float64 metres, 0 = no reading (see `render`)."""
+        h, w = self.shape
+        t, theta, scenes = self._clean(meshes_world)
+        z = np.where(np.isfinite(t), t, np.nan)
+        # Lateral noise: the pixels next to a depth edge see the edge displaced by σ_L px
+        # (Nguyen 2012); re-cast those rays through jittered sub-pixel positions.
+        behind = depth_edges(z.reshape(h, w)).reshape(-1)
+        band = np.flatnonzero(_dilate(~np.isnan(behind).reshape(h, w)).reshape(-1))
+        if len(band):
+            sigma_px = lateral_sigma_px(self.noise, np.nan_to_num(theta[band]))
+            jitter = rng.standard_normal((len(band), 2)) * sigma_px[:, None]
+            dirs = self._dirs_cam[band].copy()
+            dirs[:, 0] += jitter[:, 0] / self.intrinsics.fx
+            dirs[:, 1] += jitter[:, 1] / self.intrinsics.fy
+            t_band, n_band = self._cast_all(scenes, dirs)
+            unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+            t[band] = t_band
+            theta[band] = self._incidence_rad(unit @ self.T_world_cam[:3, :3].T, n_band)
+            z = np.where(np.isfinite(t), t, np.nan)
+            behind = depth_edges(z.reshape(h, w)).reshape(-1)
+        if self.noise.projector_baseline_m > 0:
+            z = np.where(self._in_projector_shadow(z, scenes), np.nan, z)
+        return apply_depth_noise(z.reshape(h, w), theta.reshape(h, w), self.noise, rng,
+                                 behind_edge_m=behind.reshape(h, w))
+
+    def render(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator) -> np.ndarray:
+        """Noisy depth (H, W) uint16 millimetres (0 = no reading) of static_world + meshes_world.
+
+        meshes_world : the moving meshes of this frame (trimesh, world frame, metres).
+        rng : numpy Generator for the noise (same seed, same image).
+        """
+        return metres_to_mm(self.render_m(meshes_world, rng))
+
+    def _in_projector_shadow(self, z: np.ndarray, scenes: list[_Scene]) -> np.ndarray:
+        """(H·W,) bool: hit points the structured-light projector cannot see (v1 shadows)."""
+        valid = np.flatnonzero(np.isfinite(z))
+        R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
+        p_world = (self._dirs_cam[valid] * z[valid, None]) @ R.T + t
+        projector_world = t - R[:, 0] * self.noise.projector_baseline_m
+        d = p_world - projector_world
+        rays = np.hstack([np.broadcast_to(projector_world, d.shape), d]).astype(np.float32)
+        # The ray reaches the point at parameter 1; a hit clearly before it is a shadow.
+        tfar = 1.0 - 0.01 / np.maximum(np.linalg.norm(d, axis=1), 1e-6)
+        shadow = np.zeros(z.shape, dtype=bool)
+        for s in scenes:
+            shadow[valid] |= s.occluded(rays, tfar)
+        return shadow
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """3×3 binary dilation (numpy: no image library needed for a boolean OR of 9 shifts)."""
+    p = np.pad(mask, 1)
+    h, w = mask.shape
+    out = np.zeros_like(mask)
+    for dv in range(3):
+        for du in range(3):
+            out |= p[dv:dv + h, du:du + w]
+    return out
+
+
+def record_stream(stream: DepthStream, camera: DepthCamera, clock: CameraClock,
+                  scene_at: Callable[[float], list[trimesh.Trimesh]], duration_s: float,
+                  rng: np.random.Generator, host_offset_s: float = 0.0,
+                  progress: Callable[[int], object] | None = None) -> dict:
+    """Render `scene_at(t_true_s)` at every frame of `clock` and write them to `stream`.
+
+    scene_at : true time (s) → the moving meshes at that instant (world frame), e.g. the body.
+    duration_s : true-time length of the recording (s), starting at true time 0.
+    host_offset_s : base-station clock minus true time (s).
+    progress : called with 1 after every frame (e.g. a tqdm bar's `update`).
+    Writes depth/NNNNNN.png (frame = device frame counter, gaps where frames were dropped) and
+    frames.csv; returns the clock truth: {"clock": CameraClock fields, "host_offset_s",
+    "n_frames", "n_dropped", "frame": [...], "t_true_s": [...]}.
+    """
+    sched = clock.schedule(duration_s, rng, host_offset_s=host_offset_s)
+    for frame, t_true, t_dev, t_host in zip(sched.frame, sched.t_true_s, sched.t_device_s, sched.t_host_s):
+        stream.write_frame(int(frame), camera.render(scene_at(float(t_true)), rng), float(t_dev), float(t_host))
+        if progress is not None:
+            progress(1)
+    stream.close()
+    return {"clock": clock.to_dict(), "host_offset_s": float(host_offset_s), "n_frames": int(len(sched.frame)),
+            "n_dropped": sched.n_scheduled - int(len(sched.frame)), "frame": sched.frame.tolist(),
+            "t_true_s": sched.t_true_s.tolist()}
