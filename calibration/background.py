@@ -1,0 +1,86 @@
+"""The static background of a depth camera and the foreground that stands in front of it.
+
+Two sources, in order of preference: empty-room frames (``session/background/<cam>/``) and,
+when there are none, a robust per-pixel temporal model of the recording itself (the median and
+the median absolute deviation over a subset of frames).  A board that moves through many poses
+covers any one pixel for a minority of the time, so the median is the room behind it.
+"""
+
+from __future__ import annotations
+
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from gtcapture.camera import CameraIntrinsics
+from gtcapture.errors import InputError
+from gtcapture.layout import DepthStream
+
+# The MAD of a normal distribution is 0.6745 σ.
+_MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class BackgroundModel:
+    """Per-pixel background of one camera.
+
+    depth_m : (H, W) float32 metres, 0 where the background is unknown (never or rarely valid).
+    sigma_m : (H, W) float32 metres, robust spread of the readings over time.
+    source : "empty-room" or "temporal-median".
+    n_frames : frames the model was built from.
+    """
+
+    depth_m: np.ndarray
+    sigma_m: np.ndarray
+    source: str
+    n_frames: int
+
+    def to_depth_mm(self) -> np.ndarray:
+        """(H, W) uint16 millimetres (0 = unknown), for storing the model as a depth PNG."""
+        return np.round(self.depth_m * 1000.0).astype(np.uint16)
+
+
+def background_from_frames(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, source: str, *,
+                           min_valid_fraction: float = 0.5) -> BackgroundModel:
+    """Median and MAD per pixel over frames (K, H, W) raw depth; pixels valid in fewer than
+    `min_valid_fraction` of the frames are unknown (0)."""
+    if depth_raw.ndim != 3 or len(depth_raw) == 0:
+        raise InputError(f"need a stack of depth frames (K, H, W), got shape {depth_raw.shape}")
+    z = depth_raw.astype(np.float32) * np.float32(intrinsics.depth_scale_m)
+    z[z <= 0] = np.nan
+    valid_fraction = np.mean(np.isfinite(z), axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels are handled below
+        median = np.nanmedian(z, axis=0)
+        mad = np.nanmedian(np.abs(z - median), axis=0)
+    known = (valid_fraction >= min_valid_fraction) & np.isfinite(median)
+    depth_m = np.where(known, median, 0.0).astype(np.float32)
+    sigma_m = np.where(known, _MAD_TO_SIGMA * mad, 0.0).astype(np.float32)
+    return BackgroundModel(depth_m, sigma_m, source, int(len(depth_raw)))
+
+
+def read_frames(stream: DepthStream, frames: np.ndarray, *, workers: int = 2) -> np.ndarray:
+    """Decode the given frame indices of a stream into (K, H, W) uint16 (PNG decoding releases
+    the GIL, so a small thread pool uses both cores)."""
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return np.stack(list(pool.map(stream.read_frame, [int(i) for i in frames])))
+
+
+def stream_background(stream: DepthStream, source: str, *, max_frames: int = 60) -> BackgroundModel:
+    """Background model of a recorded stream from at most `max_frames` evenly spaced frames."""
+    table = stream.frames()
+    if len(table) == 0:
+        raise InputError("the stream has no frames", source=str(stream.path))
+    pick = np.unique(np.linspace(0, len(table) - 1, min(max_frames, len(table))).round().astype(int))
+    return background_from_frames(read_frames(stream, table.frame[pick]), stream.intrinsics, source)
+
+
+def foreground_mask(depth_m: np.ndarray, background: BackgroundModel, *, min_gap_m: float = 0.05,
+                    n_sigma: float = 4.0) -> np.ndarray:
+    """(H, W) bool: valid pixels in front of the background by more than
+    max(min_gap_m, n_sigma · σ) — or anywhere valid where the background is unknown."""
+    gap = np.maximum(min_gap_m, n_sigma * background.sigma_m)
+    known = background.depth_m > 0
+    return (depth_m > 0) & (~known | (depth_m < background.depth_m - gap))

@@ -1,0 +1,184 @@
+"""Find the whiteboard in one depth frame.
+
+Foreground (in front of the background model) → erode the mask, because flying pixels live
+on depth edges → connected blobs, largest first → RANSAC plane (open3d) on the blob → robust
+weighted-PCA refit → gates: planarity, the board's known size from its outline (a minimum-area
+rectangle of the inliers in the plane), fill of that rectangle (an occluded board has holes),
+and no contact with the image border (a cut-off outline).  A frame that fails a gate raises
+`BoardNotFound` with the reason, so a whole recording can report why frames were rejected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from calibration.background import BackgroundModel, foreground_mask
+from calibration.planes import Plane, plane_basis, ransac_plane, robust_plane
+from gtcapture.camera import CameraIntrinsics
+from gtcapture.errors import InputError
+
+
+class BoardNotFound(InputError):
+    """No acceptable board view in a frame; the message says which gate failed."""
+
+
+@dataclass(frozen=True)
+class BoardGates:
+    """Thresholds of the detector (metres unless named otherwise).
+
+    ransac_threshold_m : inlier band of the RANSAC plane.
+    max_rms_m : largest RMS residual of the refit plane (planarity).
+    size_tolerance : accepted relative error of each outline side against the board's size.
+    min_fill : fraction of the outline rectangle that must be covered by inlier pixels.
+    erode_px : pixels eroded off the foreground mask (full-resolution pixels).
+    min_pixels : smallest blob considered, in (strided) pixels.
+    """
+
+    ransac_threshold_m: float = 0.015
+    max_rms_m: float = 0.010
+    size_tolerance: float = 0.12
+    min_fill: float = 0.90
+    erode_px: int = 3
+    min_pixels: int = 150
+
+
+@dataclass(frozen=True)
+class BoardDetection:
+    """The board seen in one frame, in the camera's optical frame.
+
+    plane : normal away from the camera, offset m.
+    center_cam : (3,) m, centre of the outline rectangle (on the plane).
+    corners_cam : (4, 3) m, corners of a board of the known size around that centre, along the
+        outline's axes (long side first; the 180° ambiguity of a rectangle is left as is).
+    outline_m : (2,) m, measured sides of the (eroded) outline, long side first.
+    n_inliers : inlier pixels; rms_m : RMS residual of the inliers to the plane.
+    fill : covered fraction of the outline rectangle.
+    points_cam : (M, 3) float32, a random subset of the inliers, for refinement.
+    """
+
+    plane: Plane
+    center_cam: np.ndarray
+    corners_cam: np.ndarray
+    outline_m: np.ndarray
+    n_inliers: int
+    rms_m: float
+    fill: float
+    points_cam: np.ndarray
+
+
+@lru_cache(maxsize=8)
+def _rays(intrinsics: CameraIntrinsics, stride: int) -> np.ndarray:
+    # CameraIntrinsics.pixel_rays rebuilds the grid on every call (≈ 2 ms); frames reuse it.
+    return np.ascontiguousarray(intrinsics.pixel_rays()[::stride, ::stride])
+
+
+def detect_board(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, background: BackgroundModel,
+                 board_size_m: tuple[float, float], *, stride: int = 1, gates: BoardGates = BoardGates(),
+                 keep_points: int = 1500, seed: int = 0) -> BoardDetection:
+    """Detect the board in one depth frame.
+
+    depth_raw : (H, W) uint16 raw depth (0 = no reading).  background : the camera's model.
+    board_size_m : (width, height) of the board, m.  stride : use every stride-th pixel.
+    Raises BoardNotFound (with the failed gate) when no blob passes.
+    """
+    if depth_raw.shape != (intrinsics.height, intrinsics.width):
+        raise InputError(f"depth frame is {depth_raw.shape[1]}×{depth_raw.shape[0]}, camera is "
+                         f"{intrinsics.width}×{intrinsics.height}")
+    z = depth_raw[::stride, ::stride].astype(np.float32) * np.float32(intrinsics.depth_scale_m)
+    bg = background if stride == 1 else BackgroundModel(background.depth_m[::stride, ::stride],
+                                                        background.sigma_m[::stride, ::stride],
+                                                        background.source, background.n_frames)
+    fg = foreground_mask(z, bg).astype(np.uint8)
+    erode = max(1, int(round(gates.erode_px / stride)))
+    fg = cv2.erode(fg, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * erode + 1, 2 * erode + 1)))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=4)
+    order = [i for i in np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1 if stats[i, cv2.CC_STAT_AREA] >= gates.min_pixels]
+    if not order:
+        raise BoardNotFound("nothing in front of the background")
+    rays = _rays(intrinsics, stride)
+    reasons = []
+    for label in order[:3]:
+        try:
+            return _fit_blob(labels == label, z, rays, intrinsics, board_size_m, stride, erode, gates,
+                             keep_points, seed)
+        except BoardNotFound as e:
+            reasons.append(str(e))
+    raise BoardNotFound(reasons[0])
+
+
+def _fit_blob(blob: np.ndarray, z: np.ndarray, rays: np.ndarray, intrinsics: CameraIntrinsics,
+              board_size_m: tuple[float, float], stride: int, erode: int, gates: BoardGates,
+              keep_points: int, seed: int) -> BoardDetection:
+    rows, cols = np.nonzero(blob)
+    points = rays[rows, cols] * z[rows, cols, None].astype(np.float64)
+    plane = ransac_plane(points, gates.ransac_threshold_m, seed=seed)
+    near = np.abs(plane.distance_m(points)) <= gates.ransac_threshold_m
+    if near.sum() < gates.min_pixels:
+        raise BoardNotFound("no plane in the largest foreground blob")
+    # Keep the largest 4-connected part of the plane's inliers: a coplanar patch elsewhere in
+    # the blob (an arm along the board) is not the board.
+    inlier_img = np.zeros(blob.shape, np.uint8)
+    inlier_img[rows[near], cols[near]] = 1
+    _, lab, st, _ = cv2.connectedComponentsWithStats(inlier_img, connectivity=4)
+    keep = lab[rows, cols] == (1 + int(np.argmax(st[1:, cv2.CC_STAT_AREA])))
+    rows, cols, points = rows[keep], cols[keep], points[keep]
+    plane, resid = robust_plane(points, plane)
+    rms = float(np.sqrt(np.mean(resid ** 2)))
+    if rms > gates.max_rms_m:
+        raise BoardNotFound(f"not planar: RMS residual {rms * 1000:.1f} mm > {gates.max_rms_m * 1000:.0f} mm")
+    h, w = blob.shape
+    if rows.min() == 0 or cols.min() == 0 or rows.max() == h - 1 or cols.max() == w - 1:
+        raise BoardNotFound("board touches the image border (outline cut off)")
+
+    basis = plane_basis(plane.normal)
+    on_plane = points - plane.distance_m(points)[:, None] * plane.normal
+    uv = on_plane @ basis.T
+    (cu, cv), (side_a, side_b), angle_deg = cv2.minAreaRect(uv.astype(np.float32))
+    # Erosion (plus half a pixel of sampling at each edge) shrinks the outline by about
+    # (erode + 0.5) strided pixels on every side; the footprint of a pixel is z / f / cos(incidence).
+    depth = float(np.median(points[:, 2]))
+    cos_incidence = abs(plane.normal @ (on_plane.mean(axis=0) / np.linalg.norm(on_plane.mean(axis=0))))
+    shrink = 2.0 * (erode + 0.5) * stride * depth / intrinsics.fx / max(cos_incidence, 0.3)
+    measured = np.array(sorted([side_a, side_b], reverse=True))
+    expected = np.array(sorted(board_size_m, reverse=True))
+    rel = (measured + shrink) / expected - 1.0
+    if np.any(rel < -gates.size_tolerance):
+        raise BoardNotFound(f"partial or occluded view: outline {measured[0]:.2f}×{measured[1]:.2f} m, "
+                            f"board is {expected[0]:.2f}×{expected[1]:.2f} m")
+    if np.any(rel > gates.size_tolerance):
+        raise BoardNotFound(f"too large for the board: outline {measured[0]:.2f}×{measured[1]:.2f} m, "
+                            f"board is {expected[0]:.2f}×{expected[1]:.2f} m")
+
+    a = np.deg2rad(angle_deg)
+    axis_a = np.cos(a) * basis[0] + np.sin(a) * basis[1]
+    axis_b = np.cross(plane.normal, axis_a)
+    long_axis, short_axis = (axis_a, axis_b) if side_a >= side_b else (axis_b, axis_a)
+    center = cu * basis[0] + cv * basis[1] + plane.offset_m * plane.normal
+    fill = _fill(center, long_axis, short_axis, measured, rows, cols, blob.shape, intrinsics, stride)
+    if fill < gates.min_fill:
+        raise BoardNotFound(f"occluded: inliers cover {fill:.0%} of the outline (< {gates.min_fill:.0%})")
+    half = np.array(expected) / 2.0
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64)
+    corners = center + (signs[:, :1] * half[0]) * long_axis + (signs[:, 1:] * half[1]) * short_axis
+    rng = np.random.default_rng(seed)
+    subset = points if len(points) <= keep_points else points[rng.choice(len(points), keep_points, replace=False)]
+    return BoardDetection(plane, center, corners, measured, int(len(points)), rms, fill, subset.astype(np.float32))
+
+
+def _fill(center: np.ndarray, long_axis: np.ndarray, short_axis: np.ndarray, sides_m: np.ndarray,
+          rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], intrinsics: CameraIntrinsics,
+          stride: int) -> float:
+    """Fraction of the outline rectangle's (strided) pixels that are inliers."""
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64)
+    corners = center + (signs[:, :1] * sides_m[0] / 2) * long_axis + (signs[:, 1:] * sides_m[1] / 2) * short_axis
+    uv = (corners[:, :2] / corners[:, 2:]) * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
+    poly = np.zeros(shape, np.uint8)
+    cv2.fillConvexPoly(poly, np.round(uv / stride).astype(np.int32), 1)
+    inside = poly.sum()
+    if inside == 0:
+        return 0.0
+    return float(poly[rows, cols].sum()) / float(inside)

@@ -1,0 +1,98 @@
+"""Planes in a camera frame: RANSAC (open3d) and a robust weighted-PCA refit.
+
+A plane is ``{p : normal · p = offset_m}`` with a unit normal pointing *away* from the camera
+centre, so ``offset_m`` > 0 is the camera's distance to the plane.  Seen from two cameras, the
+same surface then has normals that map onto each other by the cameras' relative rotation
+(``normal_cam0 = R_cam0_cam1 @ normal_cam1``) and offsets related by
+``offset_cam0 = offset_cam1 + normal_cam0 · t_cam0_cam1``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+
+@dataclass(frozen=True)
+class Plane:
+    """normal : (3,) unit, pointing away from the camera; offset_m : camera-to-plane distance, m."""
+
+    normal: np.ndarray
+    offset_m: float
+
+    def distance_m(self, points: np.ndarray) -> np.ndarray:
+        """Signed distances (N,) m of points (N, 3) in the plane's frame; > 0 behind the plane."""
+        return points @ self.normal - self.offset_m
+
+    def transformed(self, T_b_a: np.ndarray) -> "Plane":
+        """The same plane expressed in frame b, given T_b_a (4, 4)."""
+        normal = T_b_a[:3, :3] @ self.normal
+        return Plane(normal, float(self.offset_m + normal @ T_b_a[:3, 3]))
+
+
+def oriented(normal: np.ndarray, offset_m: float) -> Plane:
+    """Normalise (normal, offset) and flip both so the normal points away from the origin."""
+    norm = np.linalg.norm(normal)
+    normal, offset_m = np.asarray(normal, dtype=np.float64) / norm, float(offset_m) / norm
+    if offset_m < 0.0:
+        normal, offset_m = -normal, -offset_m
+    return Plane(normal, offset_m)
+
+
+def depth_sigma_m(z_m: np.ndarray) -> np.ndarray:
+    """Relative axial depth noise (m) at depth z (m), used only to weight points.
+
+    Nguyen, Izadi & Lovell (2012) measured σ_z = 0.0012 + 0.0019 (z − 0.4)² m for the Kinect;
+    the time-of-flight Kinect v2 also gets noisier with distance, and only ratios matter here.
+    """
+    return 0.0012 + 0.0019 * (np.asarray(z_m) - 0.4) ** 2
+
+
+def ransac_plane(points: np.ndarray, threshold_m: float, *, iterations: int = 200,
+                 max_points: int = 4000, seed: int = 0) -> Plane:
+    """RANSAC plane (open3d `segment_plane`) of points (N, 3); fits a random subset of at most
+    `max_points` (a board-sized crop fits in about a millisecond)."""
+    rng = np.random.default_rng(seed)
+    sample = points if len(points) <= max_points else points[rng.choice(len(points), max_points, replace=False)]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
+    o3d.utility.random.seed(seed)
+    (a, b, c, d), _ = cloud.segment_plane(distance_threshold=threshold_m, ransac_n=3, num_iterations=iterations)
+    return oriented(np.array([a, b, c]), -d)
+
+
+def weighted_pca_plane(points: np.ndarray, weights: np.ndarray | None = None) -> Plane:
+    """Least-squares plane of points (N, 3) with per-point weights (N,): the weighted centroid
+    and the eigenvector of the smallest eigenvalue of the weighted scatter matrix."""
+    w = np.ones(len(points)) if weights is None else np.asarray(weights, dtype=np.float64)
+    centroid = (w @ points) / w.sum()
+    centred = points - centroid
+    scatter = (centred * w[:, None]).T @ centred
+    _, vecs = np.linalg.eigh(scatter)
+    normal = vecs[:, 0]
+    return oriented(normal, normal @ centroid)
+
+
+def robust_plane(points: np.ndarray, initial: Plane, *, huber_m: float = 0.004, iterations: int = 4) -> tuple[Plane, np.ndarray]:
+    """Refit a plane by iteratively reweighted weighted PCA (Huber weights on the residual,
+    times 1/σ² of the depth noise model).  Returns the plane and the residuals (N,) m.
+
+    Hand-written because it is a few lines of numpy; open3d offers no weighted plane fit.
+    """
+    base = 1.0 / depth_sigma_m(points[:, 2]) ** 2
+    plane = initial
+    for _ in range(iterations):
+        r = np.abs(plane.distance_m(points))
+        huber = np.where(r <= huber_m, 1.0, huber_m / np.maximum(r, 1e-12))
+        plane = weighted_pca_plane(points, base * huber)
+    return plane, plane.distance_m(points)
+
+
+def plane_basis(normal: np.ndarray) -> np.ndarray:
+    """(2, 3) orthonormal in-plane axes u, v with u × v = normal; u is as close to the camera's
+    x axis as the plane allows, so in-plane coordinates read like the image."""
+    ref = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = ref - (ref @ normal) * normal
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(normal, u)])

@@ -1,0 +1,120 @@
+"""Calibration geometry on synthetic point sets: random board planes seen from two cameras
+related by a known transform (no rendering)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calibration.extrinsics import DegenerateCalibration, check_pose_set, closed_form, normal_spread, refine
+from calibration.planes import Plane, oriented, ransac_plane, robust_plane, weighted_pca_plane
+from gtcapture.frames import apply_transform, invert_transform, make_transform, rotation_angle_rad
+
+
+def _random_transform(rng) -> np.ndarray:
+    return make_transform(Rotation.from_rotvec(rng.normal(size=3) * 0.8), rng.uniform(-2.0, 2.0, 3))
+
+
+def _board_points(center, normal, rng, n=800, size=(1.2, 0.9), noise_m=0.0):
+    """Points of a rectangle of `size` at `center` with `normal` (both in the output frame)."""
+    u = np.cross(normal, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    st = rng.uniform(-0.5, 0.5, (n, 2)) * size
+    return center + st[:, :1] * u + st[:, 1:] * v + noise_m * rng.normal(size=(n, 1)) * normal
+
+
+def _poses(rng, T_a_b, k=8, tilt_deg=(25.0, 25.0), noise_m=0.0):
+    """K board poses in front of camera a: (points_a, points_b, planes_a, planes_b, centers)."""
+    T_b_a = invert_transform(T_a_b)
+    out = {"pa": [], "pb": [], "planes_a": [], "planes_b": [], "ca": [], "cb": []}
+    for _ in range(k):
+        center_a = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.4, 0.4), rng.uniform(2.0, 3.5)])
+        tilt = Rotation.from_euler("yx", rng.uniform(-1, 1, 2) * tilt_deg, degrees=True)
+        normal_a = tilt.apply([0.0, 0.0, 1.0])
+        pa = _board_points(center_a, normal_a, rng, noise_m=noise_m)
+        pb = apply_transform(T_b_a, _board_points(center_a, normal_a, rng, noise_m=noise_m))
+        plane_a = oriented(normal_a, normal_a @ center_a)
+        out["pa"].append(pa)
+        out["pb"].append(pb)
+        out["planes_a"].append(plane_a)
+        out["planes_b"].append(plane_a.transformed(T_b_a))
+        out["ca"].append(center_a)
+        out["cb"].append(apply_transform(T_b_a, center_a[None])[0])
+    out["ca"], out["cb"] = np.array(out["ca"]), np.array(out["cb"])
+    return out
+
+
+def _errors(T_est, T_true):
+    d = invert_transform(T_true) @ T_est
+    return np.degrees(rotation_angle_rad(d)), np.linalg.norm(d[:3, 3])
+
+
+def test_plane_transformed_round_trip_and_orientation():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        T = _random_transform(rng)
+        plane = oriented(rng.normal(size=3), rng.uniform(-3, 3))
+        assert plane.offset_m >= 0.0
+        back = plane.transformed(T).transformed(invert_transform(T))
+        np.testing.assert_allclose(back.normal, plane.normal, atol=1e-12)
+        assert back.offset_m == pytest.approx(plane.offset_m, abs=1e-12)
+        p = rng.normal(size=(5, 3))
+        np.testing.assert_allclose(plane.transformed(T).distance_m(apply_transform(T, p)), plane.distance_m(p), atol=1e-12)
+
+
+def test_plane_fits_recover_a_noisy_plane_with_outliers():
+    rng = np.random.default_rng(1)
+    normal = np.array([0.2, -0.3, 0.93])
+    normal /= np.linalg.norm(normal)
+    pts = _board_points(normal * 2.5, normal, rng, n=3000, noise_m=0.002)
+    pts[:300] += rng.uniform(0.05, 0.5, (300, 1)) * normal  # a clutter in front of the board
+    ransac = ransac_plane(pts, 0.01)
+    robust, resid = robust_plane(pts, ransac)
+    plain = weighted_pca_plane(pts)
+    assert np.degrees(np.arccos(robust.normal @ normal)) < 0.1
+    assert abs(robust.offset_m - 2.5) < 0.001
+    assert np.degrees(np.arccos(abs(plain.normal @ normal))) > np.degrees(np.arccos(robust.normal @ normal))
+    assert resid.shape == (3000,)
+
+
+def test_closed_form_is_exact_on_noise_free_planes():
+    rng = np.random.default_rng(2)
+    for _ in range(10):
+        T = _random_transform(rng)
+        s = _poses(rng, T, k=6)
+        T_est = closed_form(s["planes_a"], s["planes_b"], s["ca"], s["cb"])
+        rot, trans = _errors(T_est, T)
+        assert rot < 1e-5 and trans < 1e-9
+
+
+def test_refine_improves_a_perturbed_start_on_noisy_points():
+    rng = np.random.default_rng(3)
+    T = _random_transform(rng)
+    s = _poses(rng, T, k=10, noise_m=0.003)
+    T_start = make_transform(Rotation.from_rotvec([0.01, -0.01, 0.005]).as_matrix() @ T[:3, :3], T[:3, 3] + 0.02)
+    planes_start = [Plane(p.normal, p.offset_m + 0.005) for p in s["planes_a"]]
+    res = refine(T_start, s["pa"], s["pb"], planes_start)
+    rot, trans = _errors(res.T_a_b, T)
+    assert rot < 0.05 and trans < 0.001
+    assert res.rms_m == pytest.approx(0.003, rel=0.3)
+
+
+def test_degenerate_pose_sets_are_explained():
+    rng = np.random.default_rng(4)
+    T = _random_transform(rng)
+    good = _poses(rng, T, k=8)
+    spread = check_pose_set(np.stack([p.normal for p in good["planes_a"]]))
+    assert np.all(spread > 5.0)
+    with pytest.raises(DegenerateCalibration, match="only 4 board poses"):
+        check_pose_set(np.stack([p.normal for p in good["planes_a"][:4]]))
+    for tilt, word in (((25.0, 0.0), "forward-back"), ((0.0, 25.0), "left-right")):
+        one_axis = _poses(rng, T, k=8, tilt_deg=tilt)
+        normals = np.stack([p.normal for p in one_axis["planes_a"]])
+        assert normal_spread(normals)[0][1] < 1e-6
+        with pytest.raises(DegenerateCalibration, match=f"one axis only.*also tilt it {word}"):
+            check_pose_set(normals)
+    flat = _poses(rng, T, k=8, tilt_deg=(0.0, 0.0))
+    with pytest.raises(DegenerateCalibration, match="never tilted"):
+        check_pose_set(np.stack([p.normal for p in flat["planes_a"]]))
