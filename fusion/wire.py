@@ -295,3 +295,87 @@ def decode_datagrams(datagrams: list[bytes], layouts: dict[int, CpuLayout] | Non
     lengths = np.array([len(d) for d in datagrams], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if len(datagrams) else np.zeros(0, np.int64)
     return decode_buffer(b"".join(datagrams), offsets, lengths, layouts)
+
+
+# -- sequence numbers -----------------------------------------------------------------------------
+class SequenceTracker:
+    """Duplicates, reorders and losses of one CPU's packets from (seq, host − cpu offset) pairs.
+
+    A CPU reboot restarts its clock, so host − cpu of its packets jumps by the uptime; a packet
+    joins the boot whose last offset it matches within `reboot_jump_s` (else it starts a new
+    boot).  Memory is bounded: each boot remembers the last `window` sequence numbers in a
+    bitmap, and at most `max_boots` boots are kept (the oldest are forgotten).
+
+    observe(seq, offset_s) → (boot index, kind), kind one of "new", "duplicate", "reorder"
+    (a new packet whose seq is below one already seen), "stale" (older than the window: not
+    checkable for duplicates, counted as a reorder).
+    """
+
+    def __init__(self, *, window: int = 4096, reboot_jump_s: float = 1.0, max_boots: int = 8):
+        self.window = window
+        self.reboot_jump_s = reboot_jump_s
+        self.max_boots = max_boots
+        self.boots: list[dict] = []
+        self.boots_seen = 0
+        self.duplicates = 0
+        self.reordered = 0
+        self._lost_forgotten = 0
+
+    def observe(self, seq: int, offset_s: float) -> tuple[int, str]:
+        best, dist = -1, self.reboot_jump_s
+        for i, b in enumerate(self.boots):
+            d = abs(offset_s - b["off"])
+            if d <= dist:
+                best, dist = i, d
+        if best < 0:
+            if len(self.boots) == self.max_boots:
+                self._lost_forgotten += self._lost(self.boots.pop(0))
+            self.boots.append({"off": offset_s, "min": seq, "max": seq, "unique": 1, "seen": bytearray(self.window),
+                               "id": self.boots_seen})
+            self.boots_seen += 1
+            self.boots[-1]["seen"][seq % self.window] = 1
+            return self.boots[-1]["id"], "new"
+        b = self.boots[best]
+        b["off"] = offset_s
+        seen, w = b["seen"], self.window
+        if seq > b["max"]:
+            step = seq - b["max"]
+            if step >= w:
+                seen[:] = bytes(w)
+            else:  # forget the slots that now belong to seq − w … (the previous round)
+                a, e = (b["max"] + 1) % w, (seq + 1) % w
+                if a < e:
+                    seen[a:e] = bytes(e - a)
+                else:
+                    seen[a:] = bytes(w - a)
+                    seen[:e] = bytes(e)
+            seen[seq % w] = 1
+            b["max"] = seq
+            b["unique"] += 1
+            return b["id"], "new"
+        if b["max"] - seq >= w:
+            self.reordered += 1
+            b["unique"] += 1
+            b["min"] = min(b["min"], seq)
+            return b["id"], "stale"
+        if seen[seq % w]:
+            self.duplicates += 1
+            return b["id"], "duplicate"
+        seen[seq % w] = 1
+        b["unique"] += 1
+        if seq < b["min"]:
+            b["min"] = seq
+        self.reordered += 1
+        return b["id"], "reorder"
+
+    @staticmethod
+    def _lost(b: dict) -> int:
+        return b["max"] - b["min"] + 1 - b["unique"]
+
+    @property
+    def lost(self) -> int:
+        """Holes in the sequence numbers of every boot (packets never received intact)."""
+        return self._lost_forgotten + sum(self._lost(b) for b in self.boots)
+
+    def seq_ranges(self) -> list[list[int]]:
+        return [[b["min"], b["max"]] for b in self.boots]
