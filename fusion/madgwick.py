@@ -178,11 +178,15 @@ def madgwick_reference(
 # Fast kernel: every sensor of a trial at once
 # ---------------------------------------------------------------------------------------------
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _madgwick_kernel(acc, gyr, mag, valid, use_mag, q_init, dt, beta, zeta, field_scale, out):  # pragma: no cover - compiled
-    """acc, gyr, mag: (N, I, 3) float64; valid: (N, I) bool; q_init: (I, 4) w,x,y,z NWU
-    (NaN row = initialise from the first valid sample); out: (N, I, 4), NaN where not valid.
-    The same update as `madgwick_reference`, with f and Jᵀf expanded (eqs. 25–34)."""
+    """acc, gyr: (N, I, 3) float64; mag: (N, I, 3), read only if use_mag; valid: (N, I) bool;
+    q_init: (I, 4) w,x,y,z NWU (NaN row = initialise from the first valid sample).
+    Writes out (N, I, 4) = q_enu_imu x,y,z,w (the output conversion done here, once per
+    sample, because scipy's on 2 M quaternions costs 20× the filter); NaN where a sample is not
+    valid or not finite.  The same update as `madgwick_reference`, with f and Jᵀf expanded
+    (eqs. 25–34)."""
+    c45 = np.sqrt(0.5)  # q_enu_nwu = (cos 45°, 0, 0, sin 45°): +90° about z
     n_samples, n_imus = acc.shape[0], acc.shape[1]
     q = q_init.copy()
     bias = np.zeros((n_imus, 3))
@@ -191,12 +195,16 @@ def _madgwick_kernel(acc, gyr, mag, valid, use_mag, q_init, dt, beta, zeta, fiel
         started[i] = not np.isnan(q[i, 0])
     for t in range(n_samples):
         for i in range(n_imus):
-            if not valid[t, i]:
+            ax, ay, az = acc[t, i, 0], acc[t, i, 1], acc[t, i, 2]
+            if use_mag:
+                mx, my, mz = mag[t, i, 0], mag[t, i, 1], mag[t, i, 2]
+            else:
+                mx = my = mz = 0.0
+            finite = np.isfinite(ax + ay + az + mx + my + mz + gyr[t, i, 0] + gyr[t, i, 1] + gyr[t, i, 2])
+            if not (valid[t, i] and finite):
                 for k in range(4):
                     out[t, i, k] = np.nan
                 continue
-            ax, ay, az = acc[t, i, 0], acc[t, i, 1], acc[t, i, 2]
-            mx, my, mz = mag[t, i, 0], mag[t, i, 1], mag[t, i, 2]
             have_acc = ax != 0.0 or ay != 0.0 or az != 0.0
             have_mag = use_mag and (mx != 0.0 or my != 0.0 or mz != 0.0)
             if not started[i]:
@@ -261,15 +269,19 @@ def _madgwick_kernel(acc, gyr, mag, valid, use_mag, q_init, dt, beta, zeta, fiel
             q3n = q3 + (0.5 * (q1 * gy - q2 * gz + q4 * gx) - beta * s3) * dt
             q4n = q4 + (0.5 * (q1 * gz + q2 * gy - q3 * gx) - beta * s4) * dt
             r = 1.0 / np.sqrt(q1n * q1n + q2n * q2n + q3n * q3n + q4n * q4n)
-            q[i, 0] = q1n * r
-            q[i, 1] = q2n * r
-            q[i, 2] = q3n * r
-            q[i, 3] = q4n * r
-            for k in range(4):
-                out[t, i, k] = q[i, k]
+            q1n *= r
+            q2n *= r
+            q3n *= r
+            q4n *= r
+            q[i, 0], q[i, 1], q[i, 2], q[i, 3] = q1n, q2n, q3n, q4n
+            # q_enu_imu = q_enu_nwu ⊗ q_nwu_imu, stored x,y,z,w
+            out[t, i, 0] = c45 * (q2n - q3n)
+            out[t, i, 1] = c45 * (q3n + q2n)
+            out[t, i, 2] = c45 * (q4n + q1n)
+            out[t, i, 3] = c45 * (q1n - q4n)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _init_from_acc_mag(ax, ay, az, mx, my, mz, have_mag, q):  # pragma: no cover - compiled
     """Write q_nwu_imu (w,x,y,z) into q from one reading; same construction as
     `initial_orientation_nwu` (rows of R_nwu_imu: north, west, up in sensor coordinates)."""
@@ -359,22 +371,23 @@ def madgwick_orientations(
     if gyr.shape != acc.shape:
         raise InputError(f"gyr_radps must match acc_mps2 {acc.shape}, got {gyr.shape}")
     use_mag = mag_uT is not None
-    mag = np.ascontiguousarray(mag_uT, dtype=np.float64) if use_mag else np.zeros_like(acc)
-    if mag.shape != acc.shape:
-        raise InputError(f"mag_uT must match acc_mps2 {acc.shape}, got {mag.shape}")
+    if use_mag:
+        mag = np.ascontiguousarray(mag_uT, dtype=np.float64)
+        if mag.shape != acc.shape:
+            raise InputError(f"mag_uT must match acc_mps2 {acc.shape}, got {mag.shape}")
+    else:
+        mag = np.zeros((1, 1, 3))  # never read
     if not rate_hz > 0:
         raise InputError(f"rate_hz must be > 0, got {rate_hz}")
     if not beta >= 0 or not zeta >= 0:
         raise InputError(f"beta and zeta must be >= 0, got beta={beta}, zeta={zeta}")
     n, n_imus, _ = acc.shape
-    finite = np.isfinite(acc).all(-1) & np.isfinite(gyr).all(-1) & np.isfinite(mag).all(-1)
     if valid is None:
-        valid = finite
+        valid = np.ones((n, n_imus), dtype=bool)
     else:
-        valid = np.asarray(valid, dtype=bool)
+        valid = np.ascontiguousarray(valid, dtype=bool)
         if valid.shape != (n, n_imus):
             raise InputError(f"valid must be (N, I) = {(n, n_imus)}, got {valid.shape}")
-        valid = valid & finite
     if q0 is None:
         q_init = np.full((n_imus, 4), np.nan)
     else:
@@ -383,6 +396,6 @@ def madgwick_orientations(
             raise InputError(f"q0 must be (I, 4) = {(n_imus, 4)} x,y,z,w, got {q0.shape}")
         q_init = nwu_wxyz_from_enu(q0)
     out = np.empty((n, n_imus, 4))
-    _madgwick_kernel(acc, gyr, mag, np.ascontiguousarray(valid), use_mag, q_init,
+    _madgwick_kernel(acc, gyr, mag, valid, use_mag, q_init,
                      1.0 / float(rate_hz), float(beta), float(zeta), _field_scale(reference_field), out)
-    return enu_from_nwu_wxyz(out)
+    return out
