@@ -1,0 +1,211 @@
+"""The base-station receiver: UDP datagrams → the crash-safe capture log, with live link statistics.
+
+Every datagram from an allowed source is logged exactly as received with its host receive time
+(fusion/capture_log.py), whatever it contains; the statistics parse only its header.  Datagrams
+from other sources are counted and dropped, never logged.  The hot loop receives straight into
+one preallocated batch buffer (no per-datagram allocation besides the address tuple) and writes
+each drained batch with one `os.write`, so memory stays bounded under a flood: the kernel socket
+buffer overflows instead, and those drops are counted with SO_RXQ_OVFL (Linux: the socket's drop
+counter arrives as ancillary data, read once per batch).
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import struct
+import sys
+import time
+import zlib
+from dataclasses import dataclass, field
+
+from fusion import capture_log, wire
+
+# Linux asm-generic/socket.h; Python's socket module does not export it.
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+DEFAULT_RCVBUF_BYTES = 64 * 1024 * 1024
+BATCH_BYTES = 1 << 20
+MAX_SOURCES_TRACKED = 64
+_HEADER = struct.Struct("<4sBBBBIQHHI")
+_U32 = struct.Struct("<I")
+_OVFL_SPACE = socket.CMSG_SPACE(4)
+
+
+@dataclass
+class LinkStats:
+    """Counters of everything received, from the datagrams' headers (nothing here grows with
+    traffic: at most 256 CPUs and MAX_SOURCES_TRACKED refused sources are tracked)."""
+
+    packets: int = 0
+    bytes: int = 0
+    malformed: int = 0
+    truncated: int = 0
+    crc_failures: int = 0
+    refused: int = 0
+    socket_drops: int = 0
+    refused_sources: dict = field(default_factory=dict)
+    cpus: dict = field(default_factory=dict)  # cpu id → SequenceTracker
+
+    def observe(self, view: memoryview, n: int, t_host_s: float) -> None:
+        """Classify one logged datagram (view of at least n bytes)."""
+        self.packets += 1
+        self.bytes += n
+        if n < wire.HEADER_SIZE + wire.CRC_SIZE:
+            self.malformed += 1
+            return
+        magic, version, cpu, n_imu, n_ir, seq, t0_us, n_samples, _, _ = _HEADER.unpack_from(view)
+        if magic != wire.MAGIC or version != wire.VERSION or n_samples == 0 or n_imu > wire.MAX_IMUS_PER_CPU:
+            self.malformed += 1
+            return
+        if n != wire.packet_size(n_imu, n_ir, n_samples):
+            self.truncated += 1
+            return
+        if zlib.crc32(view[:n - wire.CRC_SIZE]) != _U32.unpack_from(view, n - wire.CRC_SIZE)[0]:
+            self.crc_failures += 1
+            return
+        tracker = self.cpus.get(cpu)
+        if tracker is None:
+            tracker = self.cpus[cpu] = wire.SequenceTracker()
+        # the packet's first-sample time stands in for its last: the boot test needs only ~1 s
+        tracker.observe(seq, t_host_s - t0_us * 1e-6)
+
+    def refuse(self, address: str) -> None:
+        self.refused += 1
+        if address in self.refused_sources or len(self.refused_sources) < MAX_SOURCES_TRACKED:
+            self.refused_sources[address] = self.refused_sources.get(address, 0) + 1
+
+    def summary(self) -> dict:
+        return {
+            "packets_logged": self.packets, "bytes_logged": self.bytes, "malformed": self.malformed,
+            "truncated": self.truncated, "crc_failures": self.crc_failures, "refused": self.refused,
+            "refused_sources": dict(self.refused_sources), "socket_drops": self.socket_drops,
+            "cpus": {str(c): {"lost": t.lost, "duplicates": t.duplicates, "reordered": t.reordered,
+                              "boots": t.boots_seen} for c, t in sorted(self.cpus.items())},
+        }
+
+
+def status_line(stats: LinkStats, pps: float, mbps: float) -> str:
+    loss = " ".join(f"{c}:{t.lost}" for c, t in sorted(stats.cpus.items()))
+    dup = sum(t.duplicates for t in stats.cpus.values())
+    reo = sum(t.reordered for t in stats.cpus.values())
+    return (f"{pps:8.0f} pkt/s {mbps:7.2f} Mbps | lost {loss or '-'} | dup {dup} reord {reo} "
+            f"crc {stats.crc_failures} trunc {stats.truncated} bad {stats.malformed} "
+            f"refused {stats.refused} overflow {stats.socket_drops}")
+
+
+class Receiver:
+    """Receive UDP on (bind, port) into a capture log until stop() (safe from a signal handler).
+
+    allow : source IP addresses whose datagrams are logged (None: everyone).  rcvbuf_bytes: the
+    socket receive buffer asked for (SO_RCVBUFFORCE when permitted, else SO_RCVBUF, capped by
+    the kernel's rmem_max).
+    """
+
+    def __init__(self, out_path, *, port: int, bind: str = "127.0.0.1", allow=None,
+                 rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUFFORCE, rcvbuf_bytes)
+            except (PermissionError, OSError, AttributeError):
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+                self._ovfl = True
+            except OSError:
+                self._ovfl = False
+            self.sock.bind((bind, port))
+            self.sock.setblocking(False)
+        except BaseException:
+            self.sock.close()
+            raise
+        self.address = self.sock.getsockname()
+        self.rcvbuf_bytes = self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self.allow = frozenset(allow) if allow else None
+        self.writer = capture_log.CaptureLogWriter(out_path)
+        self.stats = LinkStats()
+        self._stop = False
+
+    def stop(self) -> None:
+        self._stop = True
+
+    def run(self, *, status_every_s: float = 1.0, status_out=sys.stderr, duration_s: float | None = None) -> dict:
+        """Receive until stop() (or duration_s), then log what is still queued; returns the
+        summary (LinkStats.summary, elapsed_s, mean_packets_per_s, rcvbuf_bytes, address)."""
+        mv = memoryview(bytearray(BATCH_BYTES + capture_log.RECORD_HEADER.size + capture_log.MAX_DATAGRAM_BYTES))
+        stats = self.stats
+        t_start = time.time()
+        t_status, last_packets, last_bytes = t_start, 0, 0
+        try:
+            while not self._stop:
+                if not self._drain(mv):
+                    try:
+                        select.select([self.sock], [], [], 0.1)
+                    except InterruptedError:
+                        pass
+                t = time.time()
+                if duration_s is not None and t - t_start >= duration_s:
+                    break
+                if status_out is not None and t - t_status >= status_every_s:
+                    dt = t - t_status
+                    pps = (stats.packets - last_packets) / dt
+                    mbps = (stats.bytes - last_bytes) * 8e-6 / dt
+                    status_out.write("\r" + status_line(stats, pps, mbps))
+                    status_out.flush()
+                    t_status, last_packets, last_bytes = t, stats.packets, stats.bytes
+            while self._drain(mv):
+                pass
+        finally:
+            self.writer.close()
+            self.sock.close()
+        elapsed = time.time() - t_start
+        out = stats.summary()
+        out.update(elapsed_s=elapsed, rcvbuf_bytes=self.rcvbuf_bytes, address=list(self.address),
+                   mean_packets_per_s=stats.packets / elapsed if elapsed > 0 else 0.0)
+        if status_out is not None:
+            status_out.write("\n" + status_line(stats, out["mean_packets_per_s"], stats.bytes * 8e-6 / max(elapsed, 1e-9))
+                             + "\n")
+        return out
+
+    def _drain(self, mv: memoryview) -> int:
+        """Receive until the socket is empty or the batch is full, log the batch; datagrams seen."""
+        rec = capture_log.RECORD_HEADER.size
+        pack_into = capture_log.RECORD_HEADER.pack_into
+        recvfrom_into, now = self.sock.recvfrom_into, time.time
+        stats, allow = self.stats, self.allow
+        pos = n_rec = seen = 0
+        try:
+            if self._ovfl:
+                pos, n_rec = self._recv_with_drops(mv, pos)
+                seen += 1
+            while pos < BATCH_BYTES:
+                n, addr = recvfrom_into(mv[pos + rec:], capture_log.MAX_DATAGRAM_BYTES)
+                t = now()
+                seen += 1
+                if allow is not None and addr[0] not in allow:
+                    stats.refuse(addr[0])
+                    continue
+                pack_into(mv, pos, n, t)
+                stats.observe(mv[pos + rec:pos + rec + n], n, t)
+                pos += rec + n
+                n_rec += 1
+        except (BlockingIOError, InterruptedError):
+            pass
+        if pos:
+            self.writer.write_batch(mv[:pos], n_rec)
+        return seen
+
+    def _recv_with_drops(self, mv: memoryview, pos: int) -> tuple[int, int]:
+        """Receive one datagram with recvmsg to read the kernel's drop counter; (pos, records)."""
+        rec = capture_log.RECORD_HEADER.size
+        n, anc, _flags, addr = self.sock.recvmsg_into([mv[pos + rec:]], _OVFL_SPACE)
+        for level, kind, data in anc:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= 4:
+                self.stats.socket_drops = _U32.unpack_from(data)[0]
+        t = time.time()
+        if self.allow is not None and addr[0] not in self.allow:
+            self.stats.refuse(addr[0])
+            return pos, 0
+        capture_log.RECORD_HEADER.pack_into(mv, pos, n, t)
+        self.stats.observe(mv[pos + rec:pos + rec + n], n, t)
+        return pos + rec + n, 1
