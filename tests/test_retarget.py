@@ -1,0 +1,155 @@
+"""Retargeting onto the body model: synthetic truth (the body model in disguise) and real mocap."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, tpose_offsets
+from gtcapture.bvh import Bvh, forward_kinematics, read_bvh, write_bvh
+from gtcapture.errors import InputError
+from gtcapture.retarget import (
+    SKELETON_MAPS,
+    body_bvh,
+    detect_map,
+    fit_source,
+    landmark_errors_m,
+    retarget_to_body,
+)
+
+BVH_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bvh"
+_J = len(JOINT_NAMES)
+
+
+def _smooth_motion(rng, F=40, amplitude_rad=0.6, tpose_first=False):
+    """Root path (F, 3) m and smooth random local rotations (F, J, 3, 3) of the body model."""
+    t = np.linspace(0.0, 1.0, F)[:, None, None]
+    rv = amplitude_rad * rng.normal(size=(1, _J, 3)) * np.sin(2 * np.pi * t + rng.uniform(0, 6, (1, _J, 3)))
+    if tpose_first:
+        rv = rv - rv[:1]
+    R_local = Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(F, _J, 3, 3)
+    root = np.stack([np.linspace(0, 1.0, F), 0.95 + 0.02 * np.sin(6 * t[:, 0, 0]), np.zeros(F)], axis=1)
+    return root, R_local
+
+
+def test_body_model_bvh_round_trips_through_retargeting_as_identity(tmp_path, rng):
+    dims = BodyDimensions(1.80)
+    root, R_local = _smooth_motion(rng)
+    path = write_bvh(tmp_path / "body.bvh", body_bvh(dims, root, R_local, 0.01))
+    src = read_bvh(path)
+    assert src.skeleton.channels[1] == ("Zrotation", "Xrotation", "Yrotation")
+    res = retarget_to_body(src)
+    assert (res.kind, res.reference, res.source_unit_m) == ("ipi", "rest", 1.0)
+    assert res.dims.height_m == pytest.approx(1.80, abs=1e-9)
+    assert all(v == pytest.approx(1.0, abs=1e-9) for v in res.dims.scale.values())
+    np.testing.assert_allclose(res.root_position_m, root, atol=1e-9)
+    np.testing.assert_allclose(res.R_local, R_local, atol=1e-7)
+    assert res.frame_time_s == 0.01
+
+
+def _disguise(dims, root, R_local, Q):
+    """The same motion on a skeleton whose rest pose differs: joint j's frame is turned by Q[j]
+    (offsets of its children and End Site become Q[j] o, its world rotation R_world Q[j]ᵀ), so
+    every world position is unchanged.  Returns the source Bvh (iPi names)."""
+    offsets, ends = tpose_offsets(dims)
+    R_world = np.empty_like(R_local)
+    for j, p in enumerate(PARENT_INDEX):
+        R_world[:, j] = R_local[:, j] if p < 0 else R_world[:, p] @ R_local[:, j]
+    S_world = R_world @ np.swapaxes(Q, -1, -2)[None]
+    S_local = S_world.copy()
+    S_local[:, 1:] = np.swapaxes(S_world[:, PARENT_INDEX[1:]], -1, -2) @ S_world[:, 1:]
+    off = offsets.copy()
+    for j, p in enumerate(PARENT_INDEX):
+        if p >= 0:
+            off[j] = Q[p] @ offsets[j]
+    end_sites = {k: Q[JOINT_NAMES.index(k)] @ v for k, v in ends.items()}
+    return Bvh.from_pose(JOINT_NAMES, PARENT_INDEX, off, end_sites, root, S_local, 0.02, euler_order="ZYX")
+
+
+def test_an_arms_down_rest_pose_is_aligned_away(rng):
+    # rest pose with the arms hanging (rotated about the forward axis, as CMU 131's are): the
+    # rest alignment must recover the body-model motion exactly
+    dims = BodyDimensions(1.70)
+    root, R_local = _smooth_motion(rng)
+    Q = np.broadcast_to(np.eye(3), (_J, 3, 3)).copy()
+    for side, sign in (("L", -1), ("R", 1)):
+        for seg in ("Shoulder", "Forearm", "Hand"):
+            Q[JOINT_NAMES.index(side + seg)] = Rotation.from_euler("z", sign * 80, degrees=True).as_matrix()
+    src = _disguise(dims, root, R_local, Q)
+    res = retarget_to_body(src, source_unit_m=1.0)
+    assert res.reference == "rest"
+    np.testing.assert_allclose(res.R_local, R_local, atol=1e-7)
+    np.testing.assert_allclose(res.root_position_m, root, atol=1e-9)
+
+
+def test_a_meaningless_rest_pose_falls_back_to_frame_zero(rng):
+    # every joint frame turned at random (like Bandai Namco's zero pose); frame 0 is the T-pose
+    dims = BodyDimensions(1.70)
+    root, R_local = _smooth_motion(rng, tpose_first=True)
+    Q = Rotation.random(_J, random_state=rng).as_matrix()
+    Q[0] = np.eye(3)
+    src = _disguise(dims, root, R_local, Q)
+    res = retarget_to_body(src, source_unit_m=1.0)
+    assert res.reference == "frame 0"
+    np.testing.assert_allclose(res.R_local, R_local, atol=1e-7)
+    pos_body, _ = forward_kinematics(res.to_bvh())
+    pos_src, _ = forward_kinematics(src)
+    np.testing.assert_allclose(pos_body, pos_src, atol=1e-9)
+
+
+def test_explicit_dims_and_errors():
+    dims = BodyDimensions(1.75)
+    root = np.zeros((2, 3))
+    R_local = np.broadcast_to(np.eye(3), (2, _J, 3, 3))
+    src = body_bvh(dims, root + [0, 0.9, 0], R_local, 0.1)
+    res = retarget_to_body(src, dims=BodyDimensions(1.60))
+    assert res.dims.height_m == 1.60
+    with pytest.raises(InputError, match="reference_frame"):
+        retarget_to_body(src, reference_frame=5)
+    with pytest.raises(InputError, match="joint_map lacks"):
+        retarget_to_body(src, joint_map={"Hip": "Hip"})
+
+
+def _real(rel: str):
+    path = BVH_DIR / rel
+    if not path.exists():
+        pytest.skip(f"shared BVH file {path} not found")
+    return read_bvh(path)
+
+
+@pytest.mark.parametrize(
+    "rel, kind, reference, unit",
+    [
+        ("cmu/01_01.bvh", "cmu", "rest", "cmu"),
+        ("cmu/131_03.bvh", "cmu_anatomical", "rest", "cmu"),
+        ("cmu/scaled_131_01.bvh", "cmu_anatomical", "rest", "m"),
+        ("bandai_namco/dataset-1_walk_normal_001.bvh", "bandai_namco", "frame 0", "cm"),
+        ("bandai_namco/dataset-1_kick_normal_001.bvh", "bandai_namco", "frame 0", "cm"),
+        ("format_examples/mixamo_skeleton.bvh", "mixamo", "rest", "cm"),
+    ],
+)
+def test_real_mocap_retargets_within_a_few_cm(rel, kind, reference, unit):
+    src = _real(rel)
+    fit = fit_source(src)
+    assert (fit.kind, fit.reference, fit.unit) == (kind, reference, unit)
+    res = retarget_to_body(src)
+    assert 1.4 <= res.dims.height_m <= 1.9
+    err = np.stack(list(landmark_errors_m(src, res).values()), axis=1)  # (F, landmarks) m
+    assert err.shape[1] == len(SKELETON_MAPS[kind].landmarks) == 14
+    # Measured (docs/bvh.md): max 6.2 cm (CMU 01_01 left shoulder: CMU's clavicle starts at the
+    # sternum, the body model's 9 cm higher), median ≤ 0.4 cm.
+    assert np.median(err) < 0.01
+    assert np.percentile(err, 95) < 0.025
+    assert err.max() < 0.07
+    # the retargeted body keeps the source's bone directions: R_local are rotations
+    R = res.R_local
+    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+
+
+def test_unknown_skeleton_is_refused():
+    src = _real("format_examples/biovision_spec_example.bvh")
+    with pytest.raises(InputError, match="joint_map"):
+        detect_map(src)
