@@ -1,0 +1,78 @@
+"""Capture log: exact round trip, torn tails, appending, refusing foreign files."""
+
+import struct
+
+import numpy as np
+import pytest
+
+from fusion import capture_log
+from gtcapture.errors import FormatError, InputError
+
+
+def _datagrams(rng, n=50):
+    return [rng.bytes(int(k)) for k in rng.integers(0, 1600, n)] + [b"", rng.bytes(capture_log.MAX_DATAGRAM_BYTES)]
+
+
+def test_round_trip_exact(tmp_path, rng):
+    data = _datagrams(rng)
+    t = 1.7e9 + np.cumsum(rng.uniform(0, 0.01, len(data)))
+    path = capture_log.write_capture_log(tmp_path / "packets.bin", t, data)
+    log = capture_log.read_capture_log(path)
+    assert len(log) == len(data) and log.torn_tail_bytes == 0 and log.torn_reason is None
+    assert [log.datagram(i) for i in range(len(log))] == data
+    np.testing.assert_array_equal(log.t_host_s, t)
+    # the layout is the documented one: 16-byte header, then u32 length + f64 time + bytes
+    raw = path.read_bytes()
+    assert raw[:8] == b"GTCAPLOG" and struct.unpack_from("<HHI", raw, 8) == (1, 16, 0)
+    assert struct.unpack_from("<Id", raw, 16) == (len(data[0]), t[0])
+    assert raw[28:28 + len(data[0])] == data[0]
+
+
+def test_every_cut_keeps_every_complete_record(tmp_path, rng):
+    data = [rng.bytes(int(k)) for k in rng.integers(1, 40, 6)]
+    t = np.arange(len(data), dtype=float)
+    full = capture_log.file_header() + capture_log.encode_records(t, data)
+    ends = np.cumsum([16] + [12 + len(d) for d in data])  # file offsets after each record
+    for cut in range(16, len(full) + 1):
+        log = capture_log.parse_capture_log(full[:cut])
+        n_complete = int(np.searchsorted(ends, cut, side="right")) - 1
+        assert len(log) == n_complete
+        assert [log.datagram(i) for i in range(len(log))] == data[:n_complete]
+        assert log.torn_tail_bytes == cut - ends[n_complete]
+        assert (log.torn_reason is None) == (log.torn_tail_bytes == 0)
+
+
+def test_writer_appends_and_cuts_a_torn_tail(tmp_path, rng):
+    path = tmp_path / "w" / "packets.bin"
+    with capture_log.CaptureLogWriter(path) as w:
+        w.append(1.0, b"first")
+        w.append(2.0, b"second")
+    with path.open("ab") as f:  # a record the writer never finished
+        f.write(struct.pack("<Id", 100, 3.0) + b"x" * 10)
+    assert capture_log.read_capture_log(path).torn_tail_bytes == 22
+    with capture_log.CaptureLogWriter(path) as w:
+        w.append(4.0, b"third")
+        assert w.records == 1
+    log = capture_log.read_capture_log(path)
+    assert [log.datagram(i) for i in range(len(log))] == [b"first", b"second", b"third"]
+    assert log.torn_tail_bytes == 0 and log.t_host_s.tolist() == [1.0, 2.0, 4.0]
+
+
+def test_foreign_and_missing_files_are_refused(tmp_path):
+    with pytest.raises(InputError, match="missing"):
+        capture_log.read_capture_log(tmp_path / "none.bin")
+    other = tmp_path / "notes.txt"
+    other.write_bytes(b"hello, this is not a capture log at all")
+    with pytest.raises(FormatError, match="not a capture log"):
+        capture_log.read_capture_log(other)
+    with pytest.raises(FormatError):
+        capture_log.CaptureLogWriter(other)
+    assert other.read_bytes().startswith(b"hello")  # never touched
+    with pytest.raises(InputError):
+        capture_log.write_capture_log(tmp_path / "x.bin", [1.0], [b"a", b"b"])
+
+
+def test_garbled_length_stops_the_walk(tmp_path):
+    raw = capture_log.file_header() + capture_log.encode_records([1.0], [b"ok"]) + struct.pack("<Id", 10**6, 2.0)
+    log = capture_log.parse_capture_log(raw)
+    assert len(log) == 1 and log.torn_tail_bytes == 12 and "not a record" in log.torn_reason
