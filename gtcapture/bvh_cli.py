@@ -7,8 +7,9 @@ import csv
 import io
 
 from gtcapture import atomic
-from gtcapture.bvh import Bvh, forward_kinematics, guess_unit, read_bvh, vertical_extent
+from gtcapture.bvh import UNITS_M, Bvh, forward_kinematics, guess_unit, read_bvh, vertical_extent
 from gtcapture.errors import InputError
+from gtcapture.retarget import fit_source
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def summary(bvh: Bvh) -> str:
-    """Human-readable summary: joints, frames, frame rate, channel orders, units guess, height."""
+    """Human-readable summary: joints, frames, frame rate, channel orders, units guess, height.
+
+    The units guess uses the stature fitted by retargeting when the skeleton is recognised
+    (CMU, Bandai Namco, Mixamo, iPi), otherwise the joint extent (which lacks the head top)."""
     sk = bvh.skeleton
     lines = [
         f"joints: {sk.n_joints} ({sk.n_channels} channels, {len(sk.end_sites)} end sites)",
@@ -35,14 +39,22 @@ def summary(bvh: Bvh) -> str:
     for ch, names in groups.items():
         shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
         lines.append(f"  {' '.join(ch) or '(none)'}: {len(names)} joints ({shown})")
-    height = vertical_extent(bvh)
+    extent = vertical_extent(bvh)
+    lines.append(f"body height (joint extent along +y, median over frames): {extent:.4g} file units")
+    try:
+        fit = fit_source(bvh)
+    except InputError:
+        fit = None
+        height, how = extent, "joint extent"
+    else:
+        height, how = fit.height, "stature fitted to bone lengths"
+        lines.append(f"skeleton: {fit.kind} (reference pose: {fit.reference}); "
+                     f"stature from bone lengths: {fit.height:.4g} file units")
     try:
         unit, m = guess_unit(height)
-        guess = f"{unit} (body height {height:.4g} units = {height * m:.2f} m)"
+        lines.append(f"units guess: {unit} ({how} {height:.4g} units = {height * m:.2f} m)")
     except InputError:
-        guess = f"unknown (body height {height:.4g} units fits none of m, cm, mm, inch, cmu)"
-    lines.append(f"body height (joint extent along +y, median over frames): {height:.4g} file units")
-    lines.append(f"units guess: {guess}")
+        lines.append(f"units guess: unknown ({how} {height:.4g} units fits none of {', '.join(UNITS_M)})")
     lines.append("root: " + ", ".join(sk.names[j] for j in range(sk.n_joints) if sk.parents[j] < 0))
     return "\n".join(lines)
 

@@ -282,6 +282,7 @@ def test_cli_summary_and_positions(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "joints: 22" in printed and "frames: 24" in printed and "30 fps" in printed
     assert "Xposition Yposition Zposition Zrotation Xrotation Yrotation: 22 joints" in printed
+    assert "skeleton: bandai_namco (reference pose: frame 0)" in printed
     assert "units guess: cm" in printed
     lines = out.read_text().splitlines()
     bvh = read_bvh(src)
