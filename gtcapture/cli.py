@@ -14,6 +14,7 @@ COMMAND_MODULES = (
     "gtcapture.demo_cli",
     "fusion.wearable_cli",
     "gtcapture.bvh_cli",
+    "gtcapture.simulate_cli",
 )
 
 

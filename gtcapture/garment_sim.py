@@ -129,10 +129,13 @@ class DisplacementModel:
     segment_gain : per segment, multiplies every displacement term.
     play_twist_deg / play_tilt_deg : backlash about the bone / perpendicular to it, at gain 1.
     drift_twist / drift_tilt : OU driving noise, °/√s at drive 1; drift_slide_m: m/√s.
-    drift_tau_s : OU relaxation time.  drive = drive_rest + |ω_segment| / drive_ref_dps.
+    drift_tau_s : OU relaxation time.  drive = drive_rest + min(|ω_segment| / drive_ref_dps, drive_cap) ** drive_exponent
+        (+ the coupling term below): sub-linear, so fast punches do not tear the garment apart.
     slip_rate_hz : Poisson rate per unit of drive above slip_threshold; slip_twist_deg,
         slip_tilt_deg: σ of a jump; slip_smooth_s: time constant of the jump's onset.
     correlation_length_m : within-piece correlation length of the driving noise.
+    coupling, coupling_length_m : a sensor's drive also gets `coupling` × the exp(−d/ℓ)-weighted
+        mean drive of the other sensors of its piece (the fabric pulls on its neighbours).
     """
 
     segment_gain: dict[str, float] = field(default_factory=lambda: {
@@ -147,13 +150,17 @@ class DisplacementModel:
     drift_slide_m: float = 0.004
     drift_tau_s: float = 20.0
     drive_rest: float = 0.1
+    drive_exponent: float = 0.6
+    drive_cap: float = 6.0
     drive_ref_dps: float = 90.0
     slip_rate_hz: float = 0.3
     slip_threshold: float = 1.0
     slip_twist_deg: float = 12.0
     slip_tilt_deg: float = 4.0
     slip_smooth_s: float = 0.08
-    correlation_length_m: float = 0.3
+    correlation_length_m: float = 0.15
+    coupling: float = 0.5
+    coupling_length_m: float = 0.5
 
 
 @dataclass
@@ -191,12 +198,25 @@ def _local_bases(garment: Garment, dims: BodyDimensions) -> np.ndarray:
     return np.array(out)
 
 
-def _piece_cholesky(garment: Garment, dims: BodyDimensions, length_m: float) -> np.ndarray:
-    """(I, I) mixing matrix L (block-diagonal by garment piece) with L Lᵀ = exp(−d/ℓ) within a piece."""
+def _nominal_world_tpose(garment: Garment, dims: BodyDimensions) -> tuple[np.ndarray, np.ndarray]:
+    """(I, 3) nominal IMU positions at the T-pose, world metres, and (I,) garment piece names."""
     tpose = tpose_positions(dims)
     pos = np.array([tpose[_IDX[m.segment]] for m in garment.imus]) + garment.nominal_positions_seg(dims)
     piece = {c.id: c.piece for c in garment.cpus}
-    pieces = np.array([piece[m.cpu] for m in garment.imus])
+    return pos, np.array([piece[m.cpu] for m in garment.imus])
+
+
+def _piece_weights(garment: Garment, dims: BodyDimensions, length_m: float) -> np.ndarray:
+    """(I, I) row-normalised exp(−d/ℓ) weights among the OTHER sensors of the same piece."""
+    pos, pieces = _nominal_world_tpose(garment, dims)
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    W = np.exp(-d / length_m) * (pieces[:, None] == pieces[None]) * (1.0 - np.eye(len(pos)))
+    return W / np.maximum(W.sum(axis=1, keepdims=True), 1e-12)
+
+
+def _piece_cholesky(garment: Garment, dims: BodyDimensions, length_m: float) -> np.ndarray:
+    """(I, I) mixing matrix L (block-diagonal by garment piece) with L Lᵀ = exp(−d/ℓ) within a piece."""
+    pos, pieces = _nominal_world_tpose(garment, dims)
     n = len(garment.imus)
     L = np.zeros((n, n))
     for p in np.unique(pieces):
@@ -226,7 +246,10 @@ def garment_displacement(t_s: np.ndarray, R_world_joint: np.ndarray, garment: Ga
     step_rv = np.concatenate([np.zeros((1, n_imu, 3)),
                               Rotation.from_matrix(step.reshape(-1, 3, 3)).as_rotvec().reshape(n - 1, n_imu, 3)])
     omega_dps = np.linalg.norm(step_rv, axis=-1) / dt / _DEG
-    drive = model.drive_rest + omega_dps / model.drive_ref_dps  # (N, I)
+    # the fabric carries motion across a piece: each sensor also feels its neighbours' drive
+    W = _piece_weights(garment, dims, model.coupling_length_m)
+    own = np.minimum(omega_dps / model.drive_ref_dps, model.drive_cap) ** model.drive_exponent
+    drive = model.drive_rest + own + model.coupling * own @ W.T  # (N, I)
     step_local = np.einsum("kji,nkj->nki", B, step_rv)  # in (u, a, b)
 
     # 1. fabric lag: backlash in the local basis, a box of half-widths (twist, tilt, tilt)

@@ -61,6 +61,18 @@ def arm_rotvec(elevation_deg: float, azimuth_deg: float, twist_deg: float = 0.0)
     return r.as_rotvec()
 
 
+def aim_rotvec(direction: np.ndarray, parent_rotvec: np.ndarray | None = None) -> np.ndarray:
+    """Local rotation vector that turns a bone along +x (LEFT limb) to point along `direction`
+    (world T-pose axes) by the shortest arc, given the parent's own local rotation (rotvec)."""
+    v = np.asarray(direction, float) / np.linalg.norm(direction)
+    if parent_rotvec is not None:
+        v = Rotation.from_rotvec(parent_rotvec).inv().apply(v)
+    x = np.array([1.0, 0.0, 0.0])
+    axis = np.cross(x, v)
+    s = np.linalg.norm(axis)
+    return axis / s * np.arctan2(s, np.dot(x, v)) if s > 1e-12 else np.zeros(3)
+
+
 def _sym(pose: dict[str, np.ndarray], left: str, rv: np.ndarray, right_rv: np.ndarray | None = None) -> None:
     """Set the left joint and its mirrored right twin ("L…" → "R…")."""
     pose[left] = np.asarray(rv, float)
@@ -264,12 +276,20 @@ def _arm_swing(tl: _Timeline, reps: int, speed: float, rng: np.random.Generator)
 
 
 def _boxing(tl: _Timeline, reps: int, speed: float, rng: np.random.Generator) -> None:
-    # guard: upper arms down-forward, elbows flexed so the fists are in front of the chin
-    guard = _arms(-55.0, -60.0, fore_l=(70.0, -60.0))
-    guard["LThigh"] = _rv("x", -12.0)
-    guard["RThigh"] = _rv("x", -12.0)
-    guard["LShin"] = _rv("x", 20.0)
-    guard["RShin"] = _rv("x", 20.0)
+    """Guard (upper arms down-forward, forearms up so the fists are in front of the chin),
+    alternating straight punches with a torso twist, knees slightly bent."""
+    def arm(upper_dir, fore_dir):
+        up = aim_rotvec(upper_dir)
+        return up, aim_rotvec(fore_dir, up)
+
+    guard_up, guard_fore = arm([0.35, -0.75, 0.55], [-0.45, 0.75, 0.5])
+    guard: dict[str, np.ndarray] = {}
+    _sym(guard, "LShoulder", guard_up)
+    _sym(guard, "LForearm", guard_fore)
+    for leg in ("LThigh", "RThigh"):
+        guard[leg] = _rv("x", -12.0)
+    for shin in ("LShin", "RShin"):
+        guard[shin] = _rv("x", 20.0)
     tl.move(1.2 / speed, guard)
     tl.hold(0.5 / speed)
     for _ in range(reps):
@@ -278,12 +298,11 @@ def _boxing(tl: _Timeline, reps: int, speed: float, rng: np.random.Generator) ->
                 p = dict(guard)
                 twist = 20.0 if side == "L" else -20.0
                 p["MiddleSpine"] = _rv("y", -twist + rng.normal(0.0, 3.0))
-                straight = arm_rotvec(rng.normal(10.0, 5.0), -90.0 + rng.normal(0.0, 8.0))
-                bent = arm_rotvec(0.0, -15.0)
+                up, fore = arm([-0.1 + rng.normal(0.0, 0.1), 0.15 + rng.normal(0.0, 0.1), 1.0], [-0.1, 0.15, 1.0])
                 if side == "L":
-                    p["LShoulder"], p["LForearm"] = straight, bent
+                    p["LShoulder"], p["LForearm"] = up, fore
                 else:
-                    p["RShoulder"], p["RForearm"] = mirror_rotvec(straight), mirror_rotvec(bent)
+                    p["RShoulder"], p["RForearm"] = mirror_rotvec(up), mirror_rotvec(fore)
                 tl.move(0.3 / speed, p)
                 tl.move(0.4 / speed, guard)
             tl.hold(0.4 / speed)

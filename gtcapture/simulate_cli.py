@@ -1,0 +1,38 @@
+"""`gtcapture simulate OUT`: write a whole synthetic studio session (gtcapture.simulator)."""
+
+from __future__ import annotations
+
+import argparse
+
+from gtcapture.motion import MOTION_TYPES
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="write a synthetic studio session (board, background, trials, truth)",
+                       description="Simulate a studio session: two virtual Kinects, the whiteboard recording, "
+                                   "empty-room frames and N trials of one motion, with the garment's packets "
+                                   "and the truth behind everything in OUT/truth/.")
+    p.add_argument("out", help="new session directory")
+    p.add_argument("--motion", default="upper-arms", metavar="{" + ",".join(MOTION_TYPES) + ",FILE.bvh}",
+                   help="procedural motion type or a BVH file to retarget (default: upper-arms)")
+    p.add_argument("--seconds", type=float, default=None, help="trial length, s (default: the motion's own)")
+    p.add_argument("--speed", type=float, default=1.0, help="speed factor (default 1)")
+    p.add_argument("--trials", type=int, default=1, help="number of trials (default 1)")
+    p.add_argument("--repetitions", type=int, default=None, help="repetitions per trial (default: fit --seconds)")
+    p.add_argument("--kinect", choices=("v1", "v2"), default="v2")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-depth", action="store_true",
+                   help="skip rendering depth (no board, background or trial depth): fast IMU-only sessions")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from gtcapture.simulator import SimulationConfig, simulate_session
+
+    config = SimulationConfig(motion=args.motion, seconds=args.seconds, speed=args.speed, trials=args.trials,
+                              kinect=args.kinect, seed=args.seed, depth=not args.no_depth,
+                              repetitions=args.repetitions)
+    session = simulate_session(args.out, config, progress=not args.quiet)
+    print(f"wrote {session.path} ({len(session.trial_ids())} trials: {', '.join(session.trial_ids())})")
+    return 0

@@ -1,0 +1,233 @@
+"""The studio simulator: a whole synthetic session in the on-disk layout a real studio writes,
+plus the truth behind it (truth/, docs/simulator.md).
+
+One session = one subject and one camera setup: the whiteboard recording and empty-room
+frames (gtcapture.board_sim), then N trials of one motion.  Per trial: the body surface posed
+by the motion and rendered by both virtual Kinects on their own free-running clocks
+(gtcapture.kinect_sim.record_stream), the garment's sensors synthesised with garment
+displacement (gtcapture.garment_sim) and sent through the garment emulator into
+wearable/packets.bin (fusion.emulator.write_capture), and truth/<trial_id>/:
+motion.bvh, imu_samples.npz, imu_clean.npz, mountings.npz, joint_angles.npz, segments.npz,
+clocks.json.
+
+Time.  Each recording has its own true time starting at 0; on the session's timeline
+recordings follow each other with a pause.  The base station's (host) clock reads
+true time + host_offset_s, host_offset_s = session host offset + the recording's start on
+the session timeline.
+
+Determinism: every random choice comes from child generators of one SeedSequence(seed), one per
+purpose (subject, cameras, board, each trial's motion / garment / packets / rendering), so the
+truth of a trial does not depend on whether depth is rendered.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from fusion.emulator import write_capture
+from fusion.garment import load_garment
+from gtcapture import atomic
+from gtcapture.body import PAPER_JOINTS, SEGMENTS, BodyDimensions
+from gtcapture.body_surface import BodySurface, IrRayCaster
+from gtcapture.errors import InputError
+from gtcapture.garment_sim import DisplacementModel, GarmentTruth, simulate_garment
+from gtcapture.layout import Session, extrinsics_to_json
+from gtcapture.motion import MOTION_TYPES, Motion, body_pose_world, bvh_motion, procedural_motion
+
+TRUTH_RATE_HZ = 100.0
+PAUSE_BETWEEN_RECORDINGS_S = 20.0
+
+
+@dataclass
+class SimulationConfig:
+    """What to simulate.
+
+    motion : one of MOTION_TYPES or a path to a .bvh file.  seconds : trial length, s (None =
+    the motion's natural length).  speed : speed factor.  trials : number of trials.
+    kinect : "v2" or "v1".  seed : the session's seed.  depth : render the Kinect streams
+    (False = skip board, background and trial depth: fast runs for tests and fusion work).
+    repetitions : per trial (None = as many as fit in `seconds`, else 3).
+    """
+
+    motion: str = "upper-arms"
+    seconds: float | None = None
+    speed: float = 1.0
+    trials: int = 1
+    kinect: str = "v2"
+    seed: int = 0
+    depth: bool = True
+    repetitions: int | None = None
+    board_poses: int = 24
+    background_frames: int = 10
+    displacement: DisplacementModel = field(default_factory=DisplacementModel)
+
+    def validate(self) -> None:
+        if self.motion not in MOTION_TYPES and not str(self.motion).lower().endswith(".bvh"):
+            raise InputError(f"--motion must be one of {list(MOTION_TYPES)} or a .bvh file, got {self.motion!r}")
+        if self.motion not in MOTION_TYPES and not Path(self.motion).is_file():
+            raise InputError("no such BVH file", source=str(self.motion))
+        if self.trials < 1:
+            raise InputError(f"trials must be ≥ 1, got {self.trials}")
+        if self.kinect not in ("v1", "v2"):
+            raise InputError(f"kinect must be v1 or v2, got {self.kinect!r}")
+
+
+@dataclass(frozen=True)
+class Subject:
+    """A simulated subject: body dimensions and girth."""
+
+    name: str
+    dims: BodyDimensions
+    girth_scale: float
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, name: str = "sim-subject-1") -> "Subject":
+        """Heights 1.55–1.95 m (the paper's 12 adults), segment lengths ±4 %, girths 0.9–1.15."""
+        scale = {k: float(rng.uniform(0.96, 1.04)) for k in ("arm", "forearm", "thigh", "shin", "shoulder_width",
+                                                             "hip_width", "torso", "foot")}
+        return cls(name, BodyDimensions(float(rng.uniform(1.55, 1.95)), scale), float(rng.uniform(0.9, 1.15)))
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "height_m": self.dims.height_m, "scale": dict(self.dims.scale),
+                "girth_scale": self.girth_scale}
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def _write_json(path: Path, obj) -> None:
+    atomic.write_text(path, json.dumps(obj, indent=1, default=_json_default) + "\n", overwrite=False)
+
+
+def make_motion(config: SimulationConfig, dims: BodyDimensions, rng: np.random.Generator) -> Motion:
+    """The trial's motion: a procedural program (walking starts 1 m behind the origin so its
+    strides stay in the cameras' overlap) or the BVH file retargeted."""
+    if config.motion in MOTION_TYPES:
+        start = (0.0, -1.0) if config.motion == "walking" else (0.0, 0.0)
+        return procedural_motion(config.motion, dims=dims, repetitions=config.repetitions, speed=config.speed,
+                                 seconds=config.seconds, rng=rng, start_world_m=start)
+    return bvh_motion(config.motion, dims=dims, seconds=config.seconds)
+
+
+def write_truth(trial_truth_dir: Path, motion: Motion, truth: GarmentTruth) -> None:
+    """truth/<trial_id>/ files except clocks.json (owners.md contract 3)."""
+    from gtcapture.bvh import write_bvh
+    from gtcapture.retarget import body_bvh
+
+    t = np.arange(0.0, motion.duration_s, 1.0 / TRUTH_RATE_HZ)
+    root, R_local = motion.pose(t)
+    write_bvh(trial_truth_dir / "motion.bvh", body_bvh(motion.dims, root, R_local, 1.0 / TRUTH_RATE_HZ))
+    truth.samples.save(trial_truth_dir / "imu_samples.npz")
+    truth.clean.save(trial_truth_dir / "imu_clean.npz")
+    atomic.write_npz(trial_truth_dir / "mountings.npz", t_s=truth.t_s, q_seg_imu=truth.q_seg_imu,
+                     p_seg_imu_m=truth.p_seg_imu_m)
+    atomic.write_npz(trial_truth_dir / "joint_angles.npz", t_s=truth.t_s, q_parent_child=truth.q_parent_child,
+                     joint_names=np.array([j.name for j in PAPER_JOINTS]))
+    atomic.write_npz(trial_truth_dir / "segments.npz", t_s=truth.t_s, q_world_seg=truth.q_world_seg,
+                     q_world_imu=truth.q_world_imu, R_earth_world=truth.R_earth_world,
+                     segment_names=np.array(SEGMENTS))
+
+
+def simulate_session(out: str | Path, config: SimulationConfig, *, progress: bool = True) -> Session:
+    """Write a whole simulated session to `out` (a new directory); returns the Session."""
+    from gtcapture.board_sim import simulate_background, simulate_board_recording
+    from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics, place_cameras, record_stream
+
+    config.validate()
+    seeds = np.random.SeedSequence(config.seed)
+    s_subject, s_cameras, s_board, s_trials = seeds.spawn(4)
+    subject = Subject.random(np.random.default_rng(s_subject))
+    rng_cam = np.random.default_rng(s_cameras)
+    intr = kinect_intrinsics(config.kinect)
+    T_world_cam = place_cameras(2, rng=rng_cam)
+    cameras = {cam: DepthCamera(intr, T, config.kinect) for cam, T in T_world_cam.items()}
+    clocks = {cam: CameraClock.random(rng_cam) for cam in cameras}
+    host_offset0_s = float(rng_cam.uniform(1.0e4, 1.0e5))
+    garment = load_garment()
+    session = Session.create(out, {cam: intr for cam in cameras}, garment="fusion/garment.json",
+                             extra={"simulated": {"seed": config.seed, "motion": str(config.motion),
+                                                  "kinect": config.kinect, "depth": config.depth,
+                                                  "subject": subject.to_dict()}})
+    atomic.write_json(session.truth_dir / "extrinsics.json", {"cameras": extrinsics_to_json(T_world_cam)},
+                      overwrite=False)
+    surface = BodySurface.build(subject.dims, girth_scale=subject.girth_scale)
+    ir = IrRayCaster(surface, garment, subject.dims)
+
+    timeline_s = 0.0
+
+    def clocks_at(t0: float) -> dict[str, CameraClock]:
+        """Each camera's clock for a recording starting at t0 on the session timeline."""
+        return {cam: replace(c, offset_s=c.offset_s + (1.0 + c.drift_ppm * 1e-6) * t0) for cam, c in clocks.items()}
+
+    bar = tqdm(total=0, unit="frame", desc="simulate", disable=not progress, dynamic_ncols=True)
+    session_truth = {"host_offset_s": host_offset0_s, "cameras": {cam: c.to_dict() for cam, c in clocks.items()},
+                     "recordings": {}}
+    if config.depth:
+        rng_board = np.random.default_rng(s_board)
+        bar.set_description("board")
+        board = simulate_board_recording(session, cameras, rng_board, n_poses=config.board_poses,
+                                         clocks=clocks_at(timeline_s), host_offset_s=host_offset0_s + timeline_s,
+                                         progress=bar.update)
+        session_truth["recordings"]["board"] = {"t_start_s": timeline_s, "duration_s": board["duration_s"]}
+        timeline_s += board["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
+        bar.set_description("background")
+        simulate_background(session, cameras, rng_board, n_frames=config.background_frames,
+                            clocks=clocks_at(timeline_s), host_offset_s=host_offset0_s + timeline_s)
+        session_truth["recordings"]["background"] = {"t_start_s": timeline_s}
+        timeline_s += config.background_frames / 30.0 + PAUSE_BETWEEN_RECORDINGS_S
+
+    motion_name = config.motion if config.motion in MOTION_TYPES else Path(config.motion).stem
+    for i, s_trial in enumerate(s_trials.spawn(config.trials)):
+        r_motion, r_garment, r_packets, r_render = (np.random.default_rng(s) for s in s_trial.spawn(4))
+        trial_id = f"{motion_name}-{i + 1:02d}"
+        bar.set_description(f"{trial_id} motion+IMU")
+        motion = make_motion(config, subject.dims, r_motion)
+        truth = simulate_garment(motion, garment, r_garment, displacement=config.displacement,
+                                 truth_rate_hz=TRUTH_RATE_HZ, ir_distance=ir)
+        host_offset_s = host_offset0_s + timeline_s
+        rates = dict(garment.rates_hz, kinect=30.0, truth=TRUTH_RATE_HZ)
+        trial = session.create_trial(trial_id, subject=subject.name, motion=motion_name, repetition=i + 1,
+                                     repetitions=getattr(motion, "meta", {}).get("repetitions"),
+                                     speed=config.speed, seconds=motion.duration_s, t_start_host_s=host_offset_s,
+                                     rates=rates, simulated=True)
+        tdir = session.truth_dir / trial_id
+        write_truth(tdir, motion, truth)
+        bar.set_description(f"{trial_id} packets")
+        cpu_truth = write_capture(truth.samples, garment, trial.packets_path, rng=r_packets,
+                                  host_offset_s=host_offset_s)
+        cam_truth = {}
+        if config.depth:
+            bar.set_description(f"{trial_id} depth")
+            n_frames = int(np.ceil(motion.duration_s * 30.0)) * len(cameras)
+            bar.total = (bar.total or 0) + n_frames
+            bar.refresh()
+
+            def scene_at(t_s: float, motion=motion):
+                root, R_local = motion.pose(np.array([t_s]))
+                p, R = body_pose_world(motion.dims, root, R_local)
+                return [surface.posed(p[0], R[0])]
+
+            trial_clocks = clocks_at(timeline_s)
+            for cam, dc in cameras.items():
+                cam_truth[cam] = record_stream(trial.kinect(cam), dc, trial_clocks[cam], scene_at, motion.duration_s,
+                                               r_render, host_offset_s, progress=bar.update)
+        _write_json(tdir / "clocks.json", {"host_offset_s": host_offset_s, "t_start_session_s": timeline_s,
+                                           "cameras": cam_truth, "cpus": cpu_truth})
+        session_truth["recordings"][trial_id] = {"t_start_s": timeline_s, "duration_s": motion.duration_s}
+        timeline_s += motion.duration_s + PAUSE_BETWEEN_RECORDINGS_S
+    bar.close()
+    _write_json(session.truth_dir / "session.json", {**session_truth, "subject": subject.to_dict(),
+                                                     "config": {k: v for k, v in asdict(config).items()
+                                                                if k != "displacement"},
+                                                     "displacement": asdict(config.displacement)})
+    return session
