@@ -1,4 +1,6 @@
-"""Kinect depth-sensor noise models: pure functions over arrays (no geometry, no I/O).
+"""Kinect depth-sensor noise models, and the plane-residual measurement that checks them.
+
+Pure functions over arrays: no rendering, no I/O.
 
 The simulator (gtcapture.kinect_sim) ray-casts a clean depth image and hands each pixel's
 depth z (metres, along the optical axis), incidence angle θ (between the surface normal and
@@ -38,6 +40,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import open3d as o3d
 
 from gtcapture.errors import InputError
 
@@ -64,9 +67,10 @@ class DepthNoiseModel:
         and background depths (time of flight) instead of either.
     edge_dropout_prob : probability that an edge pixel reports nothing.
     disparity_quantised : v1's depth comes from a quantised disparity (Khoshelham 2012).
-    projector_baseline_m : distance from the camera to the IR projector along the camera's
-        x axis; points the projector cannot see are missing (v1 shadows; 7.5 cm, Khoshelham
-        2012).  0 disables shadowing (v2: the illuminator sits beside the lens).
+    projector_baseline_m : position of the IR projector on the camera's +x axis (the emitter
+        is at the sensor's right end, 7.5 cm from the IR camera, Khoshelham 2012); points the
+        projector cannot see are missing, so shadows fall on the left of foreground objects.
+        0 disables shadowing (v2: the illuminator sits beside the lens).
     """
 
     name: str
@@ -82,8 +86,9 @@ class DepthNoiseModel:
 
 
 NOISE_MODELS: dict[str, DepthNoiseModel] = {
-    # Kinect for Windows v1 default range 0.8–4.0 m (Microsoft Kinect for Windows SDK 1.8 docs).
-    "v1": DepthNoiseModel("v1", z_min_m=0.8, z_max_m=4.0,
+    # Kinect v1 through OpenNI returns ≈ 0.5–5 m (Khoshelham 2012 measured 0.5–5 m; Microsoft's
+    # SDK clamps to 0.8–4 m); beyond 4.5 m a disparity step exceeds 5 cm, so we stop there.
+    "v1": DepthNoiseModel("v1", z_min_m=0.5, z_max_m=4.5,
                           grazing_start_rad=np.deg2rad(70.0), grazing_full_rad=np.deg2rad(84.0),
                           random_dropout=0.002, flying_pixel_prob=0.1, edge_dropout_prob=0.3,
                           disparity_quantised=True, projector_baseline_m=0.075),
@@ -220,3 +225,53 @@ def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseM
     drop |= ~hit
     z_noisy = np.round(z_noisy / OUTPUT_STEP_M) * OUTPUT_STEP_M
     return np.where(drop, 0.0, z_noisy)
+
+
+# 1.4826 × MAD is the standard deviation of a Gaussian (robust to the few outliers a RANSAC
+# inlier band still holds, e.g. a cable on the floor).
+_MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class PlaneNoise:
+    """Depth noise measured on a planar patch.
+
+    sigma_m : robust σ (1.4826 × MAD) of the depth residual z − z_plane along each pixel's ray.
+    plane_cam : (4,) n, d with n·p + d = 0 (n unit, towards the camera), least squares on inliers.
+    z_m, theta_rad : (K,) depth and incidence angle of each inlier.
+    n_points, inlier_fraction : size of the patch and RANSAC's share.
+    """
+
+    sigma_m: float
+    plane_cam: np.ndarray
+    z_m: np.ndarray
+    theta_rad: np.ndarray
+    n_points: int
+    inlier_fraction: float
+
+
+def measure_plane_noise(points_cam: np.ndarray, *, ransac_threshold_m: float = 0.03, iterations: int = 1000,
+                        seed: int = 0) -> PlaneNoise:
+    """Fit a plane to a cropped patch (open3d RANSAC, then least squares on the inliers) and
+    measure the depth residual's spread.
+
+    points_cam : (N, 3) float64 camera-frame points (m) of one planar patch — crop first: on a
+    whole frame RANSAC finds the biggest plane, not the one meant (API-NOTES).
+    """
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    if points_cam.ndim != 2 or points_cam.shape[1] != 3 or len(points_cam) < 100:
+        raise InputError(f"need (N ≥ 100, 3) points of a planar patch, got {points_cam.shape}")
+    o3d.utility.random.seed(seed)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_cam))
+    _, inliers = cloud.segment_plane(distance_threshold=ransac_threshold_m, ransac_n=3, num_iterations=iterations)
+    p = points_cam[np.asarray(inliers, dtype=np.int64)]
+    centre = p.mean(axis=0)
+    n = np.linalg.eigh(np.cov((p - centre).T))[1][:, 0]  # smallest-variance direction
+    if n @ centre > 0:
+        n = -n
+    d = -n @ centre
+    rays = p / p[:, 2:3]  # z = 1: the depth residual of a point is (n·p + d) / (n·ray)
+    residual = (p @ n + d) / (rays @ n)
+    sigma = _MAD_TO_SIGMA * np.median(np.abs(residual - np.median(residual)))
+    theta = np.arccos(np.minimum(np.abs(rays @ n) / np.linalg.norm(rays, axis=1), 1.0))
+    return PlaneNoise(float(sigma), np.append(n, d), p[:, 2], theta, len(points_cam), len(p) / len(points_cam))

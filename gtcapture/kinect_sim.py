@@ -10,6 +10,8 @@
   and cached; per frame only the dynamic meshes (the body, a board) are cast, and only over
   their bounding rectangle in the image.
 - `record_stream` — renders a scene over time on a camera's clock into a layout DepthStream.
+- `plane_realism` — the realism check: noise on a planar patch of a real depth frame, on the
+  same plane simulated, and as the model predicts.
 """
 
 from __future__ import annotations
@@ -21,10 +23,10 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from gtcapture.camera import CameraIntrinsics
+from gtcapture.camera import CameraIntrinsics, depth_to_points
 from gtcapture.depth_formats import metres_to_mm
-from gtcapture.depth_noise import (DepthNoiseModel, apply_depth_noise, depth_edges, lateral_sigma_px,
-                                   noise_model)
+from gtcapture.depth_noise import (DepthNoiseModel, apply_depth_noise, axial_sigma_m, depth_edges,
+                                   lateral_sigma_px, measure_plane_noise, noise_model)
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.layout import DepthStream
@@ -363,7 +365,7 @@ class DepthCamera:
         valid = np.flatnonzero(np.isfinite(z))
         R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
         p_world = (self._dirs_cam[valid] * z[valid, None]) @ R.T + t
-        projector_world = t - R[:, 0] * self.noise.projector_baseline_m
+        projector_world = t + R[:, 0] * self.noise.projector_baseline_m
         d = p_world - projector_world
         rays = np.hstack([np.broadcast_to(projector_world, d.shape), d]).astype(np.float32)
         # The ray reaches the point at parameter 1; a hit clearly before it is a shadow.
@@ -408,3 +410,46 @@ def record_stream(stream: DepthStream, camera: DepthCamera, clock: CameraClock,
     return {"clock": clock.to_dict(), "host_offset_s": float(host_offset_s), "n_frames": int(len(sched.frame)),
             "n_dropped": sched.n_scheduled - int(len(sched.frame)), "frame": sched.frame.tolist(),
             "t_true_s": sched.t_true_s.tolist()}
+
+
+def plane_mesh(plane: np.ndarray, centre: np.ndarray, half_size_m: float = 10.0) -> trimesh.Trimesh:
+    """A square (two triangles) of the plane n·p + d = 0 (plane (4,), n unit), centred on the
+    projection of centre (3,) onto the plane, 2 × half_size_m on a side."""
+    n, d = np.asarray(plane[:3], dtype=np.float64), float(plane[3])
+    c = np.asarray(centre, dtype=np.float64)
+    c = c - (n @ c + d) * n
+    a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    verts = c + half_size_m * np.array([-a - b, a - b, a + b, -a + b])
+    return trimesh.Trimesh(verts, [[0, 1, 2], [0, 2, 3]], process=False)
+
+
+def plane_realism(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, rect: tuple[int, int, int, int], *,
+                  model: str = "v1", rng: np.random.Generator) -> dict:
+    """Compare depth noise on a planar patch of a real frame with the simulation and the model.
+
+    depth_mm : (H, W) uint16 real depth (mm); intrinsics : its camera.
+    rect : (v0, v1, u0, u1) pixel rows v0:v1 and columns u0:u1 that see one plane.
+    The real patch is fitted (`measure_plane_noise`); the same plane is rendered by a virtual
+    Kinect `model` with the same intrinsics and measured over the same pixels.
+    Returns {"real_sigma_m", "sim_sigma_m", "model_sigma_m" (RMS of the model's σ_z over the
+    inliers' depths and angles), "z_median_m", "theta_median_deg", "n_points",
+    "inlier_fraction"}.
+    """
+    v0, v1, u0, u1 = rect
+    crop = np.zeros_like(depth_mm)
+    crop[v0:v1, u0:u1] = depth_mm[v0:v1, u0:u1]
+    real = measure_plane_noise(depth_to_points(crop, intrinsics)[0])
+    model_sigma = float(np.sqrt(np.mean(axial_sigma_m(noise_model(model), real.z_m, real.theta_rad) ** 2)))
+    pixel = np.array([(u0 + u1) / 2.0, (v0 + v1) / 2.0])
+    centre = np.array([(pixel[0] - intrinsics.cx) / intrinsics.fx, (pixel[1] - intrinsics.cy) / intrinsics.fy, 1.0])
+    centre *= np.median(real.z_m)
+    camera = DepthCamera(intrinsics, np.eye(4), model, static_world=[])
+    sim_m = camera.render_m([plane_mesh(real.plane_cam, centre)], rng)
+    sim_crop = np.zeros_like(sim_m)
+    sim_crop[v0:v1, u0:u1] = sim_m[v0:v1, u0:u1]
+    sim = measure_plane_noise(depth_to_points(sim_crop, intrinsics)[0])
+    return {"real_sigma_m": real.sigma_m, "sim_sigma_m": sim.sigma_m, "model_sigma_m": model_sigma,
+            "z_median_m": float(np.median(real.z_m)), "theta_median_deg": float(np.rad2deg(np.median(real.theta_rad))),
+            "n_points": real.n_points, "inlier_fraction": real.inlier_fraction}
