@@ -1,0 +1,169 @@
+"""T-pose calibration and Eq. (2) joint angles against the simulator's truth (rigid sensors)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fusion.filters import estimate_orientations
+from fusion.garment import load_garment
+from fusion.kinematics import (
+    chordal_l1_mean,
+    euler_angles_deg,
+    joint_angles,
+    resample_rotations,
+    segment_imus,
+    segment_orientations,
+)
+from fusion.tpose import TposeWindow, calibrate_segments, detect_tpose_window, facing_heading_rad
+from gtcapture.body import SEGMENTS
+from gtcapture.errors import InputError
+from gtcapture.garment_sim import Site, simulate_garment
+from gtcapture.motion import TPOSE_HOLD_S, procedural_motion
+
+RATE_HZ = 760.0
+BETA = 0.05
+
+
+def geodesic_deg(q_a: np.ndarray, q_b: np.ndarray) -> np.ndarray:
+    """Angle between rotations (…, 4) x,y,z,w; NaN where either is NaN."""
+    a, b = np.asarray(q_a).reshape(-1, 4), np.asarray(q_b).reshape(-1, 4)
+    ok = np.all(np.isfinite(a), 1) & np.all(np.isfinite(b), 1)
+    out = np.full(len(a), np.nan)
+    out[ok] = np.degrees((Rotation.from_quat(a[ok]).inv() * Rotation.from_quat(b[ok])).magnitude())
+    return out.reshape(np.shape(q_a)[:-1])
+
+
+def window_on(window: TposeWindow, t_s: np.ndarray) -> TposeWindow:
+    """The same time interval as sample indices of another time grid."""
+    a, b = np.searchsorted(t_s, [window.t_start_s, window.t_stop_s])
+    return TposeWindow(int(a), int(b), float(t_s[a]), float(t_s[b - 1]))
+
+
+@pytest.fixture(scope="module")
+def garment():
+    return load_garment()
+
+
+@pytest.fixture(scope="module")
+def rigid_trial(garment):
+    """12 s of upper-arm raises after the 3 s T-pose, a perfect T-pose, sensors rigidly mounted."""
+    motion = procedural_motion("upper-arms", rng=np.random.default_rng(0), seconds=12.0, tpose_error_deg=0.0)
+    return simulate_garment(motion, garment, np.random.default_rng(1), displacement=None)
+
+
+def true_q_earth_imu(truth) -> np.ndarray:
+    q = truth.q_world_imu.reshape(-1, 4)
+    return (Rotation.from_matrix(truth.R_earth_world) * Rotation.from_quat(q)).as_quat().reshape(truth.q_world_imu.shape)
+
+
+def test_tpose_window_is_the_held_pose(rigid_trial):
+    s = rigid_trial.samples
+    w = detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2, valid=s.valid)
+    assert w.t_start_s < 0.2 and TPOSE_HOLD_S - 0.6 < w.t_stop_s <= TPOSE_HOLD_S
+
+
+def test_no_tpose_is_a_clear_error(rigid_trial):
+    s = rigid_trial.samples
+    moving = (s.t_s > TPOSE_HOLD_S + 0.5) & (s.t_s < TPOSE_HOLD_S + 3.0)
+    with pytest.raises(InputError, match="no T-pose found"):
+        detect_tpose_window(s.t_s[moving], s.gyr_radps[moving], s.acc_mps2[moving], source="imu.npz")
+
+
+def test_eq2_is_exact_with_true_orientations(rigid_trial, garment):
+    """With the simulator's own sensor orientations (true ENU, subject facing true north) the
+    calibration and Eq. (2) reproduce the true joint angles to rounding."""
+    q_ei = true_q_earth_imu(rigid_trial)
+    s = rigid_trial.samples
+    w = window_on(detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2), rigid_trial.t_s)
+    q_seg_imu = calibrate_segments(q_ei, w, facing="north")
+    q_pc = joint_angles(q_ei, q_seg_imu, garment)
+    assert np.nanmax(geodesic_deg(q_pc, rigid_trial.q_parent_child)) < 1e-6
+
+
+def test_facing_estimate_finds_the_declination(rigid_trial, garment):
+    """The simulated subject faces true north; the field points to magnetic north, 15° east
+    of it, so in the filter's frame the subject faces 15° west of north (ψ = +15°)."""
+    c = rigid_trial.clean
+    q = estimate_orientations(c.acc_mps2, c.gyr_radps, c.mag_uT, RATE_HZ, beta=BETA)
+    w = detect_tpose_window(c.t_s, c.gyr_radps, c.acc_mps2)
+    mean = np.array([Rotation.from_quat(q[w.start:w.stop, i]).mean().as_quat() for i in range(q.shape[1])])
+    assert np.degrees(facing_heading_rad(mean, garment)) == pytest.approx(Site().declination_deg, abs=0.1)
+
+
+@pytest.mark.parametrize("which", ["clean", "samples"])
+def test_joint_angles_match_truth(rigid_trial, garment, which):
+    """Noise-free rigid sensors: mean error < 0.5°; with the LSM9DS0 noise, bias and
+    quantisation: < 3° mean."""
+    s = getattr(rigid_trial, which)
+    q = estimate_orientations(s.acc_mps2, s.gyr_radps, s.mag_uT, RATE_HZ, beta=BETA, valid=s.valid)
+    w = detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2, valid=s.valid)
+    q_seg_imu = calibrate_segments(q, w, facing="estimate", garment=garment)
+    q_pc = resample_rotations(s.t_s, joint_angles(q, q_seg_imu, garment), rigid_trial.t_s)
+    err = geodesic_deg(q_pc, rigid_trial.q_parent_child)
+    limit = 0.5 if which == "clean" else 3.0
+    assert np.nanmean(err) < limit, np.nanmean(err, axis=0)
+    assert np.isfinite(err).mean() > 0.99
+
+
+def test_robust_segment_ignores_a_slipped_sensor(rigid_trial, garment):
+    q_ei = true_q_earth_imu(rigid_trial)
+    s = rigid_trial.samples
+    w = window_on(detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2), rigid_trial.t_s)
+    q_seg_imu = calibrate_segments(q_ei, w, facing="north")
+    first = segment_imus(garment)["LShoulder"][0]
+    assert len(segment_imus(garment, "robust")["LShoulder"]) >= 3
+    slipped = q_ei.copy()
+    after = rigid_trial.t_s > TPOSE_HOLD_S
+    slipped[after, first] = (Rotation.from_quat(q_ei[after, first]) * Rotation.from_rotvec([0.0, 0.0, 0.6])).as_quat()
+    k = SEGMENTS.index("LShoulder")
+    one = segment_orientations(slipped, q_seg_imu, garment)[:, k]
+    robust = segment_orientations(slipped, q_seg_imu, garment, imu_choice="robust")[:, k]
+    truth = rigid_trial.q_world_seg[:, k]
+    R_ew = Rotation.from_matrix(rigid_trial.R_earth_world)
+    truth_earth = (R_ew * Rotation.from_quat(truth)).as_quat()
+    assert np.nanmean(geodesic_deg(one[after], truth_earth[after])) > 30.0
+    assert np.nanmax(geodesic_deg(robust[after], truth_earth[after])) < 1e-4
+
+
+def test_chordal_l1_mean_properties():
+    rng = np.random.default_rng(3)
+    base = Rotation.random(5, random_state=4)
+    noise = Rotation.from_rotvec(rng.normal(0, 0.05, (5 * 4, 3)))
+    R = (Rotation.from_quat(np.repeat(base.as_quat(), 4, axis=0)) * noise).as_matrix().reshape(5, 4, 3, 3)
+    m = chordal_l1_mean(R)
+    # equivariance: rotating every input rotates the median
+    R0 = Rotation.random(random_state=5).as_matrix()
+    np.testing.assert_allclose(chordal_l1_mean(R0 @ R), R0 @ m, atol=1e-7)
+    # a NaN member is ignored; an all-NaN set gives NaN
+    R_nan = R.copy()
+    R_nan[:, 0] = np.nan
+    assert np.all(np.isfinite(chordal_l1_mean(R_nan)))
+    R_nan[0] = np.nan
+    assert np.isnan(chordal_l1_mean(R_nan)[0]).all()
+
+
+def test_imu_choice_rules(garment):
+    first = segment_imus(garment)
+    assert set(first) == set(SEGMENTS)
+    for seg, (imu,) in first.items():
+        assert garment.imus[imu].segment == seg and garment.imus[imu].role == "segment"
+    other = next(m.id for m in garment.imus_on_segment("LShoulder") if m.id != first["LShoulder"][0])
+    assert segment_imus(garment, {"LShoulder": other})["LShoulder"] == [other]
+    with pytest.raises(InputError, match="not on segment"):
+        segment_imus(garment, {"LShoulder": first["Head"][0]})
+    with pytest.raises(InputError, match="imu_choice"):
+        segment_imus(garment, "best")
+
+
+def test_euler_and_resampling():
+    q = Rotation.random(7, random_state=8).as_quat()
+    np.testing.assert_allclose(euler_angles_deg(q), Rotation.from_quat(q).as_euler("ZXY", degrees=True))
+    assert np.isnan(euler_angles_deg(np.full((2, 4), np.nan))).all()
+    t = np.arange(5.0)
+    rv = np.stack([np.zeros(5), np.zeros(5), 0.2 * t], axis=1)
+    q_src = Rotation.from_rotvec(rv).as_quat()[:, None]
+    out = resample_rotations(t, q_src, np.array([0.5, 2.25, 9.0]))
+    np.testing.assert_allclose(Rotation.from_quat(out[:2, 0]).as_rotvec()[:, 2], [0.1, 0.45], atol=1e-12)
+    assert np.isnan(out[2]).all()
