@@ -45,6 +45,16 @@ MIN_TPOSE_S = 1.0
 
 
 @dataclass(frozen=True)
+class TposeCalibration:
+    """Result of `calibrate_segments`: q_seg_imu (I, 4) x,y,z,w mountings; the facing heading
+    used (rad, counter-clockwise from north, ENU); the T-pose window."""
+
+    q_seg_imu: np.ndarray
+    facing_heading_rad: float
+    window: "TposeWindow"
+
+
+@dataclass(frozen=True)
 class TposeWindow:
     """Samples [start, stop) of the held T-pose; t_start_s, t_stop_s on the samples' clock."""
 
@@ -136,7 +146,7 @@ def facing_heading_rad(q_earth_imu_tpose: np.ndarray, garment: Garment, *, outli
 
 
 def calibrate_segments(q_earth_imu: np.ndarray, window: TposeWindow, *, facing: str | float = "north",
-                       garment: Garment | None = None) -> np.ndarray:
+                       garment: Garment | None = None) -> TposeCalibration:
     """Mounting of every IMU on its segment from the T-pose window.
 
     q_earth_imu : (N, I, 4) x,y,z,w filter output (NaN where invalid).
@@ -144,8 +154,8 @@ def calibrate_segments(q_earth_imu: np.ndarray, window: TposeWindow, *, facing: 
     facing : "north" (the paper: the subject faces the filter's north), "estimate" (measured
         with `facing_heading_rad`, needs `garment`), or a heading in rad (counter-clockwise from
         north, ENU).
-    Returns q_seg_imu (I, 4) x,y,z,w: R_seg_imu = (R_z(ψ) R_EARTH_BODY_TPOSE)ᵀ mean R_earth_imu
-    over the window (scipy's chordal quaternion mean).
+    Returns a TposeCalibration whose q_seg_imu (I, 4) x,y,z,w is R_seg_imu =
+    (R_z(ψ) R_EARTH_BODY_TPOSE)ᵀ mean R_earth_imu over the window (scipy's chordal quaternion mean).
     """
     q = np.asarray(q_earth_imu, dtype=np.float64)
     if q.ndim != 3 or q.shape[2] != 4:
@@ -174,4 +184,4 @@ def calibrate_segments(q_earth_imu: np.ndarray, window: TposeWindow, *, facing: 
     else:
         psi = float(facing)
     R_earth_seg_tpose = Rotation.from_euler("z", psi) * Rotation.from_matrix(R_EARTH_BODY_TPOSE)
-    return (R_earth_seg_tpose.inv() * Rotation.from_quat(mean)).as_quat()
+    return TposeCalibration((R_earth_seg_tpose.inv() * Rotation.from_quat(mean)).as_quat(), psi, window)

@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "fusion.wearable_cli",
     "gtcapture.bvh_cli",
     "gtcapture.simulate_cli",
+    "fusion.fuse_cli",
 )
 
 

@@ -40,7 +40,7 @@ def test_chain_reaches_every_segment_once():
 def hat_calibration(trial, q_earth_imu_on_truth_grid, **kw):
     s = trial.samples
     w = window_on(detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2), trial.t_s)
-    return calibrate_segments(q_earth_imu_on_truth_grid, w, **kw)
+    return calibrate_segments(q_earth_imu_on_truth_grid, w, **kw).q_seg_imu
 
 
 def test_recovers_mountings_with_exact_truth(displaced_trial, garment):

@@ -16,7 +16,7 @@ from fusion.kinematics import (
     segment_imus,
     segment_orientations,
 )
-from fusion.tpose import TposeWindow, calibrate_segments, detect_tpose_window, facing_heading_rad
+from fusion.tpose import TposeWindow, calibrate_segments, detect_tpose_window
 from gtcapture.body import SEGMENTS
 from gtcapture.errors import InputError
 from gtcapture.garment_sim import Site, simulate_garment
@@ -77,7 +77,7 @@ def test_eq2_is_exact_with_true_orientations(rigid_trial, garment):
     q_ei = true_q_earth_imu(rigid_trial)
     s = rigid_trial.samples
     w = window_on(detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2), rigid_trial.t_s)
-    q_seg_imu = calibrate_segments(q_ei, w, facing="north")
+    q_seg_imu = calibrate_segments(q_ei, w, facing="north").q_seg_imu
     q_pc = joint_angles(q_ei, q_seg_imu, garment)
     assert np.nanmax(geodesic_deg(q_pc, rigid_trial.q_parent_child)) < 1e-6
 
@@ -88,8 +88,12 @@ def test_facing_estimate_finds_the_declination(rigid_trial, garment):
     c = rigid_trial.clean
     q = estimate_orientations(c.acc_mps2, c.gyr_radps, c.mag_uT, RATE_HZ, beta=BETA)
     w = detect_tpose_window(c.t_s, c.gyr_radps, c.acc_mps2)
-    mean = np.array([Rotation.from_quat(q[w.start:w.stop, i]).mean().as_quat() for i in range(q.shape[1])])
-    assert np.degrees(facing_heading_rad(mean, garment)) == pytest.approx(Site().declination_deg, abs=0.1)
+    calib = calibrate_segments(q, w, facing="estimate", garment=garment)
+    assert np.degrees(calib.facing_heading_rad) == pytest.approx(Site().declination_deg, abs=0.1)
+    # the facing a fixed heading gives is used as is
+    assert calibrate_segments(q, w, facing=0.25).facing_heading_rad == 0.25
+    with pytest.raises(InputError, match="facing"):
+        calibrate_segments(q, w, facing="south")
 
 
 @pytest.mark.parametrize("which", ["clean", "samples"])
@@ -99,7 +103,7 @@ def test_joint_angles_match_truth(rigid_trial, garment, which):
     s = getattr(rigid_trial, which)
     q = estimate_orientations(s.acc_mps2, s.gyr_radps, s.mag_uT, RATE_HZ, beta=BETA, valid=s.valid)
     w = detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2, valid=s.valid)
-    q_seg_imu = calibrate_segments(q, w, facing="estimate", garment=garment)
+    q_seg_imu = calibrate_segments(q, w, facing="estimate", garment=garment).q_seg_imu
     q_pc = resample_rotations(s.t_s, joint_angles(q, q_seg_imu, garment), rigid_trial.t_s)
     err = geodesic_deg(q_pc, rigid_trial.q_parent_child)
     limit = 0.5 if which == "clean" else 3.0
@@ -111,7 +115,7 @@ def test_robust_segment_ignores_a_slipped_sensor(rigid_trial, garment):
     q_ei = true_q_earth_imu(rigid_trial)
     s = rigid_trial.samples
     w = window_on(detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2), rigid_trial.t_s)
-    q_seg_imu = calibrate_segments(q_ei, w, facing="north")
+    q_seg_imu = calibrate_segments(q_ei, w, facing="north").q_seg_imu
     first = segment_imus(garment)["LShoulder"][0]
     assert len(segment_imus(garment, "robust")["LShoulder"]) >= 3
     slipped = q_ei.copy()
