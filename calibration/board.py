@@ -35,15 +35,17 @@ class BoardGates:
     size_tolerance : accepted relative error of each outline side against the board's size.
     min_fill : fraction of the outline rectangle that must be covered by inlier pixels.
     erode_px : pixels eroded off the foreground mask (full-resolution pixels).
+    edge_jump_m : second difference of depth along a row or column that counts as an edge.
     min_pixels : smallest blob considered, in (strided) pixels.
     """
 
     ransac_threshold_m: float = 0.015
     max_rms_m: float = 0.010
     size_tolerance: float = 0.12
-    min_fill: float = 0.90
+    min_fill: float = 0.70
     erode_px: int = 3
     min_pixels: int = 150
+    edge_jump_m: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -54,7 +56,10 @@ class BoardDetection:
     center_cam : (3,) m, centre of the outline rectangle (on the plane).
     corners_cam : (4, 3) m, corners of a board of the known size around that centre, along the
         outline's axes (long side first; the 180° ambiguity of a rectangle is left as is).
+    centroid_cam : (3,) m, mean of the inliers (steadier than the outline from frame to frame,
+        but pulled by occlusions).
     outline_m : (2,) m, measured sides of the (eroded) outline, long side first.
+    size_error : (2,) relative error of the sides against the board, erosion accounted for.
     n_inliers : inlier pixels; rms_m : RMS residual of the inliers to the plane.
     fill : covered fraction of the outline rectangle.
     points_cam : (M, 3) float32, a random subset of the inliers, for refinement.
@@ -63,7 +68,9 @@ class BoardDetection:
     plane: Plane
     center_cam: np.ndarray
     corners_cam: np.ndarray
+    centroid_cam: np.ndarray
     outline_m: np.ndarray
+    size_error: np.ndarray
     n_inliers: int
     rms_m: float
     fill: float
@@ -71,7 +78,7 @@ class BoardDetection:
 
 
 @lru_cache(maxsize=8)
-def _rays(intrinsics: CameraIntrinsics, stride: int) -> np.ndarray:
+def cached_rays(intrinsics: CameraIntrinsics, stride: int) -> np.ndarray:
     # CameraIntrinsics.pixel_rays rebuilds the grid on every call (≈ 2 ms); frames reuse it.
     return np.ascontiguousarray(intrinsics.pixel_rays()[::stride, ::stride])
 
@@ -92,14 +99,21 @@ def detect_board(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, background
     bg = background if stride == 1 else BackgroundModel(background.depth_m[::stride, ::stride],
                                                         background.sigma_m[::stride, ::stride],
                                                         background.source, background.n_frames)
+    valid = z > 0
     fg = foreground_mask(z, bg).astype(np.uint8)
+    # Close single missing readings inside the board first (eroding around every dropout would
+    # punch holes), cut the mask at depth discontinuities (the board's edge in front of the
+    # person holding it), then erode: flying pixels sit on both kinds of edge.
+    fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    fg[_depth_edges(z, valid, gates.edge_jump_m)] = 0
     erode = max(1, int(round(gates.erode_px / stride)))
     fg = cv2.erode(fg, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * erode + 1, 2 * erode + 1)))
+    fg &= valid
     n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=4)
     order = [i for i in np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1 if stats[i, cv2.CC_STAT_AREA] >= gates.min_pixels]
     if not order:
         raise BoardNotFound("nothing in front of the background")
-    rays = _rays(intrinsics, stride)
+    rays = cached_rays(intrinsics, stride)
     reasons = []
     for label in order[:3]:
         try:
@@ -119,12 +133,13 @@ def _fit_blob(blob: np.ndarray, z: np.ndarray, rays: np.ndarray, intrinsics: Cam
     near = np.abs(plane.distance_m(points)) <= gates.ransac_threshold_m
     if near.sum() < gates.min_pixels:
         raise BoardNotFound("no plane in the largest foreground blob")
-    # Keep the largest 4-connected part of the plane's inliers: a coplanar patch elsewhere in
-    # the blob (an arm along the board) is not the board.
-    inlier_img = np.zeros(blob.shape, np.uint8)
-    inlier_img[rows[near], cols[near]] = 1
-    _, lab, st, _ = cv2.connectedComponentsWithStats(inlier_img, connectivity=4)
-    keep = lab[rows, cols] == (1 + int(np.argmax(st[1:, cv2.CC_STAT_AREA])))
+    keep = _main_part(rows, cols, near, blob.shape, erode)
+    rows, cols, points = rows[keep], cols[keep], points[keep]
+    plane, resid = robust_plane(points, plane)
+    # Second pass with a band from the refit's own noise: a curved surface touching the board
+    # (the holder's body behind its lower edge) leaves only a thin, detached strip.
+    band = np.clip(3.0 * 1.4826 * np.median(np.abs(resid)), 0.004, gates.ransac_threshold_m)
+    keep = _main_part(rows, cols, np.abs(resid) <= band, blob.shape, erode)
     rows, cols, points = rows[keep], cols[keep], points[keep]
     plane, resid = robust_plane(points, plane)
     rms = float(np.sqrt(np.mean(resid ** 2)))
@@ -138,14 +153,20 @@ def _fit_blob(blob: np.ndarray, z: np.ndarray, rays: np.ndarray, intrinsics: Cam
     on_plane = points - plane.distance_m(points)[:, None] * plane.normal
     uv = on_plane @ basis.T
     (cu, cv), (side_a, side_b), angle_deg = cv2.minAreaRect(uv.astype(np.float32))
-    # Erosion (plus half a pixel of sampling at each edge) shrinks the outline by about
-    # (erode + 0.5) strided pixels on every side; the footprint of a pixel is z / f / cos(incidence).
-    depth = float(np.median(points[:, 2]))
-    cos_incidence = abs(plane.normal @ (on_plane.mean(axis=0) / np.linalg.norm(on_plane.mean(axis=0))))
-    shrink = 2.0 * (erode + 0.5) * stride * depth / intrinsics.fx / max(cos_incidence, 0.3)
-    measured = np.array(sorted([side_a, side_b], reverse=True))
+    a = np.deg2rad(angle_deg)
+    axis_a = np.cos(a) * basis[0] + np.sin(a) * basis[1]
+    axis_b = np.cross(plane.normal, axis_a)
+    center = cu * basis[0] + cv * basis[1] + plane.offset_m * plane.normal
+    # The outline lies inside the board's edge by the erosion, the edge band and half a pixel
+    # of sampling on every side: (erode + 1.5) strided pixels, whose length on the board along
+    # each side is the pixel footprint there (perspective and incidence make it anisotropic).
+    margin_px = (erode + 1.5) * stride
+    shrink = np.array([2.0 * margin_px * _footprint_m(center, axis, intrinsics) for axis in (axis_a, axis_b)])
+    order = np.argsort([-side_a, -side_b])
+    measured = np.array([side_a, side_b])[order]
+    long_axis, short_axis = np.array([axis_a, axis_b])[order]
     expected = np.array(sorted(board_size_m, reverse=True))
-    rel = (measured + shrink) / expected - 1.0
+    rel = (measured + shrink[order]) / expected - 1.0
     if np.any(rel < -gates.size_tolerance):
         raise BoardNotFound(f"partial or occluded view: outline {measured[0]:.2f}×{measured[1]:.2f} m, "
                             f"board is {expected[0]:.2f}×{expected[1]:.2f} m")
@@ -153,11 +174,6 @@ def _fit_blob(blob: np.ndarray, z: np.ndarray, rays: np.ndarray, intrinsics: Cam
         raise BoardNotFound(f"too large for the board: outline {measured[0]:.2f}×{measured[1]:.2f} m, "
                             f"board is {expected[0]:.2f}×{expected[1]:.2f} m")
 
-    a = np.deg2rad(angle_deg)
-    axis_a = np.cos(a) * basis[0] + np.sin(a) * basis[1]
-    axis_b = np.cross(plane.normal, axis_a)
-    long_axis, short_axis = (axis_a, axis_b) if side_a >= side_b else (axis_b, axis_a)
-    center = cu * basis[0] + cv * basis[1] + plane.offset_m * plane.normal
     fill = _fill(center, long_axis, short_axis, measured, rows, cols, blob.shape, intrinsics, stride)
     if fill < gates.min_fill:
         raise BoardNotFound(f"occluded: inliers cover {fill:.0%} of the outline (< {gates.min_fill:.0%})")
@@ -166,7 +182,48 @@ def _fit_blob(blob: np.ndarray, z: np.ndarray, rays: np.ndarray, intrinsics: Cam
     corners = center + (signs[:, :1] * half[0]) * long_axis + (signs[:, 1:] * half[1]) * short_axis
     rng = np.random.default_rng(seed)
     subset = points if len(points) <= keep_points else points[rng.choice(len(points), keep_points, replace=False)]
-    return BoardDetection(plane, center, corners, measured, int(len(points)), rms, fill, subset.astype(np.float32))
+    return BoardDetection(plane, center, corners, points.mean(axis=0), measured, rel, int(len(points)), rms, fill,
+                          subset.astype(np.float32))
+
+
+def _main_part(rows: np.ndarray, cols: np.ndarray, selected: np.ndarray, shape: tuple[int, int],
+               open_px: int) -> np.ndarray:
+    """Mask (N,) of the selected pixels in the largest 4-connected part of their image after a
+    morphological opening of `open_px` (thin bridges to coplanar clutter are cut)."""
+    img = np.zeros(shape, np.uint8)
+    img[rows[selected], cols[selected]] = 1
+    k = 2 * open_px + 1
+    img = cv2.morphologyEx(img, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    n, lab, st, _ = cv2.connectedComponentsWithStats(img, connectivity=4)
+    if n < 2:
+        return np.zeros(len(rows), bool)
+    return selected & (lab[rows, cols] == 1 + int(np.argmax(st[1:, cv2.CC_STAT_AREA])))
+
+
+def _footprint_m(point_cam: np.ndarray, direction: np.ndarray, intrinsics: CameraIntrinsics) -> float:
+    """Length (m) along `direction` on a surface at point_cam that one image pixel spans."""
+    eps = 1e-3
+    uv = [(p[:2] / p[2]) * [intrinsics.fx, intrinsics.fy] for p in (point_cam, point_cam + eps * direction)]
+    return eps / max(float(np.linalg.norm(uv[1] - uv[0])), 1e-12)
+
+
+def _depth_edges(z: np.ndarray, valid: np.ndarray, jump_m: float) -> np.ndarray:
+    """(H, W) bool: pixels at a depth step, where the second difference of depth along a row
+    or a column exceeds jump_m (a tilted plane has a steady slope, so only steps count), and
+    both of their neighbours along it."""
+    edges = np.zeros(z.shape, bool)
+    for axis in (0, 1):
+        lo, mid, hi = (slice(None, -2), slice(1, -1), slice(2, None))
+        idx = [slice(None)] * 2
+        parts = []
+        for sl in (lo, mid, hi):
+            idx[axis] = sl
+            parts.append(tuple(idx))
+        step = (np.abs(z[parts[0]] - 2.0 * z[parts[1]] + z[parts[2]]) > jump_m)
+        step &= valid[parts[0]] & valid[parts[1]] & valid[parts[2]]
+        for part in parts:
+            edges[part] |= step
+    return edges
 
 
 def _fill(center: np.ndarray, long_axis: np.ndarray, short_axis: np.ndarray, sides_m: np.ndarray,

@@ -82,7 +82,7 @@ def check_pose_set(normals_a: np.ndarray, gates: PoseSetGates = PoseSetGates(), 
 
 
 def closed_form(planes_a: list[Plane], planes_b: list[Plane], centers_a: np.ndarray, centers_b: np.ndarray, *,
-                offset_sigma_m: float = 0.001, center_sigma_m: float = 0.01) -> np.ndarray:
+                offset_sigma_m: float = 0.001, center_sigma_m: float = 0.03) -> np.ndarray:
     """T_a_b (4, 4) from K ≥ 3 plane correspondences and outline centres (K, 3) in each frame."""
     normals_a = np.stack([p.normal for p in planes_a])
     normals_b = np.stack([p.normal for p in planes_b])

@@ -42,12 +42,13 @@ def oriented(normal: np.ndarray, offset_m: float) -> Plane:
 
 
 def depth_sigma_m(z_m: np.ndarray) -> np.ndarray:
-    """Relative axial depth noise (m) at depth z (m), used only to weight points.
+    """Axial depth noise σ (m) of a Kinect v2 at depth z (m), used only to weight points.
 
-    Nguyen, Izadi & Lovell (2012) measured σ_z = 0.0012 + 0.0019 (z − 0.4)² m for the Kinect;
-    the time-of-flight Kinect v2 also gets noisier with distance, and only ratios matter here.
+    Fankhauser et al., "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling",
+    ICAR 2015, indoor fit at normal incidence: σ_z = 1.5 − 0.5 z + 0.3 z² mm.
     """
-    return 0.0012 + 0.0019 * (np.asarray(z_m) - 0.4) ** 2
+    z = np.asarray(z_m)
+    return 1e-3 * (1.5 - 0.5 * z + 0.3 * z ** 2)
 
 
 def ransac_plane(points: np.ndarray, threshold_m: float, *, iterations: int = 200,

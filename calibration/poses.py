@@ -36,13 +36,16 @@ class StreamDetections:
 
 @dataclass(frozen=True)
 class StaticGates:
-    """A run is static while every frame stays within these of the run's first frames:
-    normal angle (deg), plane offset (m), outline centre (m); a gap in detections longer than
+    """A run is static while every frame stays within these of the run's first frame:
+    normal angle (deg), plane offset (m), inlier centroid (m).  The plane is the sharp test
+    (its frame-to-frame noise is ≈ 0.03° and ≈ 0.5 mm); the centroid, which moves by
+    centimetres as the eroded outline and the hands change, only catches a board slid in its
+    own plane.  A gap in detections longer than
     max_gap_s ends a run; runs shorter than min_frames are dropped."""
 
-    max_angle_deg: float = 0.3
-    max_offset_m: float = 0.004
-    max_center_m: float = 0.012
+    max_angle_deg: float = 0.15
+    max_offset_m: float = 0.003
+    max_center_m: float = 0.05
     max_gap_s: float = 0.12
     min_frames: int = 5
 
@@ -69,7 +72,7 @@ class BoardPose:
 
 def _deviation(det: BoardDetection, ref: BoardDetection) -> tuple[float, float, float]:
     angle = np.degrees(np.arccos(np.clip(det.plane.normal @ ref.plane.normal, -1.0, 1.0)))
-    return angle, abs(det.plane.offset_m - ref.plane.offset_m), float(np.linalg.norm(det.center_cam - ref.center_cam))
+    return angle, abs(det.plane.offset_m - ref.plane.offset_m), float(np.linalg.norm(det.centroid_cam - ref.centroid_cam))
 
 
 def _within(dev: tuple[float, float, float], gates: StaticGates, scale: float = 1.0) -> bool:

@@ -98,7 +98,7 @@ def test_refine_improves_a_perturbed_start_on_noisy_points():
     res = refine(T_start, s["pa"], s["pb"], planes_start)
     rot, trans = _errors(res.T_a_b, T)
     assert rot < 0.05 and trans < 0.001
-    assert res.rms_m == pytest.approx(0.003, rel=0.3)
+    assert 0.0005 < res.rms_m < 0.003  # noise-weighted residual (σ relative to 2 m)
 
 
 def test_degenerate_pose_sets_are_explained():

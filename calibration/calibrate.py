@@ -1,0 +1,207 @@
+"""Calibrate a session's depth cameras from its whiteboard recording, and write the result.
+
+`calibrate_session` reads ``calibration/board/<cam>/`` (and ``background/<cam>/`` when
+present), detects the board in every frame, pairs still poses across the unsynchronised
+streams, estimates every camera relative to the reference camera (the first), builds the world
+frame from the floor, and computes the quality report.  It writes nothing.
+`write_calibration` writes ``calibration.json`` and the reference backgrounds used by
+`calibration.drift` — only for a passing calibration, and never over a better one without
+``force``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from calibration.background import BackgroundModel, stream_background
+from calibration.board import BoardNotFound, detect_board
+from calibration.extrinsics import PoseSetGates, check_pose_set
+from calibration.poses import StreamDetections, pair_poses
+from calibration.quality import (QualityThresholds, coverage, estimate, floor_agreement, leave_one_out, pose_error,
+                                 summary_text, thresholds_dict, verdict)
+from calibration.world import FloorObservation, detect_floor, world_from_floor
+from gtcapture import atomic
+from gtcapture.errors import InputError
+from gtcapture.frames import apply_transform, invert_transform
+from gtcapture.layout import DepthStream, Session, extrinsics_to_json
+
+DEFAULT_BOARD_SIZE_M = (1.2, 0.9)
+MIN_FRAMES = 30  # one second at 30 Hz: fewer cannot hold the board still in several poses
+REFERENCE_DIR = Path("calibration") / "reference"
+
+
+class CalibrationFailed(InputError):
+    """The recording cannot be calibrated; the message says why and what to do."""
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """T_world_cam : {cam: (4, 4)}; qa : the report (calibration.json "qa"); backgrounds :
+    {cam: BackgroundModel} used (stored as references for drift checks)."""
+
+    T_world_cam: dict[str, np.ndarray]
+    qa: dict
+    backgrounds: dict[str, BackgroundModel]
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.qa["passed"])
+
+    @property
+    def summary(self) -> str:
+        return summary_text(self.qa)
+
+
+def session_background(session: Session, cam: str, recording: DepthStream) -> BackgroundModel:
+    """Empty-room frames when the session has them, else the recording's temporal median."""
+    bg = session.background(cam)
+    if (bg.path / "frames.csv").is_file() and len(bg.frames()):
+        return stream_background(bg, "empty-room")
+    return stream_background(recording, "temporal-median")
+
+
+def detect_stream(stream: DepthStream, camera: str, background: BackgroundModel, board_size_m, *,
+                  stride: int = 2, workers: int = 2, progress: Callable[[int], object] | None = None) -> StreamDetections:
+    """Board detections in every frame of a stream (decoding and detecting on `workers` threads)."""
+    table = stream.frames()
+
+    def one(i):
+        depth = stream.read_frame(int(i))
+        try:
+            return detect_board(depth, stream.intrinsics, background, board_size_m, stride=stride, seed=int(i))
+        except BoardNotFound as e:
+            return str(e)
+
+    frames, times, dets, rejected = [], [], [], Counter()
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for i, t, out in zip(table.frame, table.t_host_s, pool.map(one, table.frame)):
+            if progress is not None:
+                progress(1)
+            if isinstance(out, str):
+                rejected[_reason_kind(out)] += 1
+            else:
+                frames.append(int(i))
+                times.append(float(t))
+                dets.append(out)
+    return StreamDetections(camera, np.array(frames, dtype=np.int64), np.array(times), dets, len(table), dict(rejected))
+
+
+def _reason_kind(reason: str) -> str:
+    """The gate of a rejection, without its numbers (for counting)."""
+    return reason.split(":")[0]
+
+
+def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2,
+                      thresholds: QualityThresholds = QualityThresholds(), pose_gates: PoseSetGates = PoseSetGates(),
+                      progress: Callable[[int], object] | None = None) -> CalibrationResult:
+    """Calibrate every camera of the session from its board recording (see module docstring).
+
+    board_size_m : (width, height) m; default session.json "board_size_m" or 1.2 × 0.9.
+    Raises CalibrationFailed (or DegenerateCalibration) with advice when it cannot be done;
+    returns a result whose qa says pass or fail otherwise.
+    """
+    cams = session.camera_names
+    if len(cams) < 2:
+        raise CalibrationFailed(f"need two or more cameras to calibrate, the session has {cams}")
+    board_size_m = tuple(board_size_m or session.meta.get("board_size_m") or DEFAULT_BOARD_SIZE_M)
+    ref = cams[0]
+    streams, backgrounds, detections, floors, cam_qa = {}, {}, {}, {}, {}
+    for cam in cams:
+        stream = session.board(cam)
+        if not (stream.path / "frames.csv").is_file():
+            raise CalibrationFailed(f"no board recording for {cam}", source=str(stream.path))
+        table = stream.validate()
+        if len(table) < MIN_FRAMES:
+            raise CalibrationFailed(f"the board recording of {cam} has only {len(table)} frames (need ≥ {MIN_FRAMES}; "
+                                    "record about a second of stillness in each of ≥ 6 board poses)",
+                                    source=str(stream.path))
+        streams[cam] = stream
+        backgrounds[cam] = session_background(session, cam, stream)
+        detections[cam] = det = detect_stream(stream, cam, backgrounds[cam], board_size_m, stride=stride,
+                                              progress=progress)
+        if len(det.detections) == 0:
+            reasons = "; ".join(f"{n}× {r}" for r, n in sorted(det.rejected.items(), key=lambda kv: -kv[1])[:3])
+            raise CalibrationFailed(f"{cam} never saw the whole board in {det.n_frames} frames ({reasons}): check that "
+                                    "the camera is on and that the board is fully in its view", source=str(stream.path))
+        try:
+            floors[cam] = detect_floor(backgrounds[cam], stream.intrinsics)
+        except InputError as e:
+            floors[cam] = None
+            cam_qa.setdefault(cam, {})["floor_error"] = str(e)
+        cam_qa.setdefault(cam, {}).update({"frames": det.n_frames, "frames_with_board": len(det.detections),
+                                           "rejected": det.rejected, "background": backgrounds[cam].source})
+
+    T_ref_cam, pairs, all_poses = {ref: np.eye(4)}, {}, []
+    for cam in cams[1:]:
+        poses = pair_poses(detections[ref], detections[cam])
+        check_pose_set(np.stack([p.plane_a.normal for p in poses]) if poses else np.zeros((0, 3)), pose_gates, ref)
+        T_ref_cam[cam], rms = estimate(poses)
+        errors = [pose_error(T_ref_cam[cam], p) for p in poses]
+        pair = {"n_poses": len(poses), "refined_rms_mm": 1000.0 * rms,
+                "poses": [{"offset_mm": round(o, 3), "angle_deg": round(a, 4), "window_host_s": p.window_s.round(3).tolist(),
+                           "frames": [len(p.frames_a), len(p.frames_b)]} for (o, a), p in zip(errors, poses)],
+                "leave_one_out": leave_one_out(T_ref_cam[cam], poses)}
+        pairs[f"{ref}-{cam}"] = pair
+        all_poses.extend(poses)
+    if floors[ref] is None:
+        raise CalibrationFailed(f"no floor in {ref}'s view, so no world frame: {cam_qa[ref]['floor_error']}")
+    centers_ref = np.stack([p.center_a for p in all_poses])
+    T_world_cam, floor_ref = world_from_floor(T_ref_cam, {c: f for c, f in floors.items() if f is not None},
+                                              centers_ref, ref)
+    origin_ref = apply_transform(invert_transform(T_world_cam[ref]), np.zeros((1, 3)))[0]
+    for cam in cams:
+        cam_qa[cam]["height_m"] = float(T_world_cam[cam][1, 3])
+        if floors[cam] is not None:
+            cam_qa[cam]["floor_plane_cam"] = [*floors[cam].plane.normal.tolist(), floors[cam].plane.offset_m]
+            if cam != ref:
+                pairs[f"{ref}-{cam}"]["floor_agreement"] = floor_agreement(T_ref_cam[cam], floors[ref].plane,
+                                                                           floors[cam].plane, origin_ref)
+    failures = [f"{name}: {f}" for name, pair in pairs.items() for f in verdict(pair, thresholds)]
+    qa = {"passed": not failures, "failures": failures, "reference": ref, "board_size_m": list(board_size_m),
+          "stride": stride, "cameras": cam_qa, "pairs": pairs,
+          "coverage": coverage(apply_transform(T_world_cam[ref], centers_ref),
+                               np.stack([p.plane_a.normal for p in all_poses])),
+          "thresholds": thresholds_dict(thresholds),
+          "score_mm": max(p["leave_one_out"]["rms_offset_mm"] for p in pairs.values()),
+          "world_frame": "origin on the floor below the mean board centre, +y up, +z towards the cameras"}
+    return CalibrationResult(T_world_cam, qa, backgrounds)
+
+
+def write_calibration(session: Session, result: CalibrationResult, *, force: bool = False) -> Path:
+    """Write calibration.json and the reference backgrounds (calibration/reference/<cam>.png).
+
+    Refuses (CalibrationFailed) a failed calibration, and (FileExistsError) replacing a passed
+    calibration whose leave-one-out score is better, unless force.
+    """
+    if not result.passed:
+        raise CalibrationFailed("calibration failed its quality checks; nothing was written:\n  "
+                                + "\n  ".join(result.qa["failures"]))
+    path = session.calibration_path
+    if path.is_file() and not force:
+        try:
+            old_qa = json.loads(path.read_text(encoding="utf-8")).get("qa", {})
+        except json.JSONDecodeError:
+            old_qa = {}
+        if old_qa.get("passed") and float(old_qa.get("score_mm", np.inf)) < result.qa["score_mm"]:
+            raise FileExistsError(f"{path} holds a better calibration (leave-one-out {old_qa['score_mm']:.2f} mm vs "
+                                  f"{result.qa['score_mm']:.2f} mm now); use --force to replace it (e.g. after a "
+                                  "camera was moved)")
+    refs = {}
+    for cam, bg in result.backgrounds.items():
+        rel = REFERENCE_DIR / f"{cam}.png"
+        ok, png = cv2.imencode(".png", bg.to_depth_mm())
+        if not ok:
+            raise OSError(f"could not encode the reference background of {cam}")
+        atomic.write_bytes(session.path / rel, png.tobytes())
+        refs[cam] = rel.as_posix()
+    qa = dict(result.qa, reference_backgrounds=refs)
+    atomic.write_json(path, {"cameras": extrinsics_to_json(result.T_world_cam), "qa": qa})
+    return path
