@@ -201,8 +201,8 @@ class Bvh:
         """Build a Bvh from poses.
 
         names (J,), parents (J,) int (-1 root), offsets (J, 3) file units, end_sites
-        {joint index or name: (3,)}; root_position (F, 3) file units; R_local (F, J, 3, 3)
-        R_parent_joint; frame_time_s seconds.  Roots get the 6 channels
+        {joint index or name: (3,)}; root_position (F, 3) file units (F, roots, 3 if several);
+        R_local (F, J, 3, 3) R_parent_joint; frame_time_s seconds.  Roots get the 6 channels
         X/Y/Zposition + rotations in `euler_order`; other joints get the 3 rotations.
         """
         order = euler_order.upper()
@@ -220,11 +220,15 @@ class Bvh:
         if R_local.ndim != 4 or R_local.shape[1:] != (J, 3, 3):
             raise InputError(f"R_local must have shape (F, {J}, 3, 3), got {R_local.shape}")
         F = R_local.shape[0]
+        if not np.all(np.isfinite(R_local)) or not np.allclose(
+                np.swapaxes(R_local, -1, -2) @ R_local, np.eye(3), atol=1e-6) or np.any(np.linalg.det(R_local) < 0):
+            raise InputError("R_local must hold finite rotation matrices (orthonormal, det +1)")
         n_roots = int(np.sum(parents < 0))
-        root_position = root_position.reshape(F, n_roots, 3) if root_position.ndim == 2 and n_roots == 1 \
-            else root_position
+        if n_roots == 1 and root_position.shape == (F, 3):
+            root_position = root_position[:, None]
         if root_position.shape != (F, n_roots, 3):
-            raise InputError(f"root_position must have shape ({F}, 3), got {root_position.shape}")
+            raise InputError(f"root_position must have shape ({F}, 3) (or ({F}, roots, 3)), "
+                             f"got {root_position.shape}")
         with warnings.catch_warnings():
             # At gimbal lock scipy sets the third angle to 0; the rotation is still exact.
             warnings.filterwarnings("ignore", message="Gimbal lock detected")
@@ -314,10 +318,10 @@ class _Lines:
 
     def __init__(self, text: str, source: str):
         self.source = source
-        # splitlines handles LF, CRLF and lone CR line ends.
-        self.items = [(i + 1, s.strip()) for i, s in enumerate(text.splitlines()) if s.strip()]
+        raw = text.splitlines()  # handles LF, CRLF and lone CR line ends
+        self.items = [(i + 1, s.strip()) for i, s in enumerate(raw) if s.strip()]
         self.pos = 0
-        self.last_line = len(text.splitlines())
+        self.last_line = len(raw)
 
     def error(self, message: str, line: int | None = None) -> FormatError:
         return FormatError(message, source=self.source, line=line)

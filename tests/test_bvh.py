@@ -300,3 +300,16 @@ def test_cli_reports_a_broken_file(tmp_path, capsys):
     path.write_text(GOOD.replace("Frames: 1", "Frames: 2"))
     assert cli.main(["bvh", str(path)]) == 2
     assert f"{path}:" in capsys.readouterr().err
+
+
+def test_from_pose_validates_its_input():
+    names, parents, offsets = ("Hip", "Spine"), np.array([-1, 0]), np.zeros((2, 3))
+    R = np.broadcast_to(np.eye(3), (3, 2, 3, 3)).copy()
+    with pytest.raises(InputError, match="root_position"):
+        Bvh.from_pose(names, parents, offsets, {}, np.zeros((4, 3)), R, 0.01)
+    R[1, 1] *= 2.0
+    with pytest.raises(InputError, match="rotation"):
+        Bvh.from_pose(names, parents, offsets, {}, np.zeros((3, 3)), R, 0.01)
+    with pytest.raises(InputError, match="euler_order"):
+        Bvh.from_pose(names, parents, offsets, {}, np.zeros((3, 3)), np.eye(3)[None, None].repeat(3, 0).repeat(2, 1), 0.01,
+                      euler_order="XXY")
