@@ -101,5 +101,7 @@ def joint_angles_csv(t_s: np.ndarray, q_parent_child: np.ndarray) -> str:
         header += [f"{j.child}_q{c}" for c in "xyzw"] + [f"{j.child}_{a.lower()}_deg" for a in EULER_ORDER]
     table = np.concatenate([t_s[:, None], np.concatenate([q_parent_child, euler], axis=2).reshape(len(t_s), -1)], axis=1)
     buf = io.StringIO()
-    np.savetxt(buf, table, fmt="%.9g", delimiter=",", header=",".join(header), comments="")
+    # time with fixed nanosecond decimals (host clocks can be ~1e9 s); angles to 9 significant digits
+    np.savetxt(buf, table, fmt=["%.9f"] + ["%.9g"] * (table.shape[1] - 1), delimiter=",", header=",".join(header),
+               comments="")
     return buf.getvalue().replace("nan", "")

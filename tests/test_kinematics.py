@@ -171,3 +171,45 @@ def test_euler_and_resampling():
     out = resample_rotations(t, q_src, np.array([0.5, 2.25, 9.0]))
     np.testing.assert_allclose(Rotation.from_quat(out[:2, 0]).as_rotvec()[:, 2], [0.1, 0.45], atol=1e-12)
     assert np.isnan(out[2]).all()
+
+
+def test_fuse_cli_writes_orientations_and_joint_angles(rigid_trial, tmp_path):
+    from gtcapture.camera import CameraIntrinsics
+    from gtcapture.cli import main
+    from gtcapture.layout import Session
+
+    session = Session.create(tmp_path / "session", {"cam0": CameraIntrinsics(512, 424, 365.0, 365.0, 256.0, 212.0)})
+    trial = session.create_trial("t1")
+    s = rigid_trial.samples
+    offset_s = 1000.0  # the trial clock is the host clock, not the simulator's true time
+    s_host = type(s)(s.t_s + offset_s, s.acc_mps2, s.gyr_radps, s.mag_uT, s.valid, s.ir_t_s + offset_s, s.ir_mm,
+                     s.ir_valid)
+    s_host.save(trial.imu_path)
+    assert main(["fuse", str(trial.path), "--beta", str(BETA)]) == 0
+    with np.load(trial.wearable_dir / "orientations.npz") as z:
+        np.testing.assert_array_equal(z["t_s"], s_host.t_s)
+        assert z["q_earth_imu"].shape == s.acc_mps2.shape[:2] + (4,)
+        assert z["tpose_window_s"][0] >= offset_s and str(z["filter"]) == "madgwick"
+    import csv
+
+    with open(trial.wearable_dir / "joint_angles.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], np.array(rows[1:], dtype=float)
+    assert header[0] == "t_s" and len(header) == 1 + 12 * 7 and "LForearm_qw" in header and "LForearm_z_deg" in header
+    np.testing.assert_allclose(body[:, 0], s_host.t_s, rtol=0, atol=1e-9)
+    q_pc = np.stack([body[:, [header.index(f"{j}_q{c}") for c in "xyzw"]]
+                     for j in ("MiddleSpine", "Head", "LShoulder", "LForearm", "RShoulder", "RForearm", "LThigh",
+                               "LShin", "LFoot", "RThigh", "RShin", "RFoot")], axis=1)
+    err = geodesic_deg(resample_rotations(body[:, 0] - offset_s, q_pc, rigid_trial.t_s), rigid_trial.q_parent_child)
+    assert np.nanmean(err) < 3.0
+
+
+def test_fuse_cli_reports_missing_samples(tmp_path, capsys):
+    from gtcapture.camera import CameraIntrinsics
+    from gtcapture.cli import main
+    from gtcapture.layout import Session
+
+    session = Session.create(tmp_path / "s", {"cam0": CameraIntrinsics(512, 424, 365.0, 365.0, 256.0, 212.0)})
+    trial = session.create_trial("t1")
+    assert main(["fuse", str(trial.path)]) == 2
+    assert "imu.npz" in capsys.readouterr().err
