@@ -93,10 +93,11 @@ class SkeletonMap:
 
 
 def _mirror(left: dict[str, str], l2r) -> dict[str, str]:
+    """Complete a map given for the trunk and the left side with the right side."""
     out = dict(left)
     for k, v in left.items():
         if k.startswith("L") and k[1:] in _LIMBS + ("Foot", "Toe"):
-            out["R" + k[1:]] = l2r(v) if v is not None else None
+            out["R" + k[1:]] = l2r(v)
     return out
 
 
@@ -112,7 +113,7 @@ def _lr(pairs):
     return swap
 
 
-# CMU (amc2bvh, 31 joints): LowerBack sits on Hips; Neck (zero offset) sits on Spine1.
+# CMU, 31 joints (as in fairmotion's 01_01.bvh): LowerBack sits on Hips, Neck on Spine1.
 _CMU = SkeletonMap(
     "cmu",
     _mirror({
@@ -517,7 +518,9 @@ def landmark_errors_m(src: Bvh, result: RetargetResult, joint_map: SkeletonMap |
                       ) -> dict[str, np.ndarray]:
     """{body joint: (F,) metres} distance between retargeted body joints and the source joints
     at the same anatomical point (the map's landmarks), source scaled by result.source_unit_m."""
-    m = joint_map or SKELETON_MAPS[result.kind]
+    m = joint_map or SKELETON_MAPS.get(result.kind)
+    if m is None:
+        raise InputError(f"pass the SkeletonMap used for a {result.kind!r} joint map (with its landmarks)")
     res = _Resolved(src, m)
     pos_src, _ = forward_kinematics(src)
     pos_body, _ = forward_kinematics(result.to_bvh())
