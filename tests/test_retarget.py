@@ -153,3 +153,21 @@ def test_unknown_skeleton_is_refused():
     src = _real("format_examples/biovision_spec_example.bvh")
     with pytest.raises(InputError, match="joint_map"):
         detect_map(src)
+
+
+def test_a_custom_joint_map_retargets_renamed_joints(rng):
+    from gtcapture.bvh import BvhSkeleton
+
+    dims = BodyDimensions(1.75)
+    root, R_local = _smooth_motion(rng, F=10)
+    bvh = body_bvh(dims, root, R_local, 0.02)
+    sk = bvh.skeleton
+    renamed = Bvh(BvhSkeleton(tuple("ns:bone_" + n for n in sk.names), sk.parents, sk.offsets, sk.channels,
+                              sk.end_sites), bvh.frame_time_s, bvh.motion)
+    with pytest.raises(InputError, match="joint_map"):
+        retarget_to_body(renamed)
+    res = retarget_to_body(renamed, joint_map={j: "bone_" + j for j in JOINT_NAMES})
+    assert res.kind == "custom"
+    np.testing.assert_allclose(res.R_local, R_local, atol=1e-7)
+    with pytest.raises(InputError, match="SkeletonMap"):
+        landmark_errors_m(renamed, res)
