@@ -227,16 +227,30 @@ def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseM
     return np.where(drop, 0.0, z_noisy)
 
 
-# 1.4826 × MAD is the standard deviation of a Gaussian (robust to the few outliers a RANSAC
-# inlier band still holds, e.g. a cable on the floor).
-_MAD_TO_SIGMA = 1.4826
+# Outliers inside RANSAC's band (a cable on the floor, a flying pixel) are removed by clipping at
+# 3.5 σ, iterated; a median-absolute-deviation scale would collapse to 0 on the few discrete
+# levels of v1's quantised depth on a frontal plane.  Clipping a Gaussian at 3.5 σ lowers its
+# std by 0.3 %.
+_CLIP_SIGMAS = 3.5
+_CLIP_ITERATIONS = 10
+
+
+def _clipped_std(x: np.ndarray) -> float:
+    keep = np.ones(len(x), dtype=bool)
+    for _ in range(_CLIP_ITERATIONS):
+        centre, sigma = np.median(x[keep]), np.std(x[keep])
+        new = np.abs(x - centre) <= _CLIP_SIGMAS * sigma
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return float(np.std(x[keep]))
 
 
 @dataclass(frozen=True)
 class PlaneNoise:
     """Depth noise measured on a planar patch.
 
-    sigma_m : robust σ (1.4826 × MAD) of the depth residual z − z_plane along each pixel's ray.
+    sigma_m : σ of the depth residual z − z_plane along each pixel's ray, outliers clipped at 3.5 σ.
     plane_cam : (4,) n, d with n·p + d = 0 (n unit, towards the camera), least squares on inliers.
     z_m, theta_rad : (K,) depth and incidence angle of each inlier.
     n_points, inlier_fraction : size of the patch and RANSAC's share.
@@ -272,6 +286,6 @@ def measure_plane_noise(points_cam: np.ndarray, *, ransac_threshold_m: float = 0
     d = -n @ centre
     rays = p / p[:, 2:3]  # z = 1: the depth residual of a point is (n·p + d) / (n·ray)
     residual = (p @ n + d) / (rays @ n)
-    sigma = _MAD_TO_SIGMA * np.median(np.abs(residual - np.median(residual)))
+    sigma = _clipped_std(residual)
     theta = np.arccos(np.minimum(np.abs(rays @ n) / np.linalg.norm(rays, axis=1), 1.0))
-    return PlaneNoise(float(sigma), np.append(n, d), p[:, 2], theta, len(points_cam), len(p) / len(points_cam))
+    return PlaneNoise(sigma, np.append(n, d), p[:, 2], theta, len(points_cam), len(p) / len(points_cam))
