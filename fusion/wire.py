@@ -235,12 +235,13 @@ def decode_buffer(buf, offsets: np.ndarray, lengths: np.ndarray,
     rec = _SAMPLE_PREFIX_SIZE + 4 * (9 * hdr["n_imu"].astype(np.int64) + hdr["n_ir"].astype(np.int64))
     expected = HEADER_SIZE + hdr["n_samples"].astype(np.int64) * rec + CRC_SIZE
     status[sound] = STATUS_TRUNCATED
-    sized = sound & (expected == lengths)
-    view = memoryview(data)
-    for i in np.flatnonzero(sized):
-        o, n = int(offsets[i]), int(lengths[i])
-        crc_stored = int.from_bytes(view[o + n - CRC_SIZE:o + n], "little")
-        status[i] = STATUS_OK if zlib.crc32(view[o:o + n - CRC_SIZE]) == crc_stored else STATUS_CRC
+    sized = np.flatnonzero(sound & (expected == lengths))
+    if len(sized):
+        view = memoryview(data)
+        ends = (offsets[sized] + lengths[sized] - CRC_SIZE).tolist()
+        computed = np.array([zlib.crc32(view[o:e]) for o, e in zip(offsets[sized].tolist(), ends)], dtype=np.int64)
+        stored = data[np.add.outer(np.array(ends), np.arange(CRC_SIZE))].copy().view("<u4").reshape(-1)
+        status[sized] = np.where(computed == stored, STATUS_OK, STATUS_CRC)
     hdr[status == STATUS_MALFORMED] = np.zeros(1, dtype=HEADER_DTYPE)
     ok = np.flatnonzero(status == STATUS_OK)
     key = np.stack([hdr["cpu"][ok], hdr["n_imu"][ok], hdr["n_ir"][ok], hdr["layout_crc"][ok]], axis=1).astype(np.int64)
@@ -267,13 +268,17 @@ def _decode_samples(data, offsets, lengths, hdr, ok) -> dict[int, dict[str, np.n
     ok_idx = np.flatnonzero(ok)
     if not len(ok_idx):
         return {}
-    keys = np.stack([hdr["cpu"][ok_idx].astype(np.int64), hdr["n_imu"][ok_idx].astype(np.int64),
-                     hdr["n_ir"][ok_idx].astype(np.int64), hdr["n_samples"][ok_idx].astype(np.int64)], axis=1)
-    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
-    for g, (cpu, n_imu, n_ir, n_s) in enumerate(uniq):
-        members = ok_idx[inverse.reshape(-1) == g]
+    cpu_of = hdr["cpu"][ok_idx].astype(np.int64)
+    key = (cpu_of << 16) | hdr["n_samples"][ok_idx].astype(np.int64)
+    uniq, inverse = np.unique(key, return_inverse=True)
+    view = memoryview(data)
+    for g, k in enumerate(uniq.tolist()):
+        members = ok_idx[inverse == g]
+        cpu, n_s = k >> 16, k & 0xFFFF
+        n_imu, n_ir = int(hdr["n_imu"][members[0]]), int(hdr["n_ir"][members[0]])
         size = int(lengths[members[0]])
-        raw = data[offsets[members, None] + np.arange(size)]
+        # memcpy of each datagram into one contiguous block (C speed), then one structured view
+        raw = np.frombuffer(b"".join([view[o:o + size] for o in offsets[members].tolist()]), dtype=np.uint8)
         pk = raw.view(packet_dtype(int(n_imu), int(n_ir), int(n_s))).reshape(-1)
         s = pk["samples"]
         t = pk["header"]["t0_cpu_us"].astype(np.int64)[:, None] + s["t_rel_us"].astype(np.int64)
@@ -284,6 +289,9 @@ def _decode_samples(data, offsets, lengths, hdr, ok) -> dict[int, dict[str, np.n
         per_cpu.setdefault(int(cpu), []).append(part)
     out = {}
     for cpu, parts in per_cpu.items():
+        if len(parts) == 1:
+            out[cpu] = parts[0]
+            continue
         merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         order = np.argsort(merged["packet"], kind="stable")
         out[cpu] = {k: v[order] for k, v in merged.items()}
