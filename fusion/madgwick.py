@@ -179,106 +179,118 @@ def madgwick_reference(
 # ---------------------------------------------------------------------------------------------
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
+def _madgwick_step(n_imus, v, ax, ay, az, mx, my, mz, hmag, gx, gy, gz, q1, q2, q3, q4, b0, b1, b2,
+                   dt, beta, zeta, field_scale):  # pragma: no cover - compiled
+    """One update of every sensor, state and inputs as (I,) arrays (structure of arrays).
+
+    The loop body has no branches — "is there an accelerometer / magnetometer reading",
+    "is this sample valid" are 0/1 factors, and the normalisations are guarded by adding the
+    complement of the flag — so LLVM vectorises it across sensors; with every flag 1 the
+    arithmetic is exactly that of the report's expanded equations (25–34, 42–49).
+    v : 1.0 where the sample is valid (else the state is kept); hmag : 1.0 to use magnetometers.
+    """
+    for i in range(n_imus):
+        na = ax[i] * ax[i] + ay[i] * ay[i] + az[i] * az[i]
+        ha = 1.0 if na > 0.0 else 0.0
+        r = 1.0 / np.sqrt(na + (1.0 - ha))
+        axn, ayn, azn = ax[i] * r, ay[i] * r, az[i] * r
+        nm = mx[i] * mx[i] + my[i] * my[i] + mz[i] * mz[i]
+        hm = hmag * (1.0 if nm > 0.0 else 0.0)
+        r = 1.0 / np.sqrt(nm + (1.0 - hm))
+        mxn, myn, mzn = mx[i] * r, my[i] * r, mz[i] * r
+        a1, a2, a3, a4 = q1[i], q2[i], q3[i], q4[i]
+        # gravity part: f_g (eq. 25) and J_gᵀ f_g (eq. 26)
+        fg1 = 2.0 * (a2 * a4 - a1 * a3) - axn
+        fg2 = 2.0 * (a1 * a2 + a3 * a4) - ayn
+        fg3 = 2.0 * (0.5 - a2 * a2 - a3 * a3) - azn
+        s1 = -2.0 * a3 * fg1 + 2.0 * a2 * fg2
+        s2 = 2.0 * a4 * fg1 + 2.0 * a1 * fg2 - 4.0 * a2 * fg3
+        s3 = -2.0 * a1 * fg1 + 2.0 * a4 * fg2 - 4.0 * a3 * fg3
+        s4 = 2.0 * a2 * fg1 + 2.0 * a3 * fg2
+        # h = q ⊗ m ⊗ q* (eq. 45), b = (|h_xy|, 0, h_z) scaled (eq. 46); f_b, J_bᵀ f_b (eqs. 29–30)
+        hx = (1.0 - 2.0 * (a3 * a3 + a4 * a4)) * mxn + 2.0 * (a2 * a3 - a1 * a4) * myn + 2.0 * (a2 * a4 + a1 * a3) * mzn
+        hy = 2.0 * (a2 * a3 + a1 * a4) * mxn + (1.0 - 2.0 * (a2 * a2 + a4 * a4)) * myn + 2.0 * (a3 * a4 - a1 * a2) * mzn
+        hz = 2.0 * (a2 * a4 - a1 * a3) * mxn + 2.0 * (a3 * a4 + a1 * a2) * myn + (1.0 - 2.0 * (a2 * a2 + a3 * a3)) * mzn
+        bx = field_scale * np.sqrt(hx * hx + hy * hy)
+        bz = field_scale * hz
+        fb1 = 2.0 * bx * (0.5 - a3 * a3 - a4 * a4) + 2.0 * bz * (a2 * a4 - a1 * a3) - mxn
+        fb2 = 2.0 * bx * (a2 * a3 - a1 * a4) + 2.0 * bz * (a1 * a2 + a3 * a4) - myn
+        fb3 = 2.0 * bx * (a1 * a3 + a2 * a4) + 2.0 * bz * (0.5 - a2 * a2 - a3 * a3) - mzn
+        s1 += hm * (-2.0 * bz * a3 * fb1 + (-2.0 * bx * a4 + 2.0 * bz * a2) * fb2 + 2.0 * bx * a3 * fb3)
+        s2 += hm * (2.0 * bz * a4 * fb1 + (2.0 * bx * a3 + 2.0 * bz * a1) * fb2 + (2.0 * bx * a4 - 4.0 * bz * a2) * fb3)
+        s3 += hm * ((-4.0 * bx * a3 - 2.0 * bz * a1) * fb1 + (2.0 * bx * a2 + 2.0 * bz * a4) * fb2 + (2.0 * bx * a1 - 4.0 * bz * a3) * fb3)
+        s4 += hm * ((-4.0 * bx * a4 + 2.0 * bz * a2) * fb1 + (-2.0 * bx * a1 + 2.0 * bz * a3) * fb2 + 2.0 * bx * a2 * fb3)
+        ns = s1 * s1 + s2 * s2 + s3 * s3 + s4 * s4
+        r = ha / np.sqrt(ns + (1.0 if ns == 0.0 else 0.0))
+        s1 *= r
+        s2 *= r
+        s3 *= r
+        s4 *= r
+        # gyroscope bias drift (eqs. 47–48)
+        b0[i] += zeta * dt * 2.0 * (a1 * s2 - a2 * s1 - a3 * s4 + a4 * s3) * v[i]
+        b1[i] += zeta * dt * 2.0 * (a1 * s3 + a2 * s4 - a3 * s1 - a4 * s2) * v[i]
+        b2[i] += zeta * dt * 2.0 * (a1 * s4 - a2 * s3 + a3 * s2 - a4 * s1) * v[i]
+        wx, wy, wz = gx[i] - b0[i], gy[i] - b1[i], gz[i] - b2[i]
+        # q̇ = ½ q ⊗ (0, ω − ω_b) − β q̂̇_ε (eqs. 11, 43, 49); Euler step (eq. 42)
+        n1 = a1 + (0.5 * (-a2 * wx - a3 * wy - a4 * wz) - beta * s1) * dt
+        n2 = a2 + (0.5 * (a1 * wx + a3 * wz - a4 * wy) - beta * s2) * dt
+        n3 = a3 + (0.5 * (a1 * wy - a2 * wz + a4 * wx) - beta * s3) * dt
+        n4 = a4 + (0.5 * (a1 * wz + a2 * wy - a3 * wx) - beta * s4) * dt
+        r = 1.0 / np.sqrt(n1 * n1 + n2 * n2 + n3 * n3 + n4 * n4)
+        keep = 1.0 - v[i]
+        q1[i] = keep * a1 + v[i] * n1 * r
+        q2[i] = keep * a2 + v[i] * n2 * r
+        q3[i] = keep * a3 + v[i] * n3 * r
+        q4[i] = keep * a4 + v[i] * n4 * r
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _madgwick_kernel(acc, gyr, mag, valid, use_mag, q_init, dt, beta, zeta, field_scale, out):  # pragma: no cover - compiled
     """acc, gyr: (N, I, 3) float64; mag: (N, I, 3), read only if use_mag; valid: (N, I) bool;
     q_init: (I, 4) w,x,y,z NWU (NaN row = initialise from the first valid sample).
     Writes out (N, I, 4) = q_enu_imu x,y,z,w (the output conversion done here, once per
     sample, because scipy's on 2 M quaternions costs 20× the filter); NaN where a sample is not
-    valid or not finite.  The same update as `madgwick_reference`, with f and Jᵀf expanded
-    (eqs. 25–34)."""
+    valid or not finite.  Per sample: gather the sensors' readings into (I,) arrays, initialise
+    sensors seen for the first time, `_madgwick_step` all of them, scatter the result."""
     c45 = np.sqrt(0.5)  # q_enu_nwu = (cos 45°, 0, 0, sin 45°): +90° about z
     n_samples, n_imus = acc.shape[0], acc.shape[1]
-    q = q_init.copy()
-    bias = np.zeros((n_imus, 3))
-    started = np.zeros(n_imus, dtype=np.bool_)
-    for i in range(n_imus):
-        started[i] = not np.isnan(q[i, 0])
+    q1, q2, q3, q4 = q_init[:, 0].copy(), q_init[:, 1].copy(), q_init[:, 2].copy(), q_init[:, 3].copy()
+    b0, b1, b2 = np.zeros(n_imus), np.zeros(n_imus), np.zeros(n_imus)  # gyroscope bias ω_b
+    ax, ay, az = np.empty(n_imus), np.empty(n_imus), np.empty(n_imus)
+    mx, my, mz = np.zeros(n_imus), np.zeros(n_imus), np.zeros(n_imus)
+    gx, gy, gz = np.empty(n_imus), np.empty(n_imus), np.empty(n_imus)
+    v = np.empty(n_imus)
+    started = np.isfinite(q1)
+    qtmp = np.empty(4)
+    hmag = 1.0 if use_mag else 0.0
     for t in range(n_samples):
         for i in range(n_imus):
-            ax, ay, az = acc[t, i, 0], acc[t, i, 1], acc[t, i, 2]
+            ax[i], ay[i], az[i] = acc[t, i, 0], acc[t, i, 1], acc[t, i, 2]
+            gx[i], gy[i], gz[i] = gyr[t, i, 0], gyr[t, i, 1], gyr[t, i, 2]
             if use_mag:
-                mx, my, mz = mag[t, i, 0], mag[t, i, 1], mag[t, i, 2]
+                mx[i], my[i], mz[i] = mag[t, i, 0], mag[t, i, 1], mag[t, i, 2]
+            ok = valid[t, i] and np.isfinite(ax[i] + ay[i] + az[i] + gx[i] + gy[i] + gz[i] + mx[i] + my[i] + mz[i])
+            if ok and not started[i]:
+                if ax[i] != 0.0 or ay[i] != 0.0 or az[i] != 0.0:
+                    hm = use_mag and (mx[i] != 0.0 or my[i] != 0.0 or mz[i] != 0.0)
+                    _init_from_acc_mag(ax[i], ay[i], az[i], mx[i], my[i], mz[i], hm, qtmp)
+                    q1[i], q2[i], q3[i], q4[i] = qtmp[0], qtmp[1], qtmp[2], qtmp[3]
+                    started[i] = True
+                else:
+                    ok = False
+            v[i] = 1.0 if ok else 0.0
+            if not ok:  # neutral inputs keep the arithmetic finite; v = 0 discards the result
+                ax[i] = ay[i] = az[i] = gx[i] = gy[i] = gz[i] = mx[i] = my[i] = mz[i] = 0.0
+        _madgwick_step(n_imus, v, ax, ay, az, mx, my, mz, hmag, gx, gy, gz, q1, q2, q3, q4, b0, b1, b2,
+                       dt, beta, zeta, field_scale)
+        for i in range(n_imus):
+            if v[i] > 0.0:
+                out[t, i, 0] = c45 * (q2[i] - q3[i])
+                out[t, i, 1] = c45 * (q3[i] + q2[i])
+                out[t, i, 2] = c45 * (q4[i] + q1[i])
+                out[t, i, 3] = c45 * (q1[i] - q4[i])
             else:
-                mx = my = mz = 0.0
-            finite = np.isfinite(ax + ay + az + mx + my + mz + gyr[t, i, 0] + gyr[t, i, 1] + gyr[t, i, 2])
-            if not (valid[t, i] and finite):
-                for k in range(4):
-                    out[t, i, k] = np.nan
-                continue
-            have_acc = ax != 0.0 or ay != 0.0 or az != 0.0
-            have_mag = use_mag and (mx != 0.0 or my != 0.0 or mz != 0.0)
-            if not started[i]:
-                if not have_acc:
-                    for k in range(4):
-                        out[t, i, k] = np.nan
-                    continue
-                _init_from_acc_mag(ax, ay, az, mx, my, mz, have_mag, q[i])
-                started[i] = True
-            q1, q2, q3, q4 = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
-            s1 = s2 = s3 = s4 = 0.0
-            if have_acc:
-                r = 1.0 / np.sqrt(ax * ax + ay * ay + az * az)
-                ax *= r
-                ay *= r
-                az *= r
-                # gravity part: f_g (eq. 25) and J_gᵀ f_g (eq. 26)
-                fg1 = 2.0 * (q2 * q4 - q1 * q3) - ax
-                fg2 = 2.0 * (q1 * q2 + q3 * q4) - ay
-                fg3 = 2.0 * (0.5 - q2 * q2 - q3 * q3) - az
-                s1 = -2.0 * q3 * fg1 + 2.0 * q2 * fg2
-                s2 = 2.0 * q4 * fg1 + 2.0 * q1 * fg2 - 4.0 * q2 * fg3
-                s3 = -2.0 * q1 * fg1 + 2.0 * q4 * fg2 - 4.0 * q3 * fg3
-                s4 = 2.0 * q2 * fg1 + 2.0 * q3 * fg2
-                if have_mag:
-                    r = 1.0 / np.sqrt(mx * mx + my * my + mz * mz)
-                    mx *= r
-                    my *= r
-                    mz *= r
-                    # h = q ⊗ m ⊗ q* = R(q) m (eq. 45), b = (|h_xy|, 0, h_z) (eq. 46)
-                    hx = (1.0 - 2.0 * (q3 * q3 + q4 * q4)) * mx + 2.0 * (q2 * q3 - q1 * q4) * my + 2.0 * (q2 * q4 + q1 * q3) * mz
-                    hy = 2.0 * (q2 * q3 + q1 * q4) * mx + (1.0 - 2.0 * (q2 * q2 + q4 * q4)) * my + 2.0 * (q3 * q4 - q1 * q2) * mz
-                    hz = 2.0 * (q2 * q4 - q1 * q3) * mx + 2.0 * (q3 * q4 + q1 * q2) * my + (1.0 - 2.0 * (q2 * q2 + q3 * q3)) * mz
-                    bx = field_scale * np.sqrt(hx * hx + hy * hy)
-                    bz = field_scale * hz
-                    # magnetic part: f_b (eq. 29) and J_bᵀ f_b (eq. 30)
-                    fb1 = 2.0 * bx * (0.5 - q3 * q3 - q4 * q4) + 2.0 * bz * (q2 * q4 - q1 * q3) - mx
-                    fb2 = 2.0 * bx * (q2 * q3 - q1 * q4) + 2.0 * bz * (q1 * q2 + q3 * q4) - my
-                    fb3 = 2.0 * bx * (q1 * q3 + q2 * q4) + 2.0 * bz * (0.5 - q2 * q2 - q3 * q3) - mz
-                    s1 += -2.0 * bz * q3 * fb1 + (-2.0 * bx * q4 + 2.0 * bz * q2) * fb2 + 2.0 * bx * q3 * fb3
-                    s2 += 2.0 * bz * q4 * fb1 + (2.0 * bx * q3 + 2.0 * bz * q1) * fb2 + (2.0 * bx * q4 - 4.0 * bz * q2) * fb3
-                    s3 += (-4.0 * bx * q3 - 2.0 * bz * q1) * fb1 + (2.0 * bx * q2 + 2.0 * bz * q4) * fb2 + (2.0 * bx * q1 - 4.0 * bz * q3) * fb3
-                    s4 += (-4.0 * bx * q4 + 2.0 * bz * q2) * fb1 + (-2.0 * bx * q1 + 2.0 * bz * q3) * fb2 + 2.0 * bx * q2 * fb3
-                norm = np.sqrt(s1 * s1 + s2 * s2 + s3 * s3 + s4 * s4)
-                if norm > 0.0:
-                    r = 1.0 / norm
-                    s1 *= r
-                    s2 *= r
-                    s3 *= r
-                    s4 *= r
-                if zeta != 0.0:
-                    # ω_ε = 2 q* ⊗ q̂̇_ε, vector part (eq. 47); ω_b += ζ ω_ε Δt (eq. 48)
-                    bias[i, 0] += zeta * dt * 2.0 * (q1 * s2 - q2 * s1 - q3 * s4 + q4 * s3)
-                    bias[i, 1] += zeta * dt * 2.0 * (q1 * s3 + q2 * s4 - q3 * s1 - q4 * s2)
-                    bias[i, 2] += zeta * dt * 2.0 * (q1 * s4 - q2 * s3 + q3 * s2 - q4 * s1)
-            gx = gyr[t, i, 0] - bias[i, 0]
-            gy = gyr[t, i, 1] - bias[i, 1]
-            gz = gyr[t, i, 2] - bias[i, 2]
-            # q̇_ω = ½ q ⊗ (0, ω) (eq. 11) minus β q̂̇_ε (eq. 43), Euler step (eq. 42)
-            q1n = q1 + (0.5 * (-q2 * gx - q3 * gy - q4 * gz) - beta * s1) * dt
-            q2n = q2 + (0.5 * (q1 * gx + q3 * gz - q4 * gy) - beta * s2) * dt
-            q3n = q3 + (0.5 * (q1 * gy - q2 * gz + q4 * gx) - beta * s3) * dt
-            q4n = q4 + (0.5 * (q1 * gz + q2 * gy - q3 * gx) - beta * s4) * dt
-            r = 1.0 / np.sqrt(q1n * q1n + q2n * q2n + q3n * q3n + q4n * q4n)
-            q1n *= r
-            q2n *= r
-            q3n *= r
-            q4n *= r
-            q[i, 0], q[i, 1], q[i, 2], q[i, 3] = q1n, q2n, q3n, q4n
-            # q_enu_imu = q_enu_nwu ⊗ q_nwu_imu, stored x,y,z,w
-            out[t, i, 0] = c45 * (q2n - q3n)
-            out[t, i, 1] = c45 * (q3n + q2n)
-            out[t, i, 2] = c45 * (q4n + q1n)
-            out[t, i, 3] = c45 * (q1n - q4n)
+                out[t, i, 0] = out[t, i, 1] = out[t, i, 2] = out[t, i, 3] = np.nan
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
