@@ -8,7 +8,6 @@ covers any one pixel for a minority of the time, so the median is the room behin
 
 from __future__ import annotations
 
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -44,21 +43,27 @@ class BackgroundModel:
 
 def background_from_frames(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, source: str, *,
                            min_valid_fraction: float = 0.5) -> BackgroundModel:
-    """Median and MAD per pixel over frames (K, H, W) raw depth; pixels valid in fewer than
-    `min_valid_fraction` of the frames are unknown (0)."""
+    """Median and MAD per pixel of the valid readings of frames (K, H, W) raw depth (0 = no
+    reading); pixels valid in fewer than `min_valid_fraction` of the frames are unknown (0).
+
+    Computed by sorting along time (missing readings sort first) rather than with
+    `np.nanmedian`, which is ≈ 5× slower here and warns on every all-missing pixel.
+    """
     if depth_raw.ndim != 3 or len(depth_raw) == 0:
         raise InputError(f"need a stack of depth frames (K, H, W), got shape {depth_raw.shape}")
-    z = depth_raw.astype(np.float32) * np.float32(intrinsics.depth_scale_m)
-    z[z <= 0] = np.nan
-    valid_fraction = np.mean(np.isfinite(z), axis=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels are handled below
-        median = np.nanmedian(z, axis=0)
-        mad = np.nanmedian(np.abs(z - median), axis=0)
-    known = (valid_fraction >= min_valid_fraction) & np.isfinite(median)
-    depth_m = np.where(known, median, 0.0).astype(np.float32)
-    sigma_m = np.where(known, _MAD_TO_SIGMA * mad, 0.0).astype(np.float32)
-    return BackgroundModel(depth_m, sigma_m, source, int(len(depth_raw)))
+    k = len(depth_raw)
+    raw = np.sort(depth_raw, axis=0)
+    n_valid = np.count_nonzero(raw, axis=0)
+    known = n_valid >= max(1, int(np.ceil(min_valid_fraction * k)))
+    nv = np.maximum(n_valid, 1)
+    median = np.take_along_axis(raw, ((k - nv) + (nv - 1) // 2)[None], axis=0)[0].astype(np.float32)
+    dev = np.where(raw > 0, np.abs(raw.astype(np.float32) - median), np.inf)
+    dev.sort(axis=0)
+    mad = np.take_along_axis(dev, ((nv - 1) // 2)[None], axis=0)[0]
+    scale = np.float32(intrinsics.depth_scale_m)
+    depth_m = np.where(known, median * scale, 0.0).astype(np.float32)
+    sigma_m = np.where(known, _MAD_TO_SIGMA * mad * scale, 0.0).astype(np.float32)
+    return BackgroundModel(depth_m, sigma_m, source, int(k))
 
 
 def read_frames(stream: DepthStream, frames: np.ndarray, *, workers: int = 2) -> np.ndarray:
@@ -68,7 +73,7 @@ def read_frames(stream: DepthStream, frames: np.ndarray, *, workers: int = 2) ->
         return np.stack(list(pool.map(stream.read_frame, [int(i) for i in frames])))
 
 
-def stream_background(stream: DepthStream, source: str, *, max_frames: int = 60) -> BackgroundModel:
+def stream_background(stream: DepthStream, source: str, *, max_frames: int = 40) -> BackgroundModel:
     """Background model of a recorded stream from at most `max_frames` evenly spaced frames."""
     table = stream.frames()
     if len(table) == 0:

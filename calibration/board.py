@@ -116,19 +116,22 @@ def detect_board(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, background
     rays = cached_rays(intrinsics, stride)
     reasons = []
     for label in order[:3]:
+        x, y, w, h = stats[label, :4]
+        box = (slice(y, y + h), slice(x, x + w))
         try:
-            return _fit_blob(labels == label, z, rays, intrinsics, board_size_m, stride, erode, gates,
+            return _fit_blob(labels[box] == label, (y, x), z, rays, intrinsics, board_size_m, stride, erode, gates,
                              keep_points, seed)
         except BoardNotFound as e:
             reasons.append(str(e))
     raise BoardNotFound(reasons[0])
 
 
-def _fit_blob(blob: np.ndarray, z: np.ndarray, rays: np.ndarray, intrinsics: CameraIntrinsics,
-              board_size_m: tuple[float, float], stride: int, erode: int, gates: BoardGates,
-              keep_points: int, seed: int) -> BoardDetection:
+def _fit_blob(blob: np.ndarray, corner: tuple[int, int], z: np.ndarray, rays: np.ndarray,
+              intrinsics: CameraIntrinsics, board_size_m: tuple[float, float], stride: int, erode: int,
+              gates: BoardGates, keep_points: int, seed: int) -> BoardDetection:
+    """Fit one blob, given as a mask of its bounding box whose top-left pixel is `corner`."""
     rows, cols = np.nonzero(blob)
-    points = rays[rows, cols] * z[rows, cols, None].astype(np.float64)
+    points = rays[rows + corner[0], cols + corner[1]] * z[rows + corner[0], cols + corner[1], None].astype(np.float64)
     plane = ransac_plane(points, gates.ransac_threshold_m, seed=seed)
     near = np.abs(plane.distance_m(points)) <= gates.ransac_threshold_m
     if near.sum() < gates.min_pixels:
@@ -145,7 +148,8 @@ def _fit_blob(blob: np.ndarray, z: np.ndarray, rays: np.ndarray, intrinsics: Cam
     rms = float(np.sqrt(np.mean(resid ** 2)))
     if rms > gates.max_rms_m:
         raise BoardNotFound(f"not planar: RMS residual {rms * 1000:.1f} mm > {gates.max_rms_m * 1000:.0f} mm")
-    h, w = blob.shape
+    h, w = z.shape
+    rows, cols = rows + corner[0], cols + corner[1]
     if rows.min() == 0 or cols.min() == 0 or rows.max() == h - 1 or cols.max() == w - 1:
         raise BoardNotFound("board touches the image border (outline cut off)")
 
@@ -174,7 +178,7 @@ def _fit_blob(blob: np.ndarray, z: np.ndarray, rays: np.ndarray, intrinsics: Cam
         raise BoardNotFound(f"too large for the board: outline {measured[0]:.2f}×{measured[1]:.2f} m, "
                             f"board is {expected[0]:.2f}×{expected[1]:.2f} m")
 
-    fill = _fill(center, long_axis, short_axis, measured, rows, cols, blob.shape, intrinsics, stride)
+    fill = _fill(center, long_axis, short_axis, measured, rows, cols, z.shape, intrinsics, stride)
     if fill < gates.min_fill:
         raise BoardNotFound(f"occluded: inliers cover {fill:.0%} of the outline (< {gates.min_fill:.0%})")
     half = np.array(expected) / 2.0

@@ -31,7 +31,7 @@ from calibration.world import FloorObservation, detect_floor, world_from_floor
 from gtcapture import atomic
 from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform
-from gtcapture.layout import DepthStream, Session, extrinsics_to_json
+from gtcapture.layout import DepthFrames, DepthStream, Session, extrinsics_to_json
 
 DEFAULT_BOARD_SIZE_M = (1.2, 0.9)
 MIN_FRAMES = 30  # one second at 30 Hz: fewer cannot hold the board still in several poses
@@ -69,9 +69,13 @@ def session_background(session: Session, cam: str, recording: DepthStream) -> Ba
 
 
 def detect_stream(stream: DepthStream, camera: str, background: BackgroundModel, board_size_m, *,
-                  stride: int = 2, workers: int = 2, progress: Callable[[int], object] | None = None) -> StreamDetections:
-    """Board detections in every frame of a stream (decoding and detecting on `workers` threads)."""
+                  stride: int = 2, frame_step: int = 2, workers: int = 2,
+                  progress: Callable[[int], object] | None = None) -> StreamDetections:
+    """Board detections in every `frame_step`-th frame of a stream, every `stride`-th pixel
+    (decoding and detecting on `workers` threads).  At 30 Hz, neighbouring frames of a still
+    board repeat each other; every second frame halves the time and keeps ≥ 10 frames a pose."""
     table = stream.frames()
+    table = DepthFrames(table.frame[::frame_step], table.t_device_s[::frame_step], table.t_host_s[::frame_step])
 
     def one(i):
         depth = stream.read_frame(int(i))
@@ -99,12 +103,13 @@ def _reason_kind(reason: str) -> str:
     return reason.split(":")[0]
 
 
-def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2,
+def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, frame_step: int = 2,
                       thresholds: QualityThresholds = QualityThresholds(), pose_gates: PoseSetGates = PoseSetGates(),
                       progress: Callable[[int], object] | None = None) -> CalibrationResult:
     """Calibrate every camera of the session from its board recording (see module docstring).
 
     board_size_m : (width, height) m; default session.json "board_size_m" or 1.2 × 0.9.
+    stride : pixel step of the detector; frame_step : use every frame_step-th frame.
     Raises CalibrationFailed (or DegenerateCalibration) with advice when it cannot be done;
     returns a result whose qa says pass or fail otherwise.
     """
@@ -126,7 +131,7 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2,
         streams[cam] = stream
         backgrounds[cam] = session_background(session, cam, stream)
         detections[cam] = det = detect_stream(stream, cam, backgrounds[cam], board_size_m, stride=stride,
-                                              progress=progress)
+                                              frame_step=frame_step, progress=progress)
         if len(det.detections) == 0:
             reasons = "; ".join(f"{n}× {r}" for r, n in sorted(det.rejected.items(), key=lambda kv: -kv[1])[:3])
             raise CalibrationFailed(f"{cam} never saw the whole board in {det.n_frames} frames ({reasons}): check that "
@@ -166,7 +171,7 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2,
                                                                            floors[cam].plane, origin_ref)
     failures = [f"{name}: {f}" for name, pair in pairs.items() for f in verdict(pair, thresholds)]
     qa = {"passed": not failures, "failures": failures, "reference": ref, "board_size_m": list(board_size_m),
-          "stride": stride, "cameras": cam_qa, "pairs": pairs,
+          "stride": stride, "frame_step": frame_step, "cameras": cam_qa, "pairs": pairs,
           "coverage": coverage(apply_transform(T_world_cam[ref], centers_ref),
                                np.stack([p.plane_a.normal for p in all_poses])),
           "thresholds": thresholds_dict(thresholds),

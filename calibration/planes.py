@@ -75,7 +75,7 @@ def weighted_pca_plane(points: np.ndarray, weights: np.ndarray | None = None) ->
     return oriented(normal, normal @ centroid)
 
 
-def robust_plane(points: np.ndarray, initial: Plane, *, huber_m: float = 0.004, iterations: int = 4) -> tuple[Plane, np.ndarray]:
+def robust_plane(points: np.ndarray, initial: Plane, *, huber_m: float = 0.004, iterations: int = 3) -> tuple[Plane, np.ndarray]:
     """Refit a plane by iteratively reweighted weighted PCA (Huber weights on the residual,
     times 1/σ² of the depth noise model).  Returns the plane and the residuals (N,) m.
 
