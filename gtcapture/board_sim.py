@@ -97,6 +97,8 @@ def _sample_pose(k: int, cameras: dict[str, DepthCamera], rng: np.random.Generat
     centre = np.mean([c.T_world_cam[:3, 3] for c in cameras.values()], axis=0)
     view = _common_view_point(cameras)
     towards = np.array([centre[0] - view[0], 0.0, centre[2] - view[2]])
+    if np.linalg.norm(towards) < 1e-3:
+        raise InputError("the cameras surround their common view point: no side to hold the board towards")
     towards /= np.linalg.norm(towards)
     side = np.cross([0.0, 1.0, 0.0], towards)
     yaw_sign, pitch_sign = (1.0 if k % 2 == 0 else -1.0), (1.0 if (k // 2) % 2 == 0 else -1.0)

@@ -187,11 +187,11 @@ def depth_edges(z_m: np.ndarray, *, jump_m: float = 0.05) -> np.ndarray:
     z_m : (H, W) float metres, NaN = nothing hit.
     """
     z = np.where(np.isfinite(z_m), z_m, np.inf)
-    padded = np.pad(z, 1, mode="edge")
-    h, w = z.shape
-    neighbours = np.stack([padded[0:h, 1:w + 1], padded[2:h + 2, 1:w + 1],
-                           padded[1:h + 1, 0:w], padded[1:h + 1, 2:w + 2]])
-    far = neighbours.max(axis=0)
+    far = z.copy()
+    np.maximum(far[1:], z[:-1], out=far[1:])
+    np.maximum(far[:-1], z[1:], out=far[:-1])
+    np.maximum(far[:, 1:], z[:, :-1], out=far[:, 1:])
+    np.maximum(far[:, :-1], z[:, 1:], out=far[:, :-1])
     with np.errstate(invalid="ignore"):  # inf − inf where nothing is hit: not an edge anyway
         is_edge = np.isfinite(z) & (far - z > jump_m)
     return np.where(is_edge, far, np.nan)
@@ -207,24 +207,27 @@ def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseM
     Order: flying pixels at edges, Gaussian axial noise, quantisation (v1 disparity), dropouts
     (range, grazing angle, random, edges), rounding to the 1 mm output step.
     """
-    z = np.asarray(z_m, dtype=np.float64)
-    theta = np.nan_to_num(np.asarray(theta_rad, dtype=np.float64), nan=HALF_PI)
-    hit = np.isfinite(z)
-    z = np.where(hit, z, 0.0)
-    edge = np.zeros(z.shape, dtype=bool)
+    z_m = np.asarray(z_m, dtype=np.float64)
+    hit = np.flatnonzero(np.isfinite(z_m))
+    z = z_m.reshape(-1)[hit]  # a copy: only pixels that see something get noise
+    theta = np.nan_to_num(np.asarray(theta_rad, dtype=np.float64).reshape(-1)[hit], nan=HALF_PI)
+    edge_drop = np.zeros(0, dtype=np.int64)
     if behind_edge_m is not None:
-        edge = np.isfinite(behind_edge_m) | (np.isinf(behind_edge_m) & hit)
-        mixable = np.isfinite(behind_edge_m) & (rng.random(z.shape) < model.flying_pixel_prob)
-        mix = rng.random(z.shape)
-        z = np.where(mixable, z + mix * (np.nan_to_num(behind_edge_m, posinf=0.0) - z), z)
-    z_noisy = z + rng.standard_normal(z.shape) * gaussian_sigma_m(model, np.maximum(z, 1e-3), theta)
+        behind = np.asarray(behind_edge_m, dtype=np.float64).reshape(-1)[hit]
+        edge = np.flatnonzero(~np.isnan(behind))
+        fly = edge[np.isfinite(behind[edge]) & (rng.random(len(edge)) < model.flying_pixel_prob)]
+        z[fly] += rng.random(len(fly)) * (behind[fly] - z[fly])
+        edge_drop = edge[rng.random(len(edge)) < model.edge_dropout_prob]
+    z_noisy = z + rng.standard_normal(len(z)) * gaussian_sigma_m(model, z, theta)
     if model.disparity_quantised:
         z_noisy = v1_depth_from_disparity(np.rint(v1_disparity_from_depth(np.maximum(z_noisy, 1e-3))))
-    drop = rng.random(z.shape) < dropout_probability(model, z_noisy, theta)
-    drop |= edge & (rng.random(z.shape) < model.edge_dropout_prob)
-    drop |= ~hit
+    drop = rng.random(len(z)) < dropout_probability(model, z_noisy, theta)
+    drop[edge_drop] = True
     z_noisy = np.round(z_noisy / OUTPUT_STEP_M) * OUTPUT_STEP_M
-    return np.where(drop, 0.0, z_noisy)
+    z_noisy[drop] = 0.0
+    out = np.zeros(z_m.size)
+    out[hit] = z_noisy
+    return out.reshape(z_m.shape)
 
 
 # Outliers inside RANSAC's band (a cable on the floor, a flying pixel) are removed by clipping at
