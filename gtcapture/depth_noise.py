@@ -125,7 +125,7 @@ def nguyen_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
 def fankhauser_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
     """Kinect v2 axial σ_z (m) at depth z (m) and incidence θ (rad), Fankhauser et al. 2015."""
     z = np.asarray(z_m, dtype=np.float64)
-    sigma_mm = 1.5 - 0.5 * z + 0.3 * z ** 2 + 0.1 * z ** 1.5 * _angle_ratio(np.asarray(theta_rad)) ** 2
+    sigma_mm = 1.5 - 0.5 * z + 0.3 * z * z + 0.1 * z * np.sqrt(z) * _angle_ratio(np.asarray(theta_rad)) ** 2
     return sigma_mm * 1e-3
 
 
@@ -180,9 +180,16 @@ def dropout_probability(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.n
     return np.where(out_of_range, 1.0, p)
 
 
-def depth_edges(z_m: np.ndarray, *, jump_m: float = 0.05) -> np.ndarray:
+# A depth edge: a 4-neighbour farther by more than max(3 cm, 2 % of the depth).  The relative
+# part keeps a floor seen at a grazing angle (≈ 1 % depth change per pixel row) from counting.
+EDGE_JUMP_MIN_M = 0.03
+EDGE_JUMP_REL = 0.02
+
+
+def depth_edges(z_m: np.ndarray, *, jump_min_m: float = EDGE_JUMP_MIN_M, jump_rel: float = EDGE_JUMP_REL) -> np.ndarray:
     """Depth behind each edge pixel: (H, W) float64, the largest 4-neighbour depth exceeding
-    the pixel's by more than `jump_m` (inf where the neighbour is empty), NaN elsewhere.
+    the pixel's by more than max(jump_min_m, jump_rel·z) (inf where the neighbour is empty),
+    NaN elsewhere.
 
     z_m : (H, W) float metres, NaN = nothing hit.
     """
@@ -193,7 +200,7 @@ def depth_edges(z_m: np.ndarray, *, jump_m: float = 0.05) -> np.ndarray:
     np.maximum(far[:, 1:], z[:, :-1], out=far[:, 1:])
     np.maximum(far[:, :-1], z[:, 1:], out=far[:, :-1])
     with np.errstate(invalid="ignore"):  # inf − inf where nothing is hit: not an edge anyway
-        is_edge = np.isfinite(z) & (far - z > jump_m)
+        is_edge = np.isfinite(z) & (far - z > np.maximum(jump_min_m, jump_rel * z))
     return np.where(is_edge, far, np.nan)
 
 
@@ -210,18 +217,21 @@ def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseM
     z_m = np.asarray(z_m, dtype=np.float64)
     hit = np.flatnonzero(np.isfinite(z_m))
     z = z_m.reshape(-1)[hit]  # a copy: only pixels that see something get noise
-    theta = np.nan_to_num(np.asarray(theta_rad, dtype=np.float64).reshape(-1)[hit], nan=HALF_PI)
+    theta = np.asarray(theta_rad, dtype=np.float64).reshape(-1)[hit]
+    theta[np.isnan(theta)] = HALF_PI
     edge_drop = np.zeros(0, dtype=np.int64)
     if behind_edge_m is not None:
         behind = np.asarray(behind_edge_m, dtype=np.float64).reshape(-1)[hit]
         edge = np.flatnonzero(~np.isnan(behind))
-        fly = edge[np.isfinite(behind[edge]) & (rng.random(len(edge)) < model.flying_pixel_prob)]
+        with np.errstate(invalid="ignore"):
+            farther = np.isfinite(behind[edge]) & (behind[edge] > z[edge])
+        fly = edge[farther & (rng.random(len(edge)) < model.flying_pixel_prob)]
         z[fly] += rng.random(len(fly)) * (behind[fly] - z[fly])
         edge_drop = edge[rng.random(len(edge)) < model.edge_dropout_prob]
-    z_noisy = z + rng.standard_normal(len(z)) * gaussian_sigma_m(model, z, theta)
+    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * gaussian_sigma_m(model, z, theta)
     if model.disparity_quantised:
         z_noisy = v1_depth_from_disparity(np.rint(v1_disparity_from_depth(np.maximum(z_noisy, 1e-3))))
-    drop = rng.random(len(z)) < dropout_probability(model, z_noisy, theta)
+    drop = rng.random(len(z), dtype=np.float32) < dropout_probability(model, z_noisy, theta)
     drop[edge_drop] = True
     z_noisy = np.round(z_noisy / OUTPUT_STEP_M) * OUTPUT_STEP_M
     z_noisy[drop] = 0.0

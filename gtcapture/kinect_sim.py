@@ -242,7 +242,8 @@ class DepthCamera:
         self.noise: DepthNoiseModel = noise_model(model)
         self.static_world = studio_scene() if static_world is None else list(static_world)
         self._dirs_cam = intrinsics.pixel_rays().reshape(-1, 3)  # (H·W, 3), z = 1
-        d_world = self._dirs_cam @ self.T_world_cam[:3, :3].T
+        self._rays_all = self._rays(self._dirs_cam)  # (H·W, 6) float32, origin + world direction
+        d_world = self._rays_all[:, 3:].astype(np.float64)
         self._unit_world = d_world / np.linalg.norm(d_world, axis=1, keepdims=True)
         self._static_cache: tuple[_Scene, np.ndarray, np.ndarray] | None = None
 
@@ -252,14 +253,17 @@ class DepthCamera:
         return self.intrinsics.height, self.intrinsics.width
 
     def _rays(self, dirs_cam: np.ndarray) -> np.ndarray:
-        R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
-        return np.hstack([np.broadcast_to(t, dirs_cam.shape), dirs_cam @ R.T]).astype(np.float32)
+        """(N, 6) float32 open3d rays (world origin, world direction) for camera directions (N, 3)."""
+        rays = np.empty((len(dirs_cam), 6), dtype=np.float32)
+        rays[:, :3] = self.T_world_cam[:3, 3]
+        rays[:, 3:] = dirs_cam @ self.T_world_cam[:3, :3].T
+        return rays
 
     def _static(self) -> tuple[_Scene, np.ndarray, np.ndarray]:
         """The static scene, its depth (H·W,) m (inf = miss) and incidence (H·W,) rad, cached."""
         if self._static_cache is None:
             scene = _Scene(self.static_world)
-            t, n = scene.cast(self._rays(self._dirs_cam))
+            t, n = scene.cast(self._rays_all)
             self._static_cache = (scene, t, self._incidence_rad(self._unit_world, n))
         return self._static_cache
 
@@ -301,7 +305,7 @@ class DepthCamera:
             dyn = _Scene(list(meshes_world))
             roi = self._roi(dyn.vertices)
             if len(roi):
-                t_dyn, n_dyn = dyn.cast(self._rays(self._dirs_cam[roi]))
+                t_dyn, n_dyn = dyn.cast(self._rays_all[roi])
                 closer = np.flatnonzero(t_dyn < t[roi])
                 t[roi[closer]] = t_dyn[closer]
                 theta[roi[closer]] = self._incidence_rad(self._unit_world[roi[closer]], n_dyn[closer])
@@ -346,7 +350,8 @@ class DepthCamera:
             t[band] = t_band
             theta[band] = self._incidence_rad(unit @ self.T_world_cam[:3, :3].T, n_band)
             z = np.where(np.isfinite(t), t, np.nan)
-            behind = depth_edges(z.reshape(h, w)).reshape(-1)
+            # Keep the edges found before the jitter: a pixel that now sees the background has
+            # z ≈ its "behind" depth, and apply_depth_noise mixes only towards a farther depth.
         if self.noise.projector_baseline_m > 0:
             z = np.where(self._in_projector_shadow(z, scenes), np.nan, z)
         return apply_depth_noise(z.reshape(h, w), theta.reshape(h, w), self.noise, rng,
