@@ -50,7 +50,8 @@ class Part:
 _LEFT_PARTS = (
     Part("upper_arm", "LShoulder", "LForearm", (0.030, 0.028, 0.023), 1.0, "LShoulder", "jacket"),
     Part("forearm", "LForearm", "LHand", (0.023, 0.021, 0.016), 0.85, "LForearm", "jacket"),
-    Part("hand", "LHand", "LHand:end", (0.022, 0.025, 0.016), 0.45, "LHand", "gloves"),
+    Part("hand", "LHand", "LHand:end", (0.022, 0.025, 0.016), 0.45, "LHand", "gloves",
+         shift_end=(-0.014, 0.0, 0.0)),  # the cap closes at the fingertips
     Part("thigh", "LThigh", "LShin", (0.052, 0.045, 0.032), 1.0, "LThigh", "pants"),
     Part("shin", "LShin", "LFoot", (0.031, 0.034, 0.020), 1.0, "LShin", "pants"),
     Part("foot", "LFoot", "LToe:end", (0.022, 0.022, 0.014), 0.55, "LFoot", "shoes",
@@ -61,7 +62,8 @@ _MID_PARTS = (
     Part("abdomen", "LowerSpine", "Chest", (0.085, 0.083, 0.088), 0.66, "MiddleSpine", "jacket"),
     Part("chest", "Chest", "Neck", (0.092, 0.094, 0.070), 0.62, "Chest", "jacket", shift_end=(0.0, -0.01, 0.0)),
     Part("neck", "Neck", "Head", (0.034, 0.031, 0.033), 1.0, "Neck", "none"),
-    Part("head", "Head", "Head:end", (0.045, 0.056, 0.042), 1.2, "Head", "hat", shift_start=(0.0, -0.025, 0.0)),
+    Part("head", "Head", "Head:end", (0.045, 0.056, 0.042), 1.2, "Head", "hat", shift_start=(0.0, -0.025, 0.0),
+         shift_end=(0.0, -0.044, 0.0)),  # the cap closes at the crown
 )
 
 

@@ -139,27 +139,27 @@ class DisplacementModel:
     """
 
     segment_gain: dict[str, float] = field(default_factory=lambda: {
-        "Head": 0.05, "MiddleSpine": 0.3, "Hip": 0.25,
+        "Head": 0.1, "MiddleSpine": 0.3, "Hip": 0.3,
         "LShoulder": 1.0, "RShoulder": 1.0, "LForearm": 1.0, "RForearm": 1.0, "LHand": 0.4, "RHand": 0.4,
-        "LThigh": 0.4, "RThigh": 0.4, "LShin": 0.4, "RShin": 0.4, "LFoot": 0.15, "RFoot": 0.15,
+        "LThigh": 0.5, "RThigh": 0.5, "LShin": 0.5, "RShin": 0.5, "LFoot": 0.25, "RFoot": 0.25,
     })
     play_twist_deg: float = 15.0
-    play_tilt_deg: float = 6.0
-    drift_twist: float = 5.0
-    drift_tilt: float = 2.0
+    play_tilt_deg: float = 8.0
+    drift_twist: float = 8.0
+    drift_tilt: float = 3.5
     drift_slide_m: float = 0.004
-    drift_tau_s: float = 20.0
-    drive_rest: float = 0.1
-    drive_exponent: float = 0.6
-    drive_cap: float = 6.0
+    drift_tau_s: float = 10.0
+    drive_rest: float = 0.3
+    drive_exponent: float = 0.7
+    drive_cap: float = 2.0
     drive_ref_dps: float = 90.0
     slip_rate_hz: float = 0.3
-    slip_threshold: float = 1.0
+    slip_threshold: float = 1.2
     slip_twist_deg: float = 12.0
     slip_tilt_deg: float = 4.0
     slip_smooth_s: float = 0.08
     correlation_length_m: float = 0.15
-    coupling: float = 0.5
+    coupling: float = 1.0
     coupling_length_m: float = 0.5
 
 

@@ -23,6 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-depth", action="store_true",
                    help="skip rendering depth (no board, background or trial depth): fast IMU-only sessions")
+    p.add_argument("--workers", type=int, default=2, help="processes rendering depth, one camera each (default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -32,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = SimulationConfig(motion=args.motion, seconds=args.seconds, speed=args.speed, trials=args.trials,
                               kinect=args.kinect, seed=args.seed, depth=not args.no_depth,
-                              repetitions=args.repetitions)
+                              repetitions=args.repetitions, workers=args.workers)
     session = simulate_session(args.out, config, progress=not args.quiet)
     print(f"wrote {session.path} ({len(session.trial_ids())} trials: {', '.join(session.trial_ids())})")
     return 0

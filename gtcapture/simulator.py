@@ -23,6 +23,9 @@ truth of a trial does not depend on whether depth is rendered.
 from __future__ import annotations
 
 import json
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -52,6 +55,7 @@ class SimulationConfig:
     kinect : "v2" or "v1".  seed : the session's seed.  depth : render the Kinect streams
     (False = skip board, background and trial depth: fast runs for tests and fusion work).
     repetitions : per trial (None = as many as fit in `seconds`, else 3).
+    workers : processes rendering the trial depth (one camera each); 1 = in this process.
     """
 
     motion: str = "upper-arms"
@@ -64,6 +68,7 @@ class SimulationConfig:
     repetitions: int | None = None
     board_poses: int = 24
     background_frames: int = 10
+    workers: int = 2
     displacement: DisplacementModel = field(default_factory=DisplacementModel)
 
     def validate(self) -> None:
@@ -138,6 +143,40 @@ def write_truth(trial_truth_dir: Path, motion: Motion, truth: GarmentTruth) -> N
                      segment_names=np.array(SEGMENTS))
 
 
+def _render_camera(stream, intrinsics, T_world_cam, model, clock, motion: Motion, surface: BodySurface,
+                   rng: np.random.Generator, host_offset_s: float, progress=None) -> dict:
+    """Render one camera's depth stream of a trial (runs in a worker process or inline)."""
+    from gtcapture.kinect_sim import DepthCamera, record_stream
+
+    def scene_at(t_s: float):
+        root, R_local = motion.pose(np.array([t_s]))
+        p, R = body_pose_world(motion.dims, root, R_local)
+        return [surface.posed(p[0], R[0])]
+
+    return record_stream(stream, DepthCamera(intrinsics, T_world_cam, model), clock, scene_at, motion.duration_s,
+                         rng, host_offset_s, progress=progress)
+
+
+def _render_trial(trial, cameras: dict, model: str, clocks: dict, motion: Motion, surface: BodySurface,
+                  rngs: dict, host_offset_s: float, workers: int, bar) -> dict:
+    """Both cameras of a trial, in parallel processes when workers > 1 (progress: PNGs on disk)."""
+    args = {cam: (trial.kinect(cam), dc.intrinsics, dc.T_world_cam, model, clocks[cam], motion, surface, rngs[cam],
+                  host_offset_s) for cam, dc in cameras.items()}
+    if workers <= 1:
+        return {cam: _render_camera(*a, progress=bar.update) for cam, a in args.items()}
+    with ProcessPoolExecutor(max_workers=min(workers, len(cameras)),
+                             mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {cam: pool.submit(_render_camera, *a) for cam, a in args.items()}
+        done = 0
+        while not all(f.done() for f in futures.values()):
+            time.sleep(0.5)
+            n = sum(len(list(trial.kinect(cam).depth_dir.glob("*.png"))) for cam in cameras
+                    if trial.kinect(cam).depth_dir.is_dir())
+            bar.update(n - done)
+            done = n
+        return {cam: f.result() for cam, f in futures.items()}
+
+
 def simulate_session(out: str | Path, config: SimulationConfig, *, progress: bool = True) -> Session:
     """Write a whole simulated session to `out` (a new directory); returns the Session."""
     from gtcapture.board_sim import simulate_background, simulate_board_recording
@@ -175,10 +214,12 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
     if config.depth:
         rng_board = np.random.default_rng(s_board)
         bar.set_description("board")
+        t0 = time.perf_counter()
         board = simulate_board_recording(session, cameras, rng_board, n_poses=config.board_poses,
                                          clocks=clocks_at(timeline_s), host_offset_s=host_offset0_s + timeline_s,
                                          progress=bar.update)
-        session_truth["recordings"]["board"] = {"t_start_s": timeline_s, "duration_s": board["duration_s"]}
+        session_truth["recordings"]["board"] = {"t_start_s": timeline_s, "duration_s": board["duration_s"],
+                                                "wall_time_s": time.perf_counter() - t0}
         timeline_s += board["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
         bar.set_description("background")
         simulate_background(session, cameras, rng_board, n_frames=config.background_frames,
@@ -191,9 +232,12 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
         r_motion, r_garment, r_packets, r_render = (np.random.default_rng(s) for s in s_trial.spawn(4))
         trial_id = f"{motion_name}-{i + 1:02d}"
         bar.set_description(f"{trial_id} motion+IMU")
+        t0 = time.perf_counter()
+        timing = {}
         motion = make_motion(config, subject.dims, r_motion)
         truth = simulate_garment(motion, garment, r_garment, displacement=config.displacement,
                                  truth_rate_hz=TRUTH_RATE_HZ, ir_distance=ir)
+        timing["motion_imu"] = time.perf_counter() - t0
         host_offset_s = host_offset0_s + timeline_s
         rates = dict(garment.rates_hz, kinect=30.0, truth=TRUTH_RATE_HZ)
         trial = session.create_trial(trial_id, subject=subject.name, motion=motion_name, repetition=i + 1,
@@ -202,28 +246,25 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
                                      rates=rates, simulated=True)
         tdir = session.truth_dir / trial_id
         write_truth(tdir, motion, truth)
+        timing["truth"] = time.perf_counter() - t0 - timing["motion_imu"]
         bar.set_description(f"{trial_id} packets")
         cpu_truth = write_capture(truth.samples, garment, trial.packets_path, rng=r_packets,
                                   host_offset_s=host_offset_s)
         cam_truth = {}
+        timing["packets"] = time.perf_counter() - t0 - timing["motion_imu"] - timing["truth"]
         if config.depth:
             bar.set_description(f"{trial_id} depth")
-            n_frames = int(np.ceil(motion.duration_s * 30.0)) * len(cameras)
-            bar.total = (bar.total or 0) + n_frames
+            bar.total = (bar.total or 0) + int(np.ceil(motion.duration_s * 30.0)) * len(cameras)
             bar.refresh()
-
-            def scene_at(t_s: float, motion=motion):
-                root, R_local = motion.pose(np.array([t_s]))
-                p, R = body_pose_world(motion.dims, root, R_local)
-                return [surface.posed(p[0], R[0])]
-
-            trial_clocks = clocks_at(timeline_s)
-            for cam, dc in cameras.items():
-                cam_truth[cam] = record_stream(trial.kinect(cam), dc, trial_clocks[cam], scene_at, motion.duration_s,
-                                               r_render, host_offset_s, progress=bar.update)
+            rngs = dict(zip(cameras, (np.random.default_rng(s) for s in r_render.bit_generator.seed_seq.spawn(
+                len(cameras)))))
+            cam_truth = _render_trial(trial, cameras, config.kinect, clocks_at(timeline_s), motion, surface, rngs,
+                                      host_offset_s, config.workers, bar)
+            timing["depth"] = time.perf_counter() - t0 - sum(timing.values())
         _write_json(tdir / "clocks.json", {"host_offset_s": host_offset_s, "t_start_session_s": timeline_s,
                                            "cameras": cam_truth, "cpus": cpu_truth})
-        session_truth["recordings"][trial_id] = {"t_start_s": timeline_s, "duration_s": motion.duration_s}
+        session_truth["recordings"][trial_id] = {"t_start_s": timeline_s, "duration_s": motion.duration_s,
+                                                 "wall_time_s": timing}
         timeline_s += motion.duration_s + PAUSE_BETWEEN_RECORDINGS_S
     bar.close()
     _write_json(session.truth_dir / "session.json", {**session_truth, "subject": subject.to_dict(),

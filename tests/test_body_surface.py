@@ -1,0 +1,79 @@
+"""The skinned body surface and IR ray casting (gtcapture.body_surface)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fusion.garment import load_garment, segment_bones_m
+from gtcapture.body import JOINT_NAMES, BodyDimensions
+from gtcapture.body_surface import BodySurface, IrRayCaster
+from gtcapture.errors import InputError
+from gtcapture.motion import body_pose_world, procedural_motion
+
+DIMS = BodyDimensions(1.75)
+
+
+@pytest.fixture(scope="module")
+def surface():
+    return BodySurface.build(DIMS)
+
+
+def _rest(surface):
+    return surface.rest_joint_world, np.broadcast_to(np.eye(3), (len(JOINT_NAMES), 3, 3))
+
+
+def test_closed_manifold_of_a_human_size(surface):
+    mesh = surface.posed(*_rest(surface))
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert mesh.volume > 0
+    assert surface.n_faces <= 20000
+    lo, hi = mesh.bounds
+    assert hi[1] == pytest.approx(DIMS.height_m, abs=0.05)  # crown
+    assert -0.01 < lo[1] < 0.03  # soles near the floor
+    assert hi[0] - lo[0] > 1.6  # arm span at the T-pose
+    # body volume ≈ 1 L/kg; a 1.75 m adult is 60–90 kg (plus loose garments)
+    assert 0.055 < mesh.volume < 0.11
+
+
+def test_skinning_weights_sum_to_one_and_rigid_motion_is_rigid(surface):
+    assert np.allclose(surface.skin_weight.sum(axis=1), 1.0)
+    p0, R0 = _rest(surface)
+    assert np.allclose(surface.posed_vertices(p0, R0), surface.rest_vertices_world)
+    R = Rotation.from_euler("yx", [70.0, 20.0], degrees=True).as_matrix()
+    t = np.array([0.4, 0.1, -1.0])
+    p = p0 @ R.T + t
+    moved = surface.posed_vertices(p, np.broadcast_to(R, R0.shape))
+    assert np.allclose(moved, surface.rest_vertices_world @ R.T + t, atol=1e-12)
+
+
+def test_posed_mesh_stays_closed_and_follows_the_arm(surface):
+    m = procedural_motion("upper-arms", dims=DIMS, tpose_error_deg=0.0)
+    root, R_local = m.pose(np.array([4.5]))  # arm raised forward
+    p, R = body_pose_world(DIMS, root, R_local)
+    mesh = surface.posed(p[0], R[0])
+    assert mesh.is_watertight
+    hand = p[0, JOINT_NAMES.index("LHand")]
+    assert np.min(np.linalg.norm(mesh.vertices - hand, axis=1)) < 0.05
+
+
+def test_girth_scale_and_validation():
+    thin = BodySurface.build(DIMS, girth_scale=0.9)
+    wide = BodySurface.build(DIMS, girth_scale=1.2)
+    v = [s.posed(*_rest(s)).volume for s in (thin, wide)]
+    assert v[1] > 1.3 * v[0]
+    with pytest.raises(InputError, match="girth_scale"):
+        BodySurface.build(DIMS, girth_scale=3.0)
+
+
+def test_ir_floor_distance_is_geometric(surface):
+    garment = load_garment()
+    ir = IrRayCaster(surface, garment, DIMS)
+    p0, R0 = _rest(surface)
+    mm = ir(np.zeros(1), R0[None], p0[None])[0]
+    names = [s.name for s in garment.ir_sensors]
+    k = names.index("left_foot")
+    s = garment.ir_sensors[k]
+    bone = segment_bones_m(DIMS)[s.segment]
+    y = p0[JOINT_NAMES.index(s.segment), 1] + (s.along * bone + s.offset_m * s.normal_seg)[1]
+    assert mm[k] == pytest.approx(1000.0 * y, abs=0.01)
+    assert np.isnan(mm[names.index("left_hand")])  # T-pose: 1.4 m above the floor, beyond 200 mm

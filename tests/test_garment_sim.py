@@ -1,0 +1,167 @@
+"""IMU and IR synthesis and garment displacement (gtcapture.garment_sim)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fusion.garment import load_garment
+from gtcapture.body import BodyDimensions
+from gtcapture.body_surface import BodySurface, IrRayCaster
+from gtcapture.garment_sim import (DisplacementModel, ImuNoiseModel, MagneticDipole, Site, baseline_joint_errors,
+                                   normal_gravity_mps2, simulate_garment)
+from gtcapture.motion import procedural_motion
+
+DIMS = BodyDimensions(1.75)
+GARMENT = load_garment()
+
+
+@pytest.fixture(scope="module")
+def boxing():
+    m = procedural_motion("boxing", dims=DIMS, seconds=14.0, rng=np.random.default_rng(1))
+    return m, simulate_garment(m, GARMENT, np.random.default_rng(2))
+
+
+def test_noise_free_gyro_integrates_to_the_true_orientation(boxing):
+    _, tr = boxing
+    clean = tr.clean
+    dt = clean.t_s[1] - clean.t_s[0]
+    stop = int(round(10.0 / dt))  # 10 s at 760 Hz, from the start (T-pose, then boxing)
+    worst = 0.0
+    for k in (3, 6, 12, 20, 33):  # upper arm, forearms, torso, shin
+        R = Rotation.from_quat(tr.q_world_imu[0, k])
+        w = clean.gyr_radps[:stop + 1, k]
+        checkpoints = {}
+        for n in range(stop):
+            R = R * Rotation.from_rotvec(0.5 * (w[n] + w[n + 1]) * dt)  # body-frame rate: right product
+            if (n + 1) % 38 == 0:  # 38 / 760 s = 5 / 100 s: a shared instant of both grids
+                checkpoints[(n + 1) // 38 * 5] = R
+        for j, Rj in checkpoints.items():
+            worst = max(worst, np.degrees((Rotation.from_quat(tr.q_world_imu[j, k]).inv() * Rj).magnitude()))
+    assert worst < 0.5
+
+
+def test_accelerometer_at_rest_reads_gravity(boxing):
+    m, tr_displaced = boxing
+    tr = simulate_garment(m, GARMENT, np.random.default_rng(2), displacement=None)
+    rest = (tr.clean.t_s > 0.5) & (tr.clean.t_s < 2.5)  # the held T-pose
+    g = Site().gravity_mps2
+    acc = tr.clean.acc_mps2[rest]
+    assert np.allclose(np.linalg.norm(acc, axis=-1), g, atol=1e-6)
+    # in the world frame it points up (+y): specific force, not acceleration
+    t_idx = np.searchsorted(tr.t_s, tr.clean.t_s[rest][::76])
+    R = Rotation.from_quat(tr.q_world_imu[t_idx].reshape(-1, 4)).as_matrix().reshape(len(t_idx), -1, 3, 3)
+    up = np.einsum("nkij,nkj->nki", R, acc[::76])
+    assert np.allclose(up, [0.0, g, 0.0], atol=0.02)
+    # the garment creeps a little even at rest: still gravity to within 0.1 %
+    acc_d = tr_displaced.clean.acc_mps2[rest]
+    assert np.allclose(np.linalg.norm(acc_d, axis=-1), g, rtol=1e-3)
+
+
+def test_magnetometer_matches_the_field(boxing):
+    _, tr = boxing
+    site = Site()
+    m_world = tr.R_earth_world.T @ site.m_earth_uT
+    assert np.linalg.norm(site.m_earth_uT) == pytest.approx(site.field_total_uT)
+    incl = np.degrees(np.arctan2(-site.m_earth_uT[2], np.hypot(*site.m_earth_uT[:2])))
+    assert incl == pytest.approx(site.inclination_deg)
+    # at the magnetometer's update instants (every 0.01 s = every truth sample)
+    idx = np.searchsorted(tr.clean.t_s, tr.t_s - 1e-9)
+    idx = idx[idx < len(tr.clean.t_s)]
+    R = Rotation.from_quat(tr.q_world_imu[: len(idx)].reshape(-1, 4)).as_matrix().reshape(len(idx), -1, 3, 3)
+    world = np.einsum("nkij,nkj->nki", R, tr.clean.mag_uT[idx])
+    assert np.abs(world - m_world).max() < 1e-6
+
+
+def test_magnetometer_is_held_between_updates(boxing):
+    _, tr = boxing
+    mag = tr.clean.mag_uT[:, 5]
+    changes = np.flatnonzero(np.any(np.diff(mag, axis=0) != 0, axis=-1)) + 1
+    periods = np.diff(tr.clean.t_s[changes])
+    assert np.allclose(periods, 0.01, atol=1.5 / 760)
+
+
+def test_gravity_and_site_numbers():
+    assert normal_gravity_mps2(0.0) == pytest.approx(9.7803, abs=1e-4)
+    assert normal_gravity_mps2(90.0) == pytest.approx(9.8322, abs=1e-4)
+
+
+def test_noisy_samples_have_the_datasheet_ranges_and_noise(boxing):
+    _, tr = boxing
+    s, c = tr.samples, tr.clean
+    noise = ImuNoiseModel()
+    assert np.abs(s.acc_mps2).max() <= noise.acc_range_g * 9.80665 + 1e-9
+    assert np.abs(s.gyr_radps).max() <= np.radians(noise.gyr_range_dps) + 1e-9
+    assert np.abs(c.acc_mps2).max() > noise.acc_range_g * 9.80665  # punches saturate ±2 g
+    rest = (c.t_s > 0.5) & (c.t_s < 2.5)
+    resid = (s.gyr_radps - c.gyr_radps)[rest] - tr.bias["gyr_radps"]
+    expected = np.radians(noise.gyr_noise_dps_rthz) * np.sqrt(760 / 2)
+    assert np.std(resid) == pytest.approx(expected, rel=0.1)
+    assert np.allclose(np.mean((s.gyr_radps - c.gyr_radps)[rest], axis=0), tr.bias["gyr_radps"], atol=2e-3)
+
+
+def test_without_displacement_and_a_perfect_tpose_the_baseline_is_exact():
+    m = procedural_motion("upper-arms", dims=DIMS, seconds=8.0, tpose_error_deg=0.0)
+    tr = simulate_garment(m, GARMENT, np.random.default_rng(0), displacement=None)
+    nominal = np.array([Rotation.from_matrix(mt.R_seg_imu).as_quat() for mt in GARMENT.imus])
+    assert np.degrees((Rotation.from_quat(tr.q_seg_imu) * Rotation.from_quat(nominal).inv()).magnitude()).max() < 0.05
+    errors = baseline_joint_errors(tr, GARMENT)
+    assert max(e["geodesic_deg"] for e in errors.values()) < 0.1
+
+
+def _displacement_deg(tr):
+    nominal = Rotation.from_quat(np.array([Rotation.from_matrix(mt.R_seg_imu).as_quat() for mt in GARMENT.imus]))
+    return np.degrees((Rotation.from_quat(tr.q_seg_imu) * nominal.inv()).magnitude())  # (M, I)
+
+
+def test_displacement_is_largest_on_the_arms_and_smallest_on_the_hat(boxing):
+    _, tr = boxing
+    d = _displacement_deg(tr).mean(axis=0)
+    seg = np.array([mt.segment for mt in GARMENT.imus])
+    arm = d[np.isin(seg, ["LShoulder", "RShoulder", "LForearm", "RForearm"])].mean()
+    hat = d[seg == "Head"].mean()
+    legs = d[np.isin(seg, ["LThigh", "RThigh", "LShin", "RShin"])].mean()
+    assert arm > 2 * legs and legs > hat and hat < 2.0
+
+
+def test_faster_motion_slips_more():
+    out = []
+    for speed in (0.5, 2.0):
+        m = procedural_motion("arm-swing", dims=DIMS, repetitions=2, speed=speed, rng=np.random.default_rng(0))
+        tr = simulate_garment(m, GARMENT, np.random.default_rng(5), ir_distance=None)
+        out.append(_displacement_deg(tr)[:, [2, 3, 4, 8, 9, 10]].mean())
+    assert out[1] > 1.3 * out[0]
+
+
+def test_neighbours_on_one_piece_move_together(boxing):
+    _, tr = boxing
+    twist = np.diff(Rotation.from_quat(tr.q_seg_imu[:, :, :]).as_rotvec(), axis=0)
+    # 3 and 4 share the left upper arm; 3 and 31 are on different pieces (jacket, pants)
+    near = np.corrcoef(np.linalg.norm(twist[:, 3], axis=-1), np.linalg.norm(twist[:, 4], axis=-1))[0, 1]
+    far = np.corrcoef(np.linalg.norm(twist[:, 3], axis=-1), np.linalg.norm(twist[:, 31], axis=-1))[0, 1]
+    assert near > far + 0.2
+
+
+def test_dipole_distorts_the_field_near_it():
+    m = procedural_motion("upper-arms", dims=DIMS, seconds=4.0, tpose_error_deg=0.0)
+    dip = MagneticDipole((0.0, 1.0, 0.5), (0.0, 0.0, 5.0))
+    a = simulate_garment(m, GARMENT, np.random.default_rng(0), displacement=None)
+    b = simulate_garment(m, GARMENT, np.random.default_rng(0), displacement=None, dipole=dip)
+    diff = np.linalg.norm(b.clean.mag_uT - a.clean.mag_uT, axis=-1).mean(axis=0)
+    assert diff[18] > 5.0 and diff[22] < diff[18]  # chest sensor (near) vs foot (far)
+
+
+def test_ir_reads_the_floor_under_the_feet_and_the_torso_with_arms_down():
+    m = procedural_motion("arm-swing", dims=DIMS, repetitions=1, tpose_error_deg=0.0)
+    surface = BodySurface.build(DIMS)
+    tr = simulate_garment(m, GARMENT, np.random.default_rng(0), displacement=None,
+                          ir_distance=IrRayCaster(surface, GARMENT, DIMS))
+    names = [s.name for s in GARMENT.ir_sensors]
+    ir, t = tr.samples.ir_mm, tr.samples.ir_t_s
+    rest = t < 2.5
+    foot = ir[rest, names.index("left_foot")]
+    # the sensor sits offset_m below the foot bone, looking down: the floor is that close
+    assert np.all(np.isfinite(foot)) and np.all((foot > 1) & (foot < 80))
+    assert np.all(np.isnan(ir[rest, names.index("left_arm_torso")]))  # T-pose: arm away from the body
+    arms_down = (t > 3.0 + 1.25) & (t < 3.0 + 1.4)  # after the move to arms-down
+    assert np.all(ir[arms_down, names.index("left_arm_torso")] < 120)
+    assert tr.samples.ir_valid.dtype == bool and np.array_equal(tr.samples.ir_valid, np.isfinite(ir))

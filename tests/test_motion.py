@@ -1,0 +1,138 @@
+"""Procedural and BVH motion on the body model (gtcapture.motion)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_positions
+from gtcapture.errors import InputError
+from gtcapture.motion import (MOTION_TYPES, TPOSE_HOLD_S, SplineMotion, aim_rotvec, body_pose_world, min_jerk,
+                              procedural_motion)
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DIMS = BodyDimensions(1.72)
+
+
+def _angles_deg(R):
+    return np.degrees(Rotation.from_matrix(R.reshape(-1, 3, 3)).magnitude()).reshape(R.shape[:-2])
+
+
+@pytest.mark.parametrize("kind", MOTION_TYPES)
+def test_each_motion_starts_with_a_held_tpose_then_moves(kind):
+    m = procedural_motion(kind, dims=DIMS, rng=np.random.default_rng(3), tpose_error_deg=0.0)
+    t = np.linspace(0.0, TPOSE_HOLD_S, 30)
+    root, R = m.pose(t)
+    assert np.allclose(R, np.eye(3), atol=1e-12)  # a perfect T-pose, facing +z (north)
+    assert np.allclose(root, root[0])
+    assert np.allclose(root[0, [0, 2]], 0.0) and np.isclose(root[0, 1], tpose_positions(DIMS)[0, 1])
+    t_all = np.arange(0.0, m.duration_s, 0.05)
+    _, R_all = m.pose(t_all)
+    assert _angles_deg(R_all).max() > 40.0  # it does move
+    assert m.meta["repetitions"] == 3
+
+
+@pytest.mark.parametrize("kind", MOTION_TYPES)
+def test_motion_is_smooth_at_200_hz(kind):
+    m = procedural_motion(kind, dims=DIMS, rng=np.random.default_rng(0))
+    t = np.arange(0.0, m.duration_s, 1 / 200)
+    root, R = m.pose(t)
+    p, _ = body_pose_world(DIMS, root, R)
+    step_deg = _angles_deg(np.swapaxes(R[:-1], -1, -2) @ R[1:])
+    assert step_deg.max() < 1000.0 / 200  # < 1000 °/s anywhere
+    assert np.linalg.norm(np.diff(p, axis=0), axis=-1).max() < 10.0 / 200  # < 10 m/s
+
+
+def test_speed_factor_scales_the_moving_part():
+    slow = procedural_motion("upper-arms", dims=DIMS, repetitions=2, speed=0.5)
+    fast = procedural_motion("upper-arms", dims=DIMS, repetitions=2, speed=2.0)
+    moving_slow = slow.duration_s - TPOSE_HOLD_S
+    moving_fast = fast.duration_s - TPOSE_HOLD_S
+    assert moving_slow / moving_fast == pytest.approx(4.0, rel=0.15)
+
+
+def test_seconds_sets_the_length_and_repetitions_fit():
+    m = procedural_motion("lower-arms", dims=DIMS, seconds=75.0)
+    assert m.duration_s == pytest.approx(75.0)
+    assert 2 <= m.meta["repetitions"] <= 8
+    short = procedural_motion("boxing", dims=DIMS, seconds=5.0)
+    assert short.duration_s == pytest.approx(5.0)
+
+
+def test_deterministic_for_a_seed_and_different_across_seeds():
+    a = procedural_motion("boxing", dims=DIMS, rng=np.random.default_rng(7))
+    b = procedural_motion("boxing", dims=DIMS, rng=np.random.default_rng(7))
+    c = procedural_motion("boxing", dims=DIMS, rng=np.random.default_rng(8))
+    t = np.linspace(0, a.duration_s, 50)
+    assert np.array_equal(a.pose(t)[1], b.pose(t)[1])
+    assert not np.allclose(a.pose(t)[1], c.pose(t)[1])
+
+
+def test_walking_moves_forward_and_keeps_feet_on_the_floor():
+    m = procedural_motion("walking", dims=DIMS, repetitions=1, start_world_m=(0.0, -1.0))
+    t = np.arange(0.0, m.duration_s, 1 / 100)
+    root, R = m.pose(t)
+    p, _ = body_pose_world(DIMS, root, R)
+    assert root[:, 2].max() - root[:, 2].min() > 1.5  # walks more than 1.5 m
+    feet = [JOINT_NAMES.index(n) for n in ("LFoot", "LToe", "RFoot", "RToe")]
+    lowest = p[:, feet, 1].min(axis=1)
+    assert lowest.min() > -0.005 and np.abs(lowest - lowest[0]).max() < 0.005
+
+
+def test_aim_rotvec_points_the_bone():
+    for d in ([0, 0, 1.0], [0.3, -0.8, 0.5], [-1.0, 0.0, 0.0 + 1e-3]):
+        rv = aim_rotvec(d)
+        v = Rotation.from_rotvec(rv).apply([1.0, 0, 0])
+        assert np.allclose(v, np.array(d) / np.linalg.norm(d), atol=1e-9)
+
+
+def test_min_jerk_profile():
+    s = min_jerk(np.array([-1.0, 0.0, 0.5, 1.0, 2.0]))
+    assert np.allclose(s, [0.0, 0.0, 0.5, 1.0, 1.0])
+
+
+def test_body_fk_matches_the_bvh_forward_kinematics():
+    from gtcapture.bvh import forward_kinematics
+    from gtcapture.retarget import body_bvh
+
+    m = procedural_motion("boxing", dims=DIMS, rng=np.random.default_rng(1))
+    t = np.linspace(3.0, m.duration_s, 40)
+    root, R_local = m.pose(t)
+    p, R = body_pose_world(DIMS, root, R_local)
+    p_bvh, R_bvh = forward_kinematics(body_bvh(DIMS, root, R_local, 0.1))
+    assert np.allclose(p, p_bvh, atol=1e-9)
+    assert np.allclose(R, R_bvh, atol=1e-9)
+
+
+def test_spline_motion_passes_through_its_frames():
+    m = procedural_motion("arm-swing", dims=DIMS)
+    t = np.arange(0.0, 10.0, 1 / 30)
+    root, R = m.pose(t)
+    s = SplineMotion("x", DIMS, t, root, R)
+    root2, R2 = s.pose(t)
+    assert np.allclose(root2, root, atol=1e-9) and np.allclose(R2, R, atol=1e-9)
+    mid = t[:-1] + 1 / 60
+    assert _angles_deg(np.swapaxes(s.pose(mid)[1], -1, -2) @ m.pose(mid)[1]).max() < 1.0
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(InputError, match="unknown motion"):
+        procedural_motion("dancing")
+    with pytest.raises(InputError, match="speed"):
+        procedural_motion("boxing", speed=10.0)
+    with pytest.raises(InputError, match="seconds"):
+        procedural_motion("boxing", seconds=2.0)
+
+
+def test_bvh_motion_from_a_real_file():
+    path = DATA / "bvh" / "cmu" / "131_01.bvh"
+    if not path.is_file():
+        pytest.skip(f"shared data absent: {path}")
+    from gtcapture.motion import bvh_motion
+
+    m = bvh_motion(path, dims=DIMS, seconds=4.0)
+    assert m.duration_s == pytest.approx(4.0, abs=0.02)
+    root, R = m.pose(np.linspace(0.0, m.duration_s, 200))
+    assert root.shape == (200, 3) and R.shape == (200, len(JOINT_NAMES), 3, 3)
+    assert np.all(np.isfinite(root)) and 0.5 < root[:, 1].mean() < 1.3

@@ -1,0 +1,123 @@
+"""The studio simulator and `gtcapture simulate` (IMU-only sessions; depth is benched)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from fusion.garment import load_garment
+from fusion.samples import GarmentSamples
+from gtcapture.body import PAPER_JOINTS, SEGMENTS
+from gtcapture.cli import main
+from gtcapture.errors import InputError
+from gtcapture.layout import Session, read_extrinsics
+from gtcapture.simulator import SimulationConfig, simulate_session
+
+N_IMU = len(load_garment().imus)
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "s"
+    return simulate_session(out, SimulationConfig(motion="lower-arms", seconds=4.0, trials=2, seed=3, depth=False),
+                            progress=False)
+
+
+def test_session_layout_and_truth_files(session):
+    s = Session.open(session.path)
+    assert s.camera_names == ["cam0", "cam1"]
+    assert s.trial_ids() == ["lower-arms-01", "lower-arms-02"]
+    T = read_extrinsics(s.truth_dir / "extrinsics.json")
+    assert set(T) == {"cam0", "cam1"}
+    for tid in s.trial_ids():
+        trial = s.trial(tid)
+        meta = trial.meta
+        for key in ("subject", "motion", "repetition", "speed", "seconds", "t_start_host_s", "rates"):
+            assert key in meta
+        assert meta["seconds"] == pytest.approx(4.0) and meta["rates"]["gyr"] == 760.0
+        assert trial.packets_path.stat().st_size > 100_000
+        tdir = s.truth_dir / tid
+        samples = GarmentSamples.load(tdir / "imu_samples.npz")
+        clean = GarmentSamples.load(tdir / "imu_clean.npz")
+        assert samples.acc_mps2.shape == clean.acc_mps2.shape == (len(samples.t_s), N_IMU, 3)
+        assert len(samples.t_s) == pytest.approx(4.0 * 760, abs=2)
+        with np.load(tdir / "mountings.npz") as z:
+            assert z["q_seg_imu"].shape == (len(z["t_s"]), N_IMU, 4) and z["p_seg_imu_m"].shape[-1] == 3
+        with np.load(tdir / "joint_angles.npz") as z:
+            assert z["q_parent_child"].shape == (len(z["t_s"]), len(PAPER_JOINTS), 4)
+        with np.load(tdir / "segments.npz") as z:
+            assert z["q_world_seg"].shape[1] == len(SEGMENTS) and z["q_world_imu"].shape[1] == N_IMU
+            assert np.allclose(z["R_earth_world"] @ [0, 0, 1.0], [0, 1.0, 0])  # world +z = north
+        clocks = json.loads((tdir / "clocks.json").read_text())
+        assert clocks["host_offset_s"] == pytest.approx(meta["t_start_host_s"])
+        assert "cpus" in clocks
+        assert (tdir / "motion.bvh").read_text().startswith("HIERARCHY")
+
+
+def test_truth_bvh_reproduces_the_joint_angles(session):
+    from scipy.spatial.transform import Rotation
+
+    from gtcapture.bvh import forward_kinematics, read_bvh
+    from gtcapture.garment_sim import joint_rotations
+
+    tdir = session.truth_dir / "lower-arms-01"
+    bvh = read_bvh(tdir / "motion.bvh")
+    _, R_world = forward_kinematics(bvh)
+    names = list(bvh.skeleton.names)
+    R_seg = R_world[:, [names.index(s) for s in SEGMENTS]]
+    with np.load(tdir / "joint_angles.npz") as z:
+        q = z["q_parent_child"]
+    n = min(len(q), len(R_seg))
+    R_true = Rotation.from_quat(q[:n].reshape(-1, 4)).as_matrix().reshape(n, -1, 3, 3)
+    assert np.allclose(joint_rotations(R_seg[:n]), R_true, atol=1e-6)
+
+
+def test_deterministic_for_a_seed(session, tmp_path):
+    again = simulate_session(tmp_path / "again", SimulationConfig(motion="lower-arms", seconds=4.0, trials=1, seed=3,
+                                                                   depth=False), progress=False)
+    other = simulate_session(tmp_path / "other", SimulationConfig(motion="lower-arms", seconds=4.0, trials=1, seed=4,
+                                                                   depth=False), progress=False)
+    a = GarmentSamples.load(session.truth_dir / "lower-arms-01" / "imu_samples.npz")
+    b = GarmentSamples.load(again.truth_dir / "lower-arms-01" / "imu_samples.npz")
+    c = GarmentSamples.load(other.truth_dir / "lower-arms-01" / "imu_samples.npz")
+    assert np.array_equal(a.gyr_radps, b.gyr_radps) and np.array_equal(a.mag_uT, b.mag_uT)
+    assert not np.allclose(a.gyr_radps, c.gyr_radps)
+    assert (session.trial("lower-arms-01").packets_path.read_bytes()
+            == again.trial("lower-arms-01").packets_path.read_bytes())
+
+
+def test_cli_writes_a_session_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "cli"
+    assert main(["simulate", str(out), "--motion", "walking", "--seconds", "3.5", "--no-depth", "--quiet",
+                 "--seed", "1"]) == 0
+    assert "walking-01" in capsys.readouterr().out
+    assert main(["simulate", str(out), "--motion", "walking", "--seconds", "3.5", "--no-depth", "--quiet"]) == 2
+
+
+def test_bad_config_is_refused(tmp_path):
+    with pytest.raises(InputError, match="motion"):
+        simulate_session(tmp_path / "x", SimulationConfig(motion="juggling", depth=False), progress=False)
+    with pytest.raises(InputError, match="BVH"):
+        simulate_session(tmp_path / "y", SimulationConfig(motion=str(tmp_path / "none.bvh"), depth=False),
+                         progress=False)
+
+
+def test_the_posed_body_is_in_view_of_both_cameras(session):
+    from gtcapture.body import BodyDimensions
+    from gtcapture.body_surface import BodySurface
+    from gtcapture.kinect_sim import DepthCamera
+    from gtcapture.motion import body_pose_world, procedural_motion
+
+    sub = json.loads((session.truth_dir / "session.json").read_text())["subject"]
+    dims = BodyDimensions(sub["height_m"], sub["scale"])
+    surface = BodySurface.build(dims, girth_scale=sub["girth_scale"])
+    m = procedural_motion("upper-arms", dims=dims)
+    root, R_local = m.pose(np.array([0.0]))
+    p, R = body_pose_world(dims, root, R_local)
+    mesh = surface.posed(p[0], R[0])
+    for cam, T in read_extrinsics(session.truth_dir / "extrinsics.json").items():
+        camera = DepthCamera(session.intrinsics(cam), T)
+        with_body, empty = camera.render_clean([mesh]), camera.render_clean([])
+        body = np.isfinite(with_body) & ~(np.abs(with_body - empty) < 1e-6)
+        assert body.sum() > 2000  # the person covers thousands of pixels
+        assert 1.5 < np.nanmedian(with_body[body]) < 4.0  # at the cameras' working distance
