@@ -1,9 +1,10 @@
 """The static background of a depth camera and the foreground that stands in front of it.
 
 Two sources, in order of preference: empty-room frames (``session/background/<cam>/``) and,
-when there are none, a robust per-pixel temporal model of the recording itself (the median and
+when there are none, a robust per-pixel temporal model of the recording itself (a quantile and
 the median absolute deviation over a subset of frames).  A board that moves through many poses
-covers any one pixel for a minority of the time, so the median is the room behind it.
+covers any one pixel for a minority of the time, so a high quantile of the readings (things
+in front only shorten them) is the room behind it.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ class BackgroundModel:
 
     depth_m : (H, W) float32 metres, 0 where the background is unknown (never or rarely valid).
     sigma_m : (H, W) float32 metres, robust spread of the readings over time.
-    source : "empty-room" or "temporal-median".
+    source : "empty-room" (median of empty-room frames) or "temporal-quantile" (a high
+        quantile over a recording with things moving in front).
     n_frames : frames the model was built from.
     """
 
@@ -42,9 +44,12 @@ class BackgroundModel:
 
 
 def background_from_frames(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, source: str, *,
-                           min_valid_fraction: float = 0.5) -> BackgroundModel:
-    """Median and MAD per pixel of the valid readings of frames (K, H, W) raw depth (0 = no
-    reading); pixels valid in fewer than `min_valid_fraction` of the frames are unknown (0).
+                           quantile: float = 0.5, min_valid_fraction: float = 0.5) -> BackgroundModel:
+    """Per pixel, a quantile (the median by default) and the MAD of the valid readings of
+    frames (K, H, W) raw depth (0 = no reading); pixels valid in fewer than
+    `min_valid_fraction` of the frames are unknown (0).  Things in front of the room only make
+    readings shorter, so a high quantile keeps the room where the board stood for most of the
+    time (less than `quantile` of the frames).
 
     Computed by sorting along time (missing readings sort first) rather than with
     `np.nanmedian`, which is ≈ 5× slower here and warns on every all-missing pixel.
@@ -56,7 +61,8 @@ def background_from_frames(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, 
     n_valid = np.count_nonzero(raw, axis=0)
     known = n_valid >= max(1, int(np.ceil(min_valid_fraction * k)))
     nv = np.maximum(n_valid, 1)
-    median = np.take_along_axis(raw, ((k - nv) + (nv - 1) // 2)[None], axis=0)[0].astype(np.float32)
+    median = np.take_along_axis(raw, ((k - nv) + np.floor(quantile * (nv - 1)).astype(int))[None], axis=0)[0]
+    median = median.astype(np.float32)
     dev = np.where(raw > 0, np.abs(raw.astype(np.float32) - median), np.inf)
     dev.sort(axis=0)
     mad = np.take_along_axis(dev, ((nv - 1) // 2)[None], axis=0)[0]
@@ -74,12 +80,15 @@ def read_frames(stream: DepthStream, frames: np.ndarray, *, workers: int = 2) ->
 
 
 def stream_background(stream: DepthStream, source: str, *, max_frames: int = 40) -> BackgroundModel:
-    """Background model of a recorded stream from at most `max_frames` evenly spaced frames."""
+    """Background model of a recorded stream from at most `max_frames` evenly spaced frames:
+    the median of empty-room frames (`source` "empty-room"), else the 80th percentile of a
+    recording with things moving in front of the room."""
     table = stream.frames()
     if len(table) == 0:
         raise InputError("the stream has no frames", source=str(stream.path))
     pick = np.unique(np.linspace(0, len(table) - 1, min(max_frames, len(table))).round().astype(int))
-    return background_from_frames(read_frames(stream, table.frame[pick]), stream.intrinsics, source)
+    return background_from_frames(read_frames(stream, table.frame[pick]), stream.intrinsics, source,
+                                  quantile=0.5 if source == "empty-room" else 0.8)
 
 
 def foreground_mask(depth_m: np.ndarray, background: BackgroundModel, *, min_gap_m: float = 0.05,

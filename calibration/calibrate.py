@@ -61,11 +61,11 @@ class CalibrationResult:
 
 
 def session_background(session: Session, cam: str, recording: DepthStream) -> BackgroundModel:
-    """Empty-room frames when the session has them, else the recording's temporal median."""
+    """Empty-room frames when the session has them, else the recording's temporal quantile."""
     bg = session.background(cam)
     if (bg.path / "frames.csv").is_file() and len(bg.frames()):
         return stream_background(bg, "empty-room")
-    return stream_background(recording, "temporal-median")
+    return stream_background(recording, "temporal-quantile")
 
 
 def detect_stream(stream: DepthStream, camera: str, background: BackgroundModel, board_size_m, *,

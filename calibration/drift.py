@@ -2,7 +2,7 @@
 
 The static room is enough to tell: the reference background stored with the calibration
 (``calibration/reference/<cam>.png``) is registered to the background of a new recording (a
-trial or a new board recording; its per-pixel temporal median drops the moving person or
+trial or a new board recording; a high per-pixel temporal quantile drops the moving person or
 board) by robust point-to-plane ICP (open3d, Tukey loss).  The result is the camera's motion
 since calibration; the floor seen now against the floor of the calibration gives its tilt and
 height change independently.  A camera has moved when the rotation or translation exceeds the
@@ -113,7 +113,7 @@ def check_session(session: Session, *, trial_id: str | None = None) -> list[Came
                                     np.zeros(ref_raw.shape, np.float32), "reference", 1)
         stream: DepthStream = session.trial(trial_id).kinect(cam) if trial_id else session.board(cam)
         stream.validate()
-        current = stream_background(stream, "temporal-median")
+        current = stream_background(stream, "temporal-quantile")
         out.append(camera_drift(cam, reference, current, intr, T_world_cam[cam]))
     return out
 

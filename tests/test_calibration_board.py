@@ -1,0 +1,89 @@
+"""Board detection and background models on analytically rendered depth frames (a rectangle
+in front of a wall, pinhole ray–plane intersection; no simulator)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calibration.background import background_from_frames, foreground_mask
+from calibration.board import BoardNotFound, detect_board
+from gtcapture.camera import CameraIntrinsics
+
+INTR = CameraIntrinsics(512, 424, 365.0, 365.0, 255.5, 211.5)
+BOARD = (1.2, 0.9)
+WALL_M = 4.5
+
+
+def _render(center, R, rng, *, noise_m=0.002, occluder=None, size=BOARD):
+    """(H, W) uint16 mm: a board (axes R, centre) in front of a wall at WALL_M; `occluder` is a
+    (u0, v0, u1, v1) pixel box of a nearer object (0.5 m in front of the board)."""
+    rays = INTR.pixel_rays()
+    n = R[:, 2]
+    t = (n @ center) / (rays @ n)
+    local = (rays * t[..., None] - center) @ R
+    inside = (np.abs(local[..., 0]) <= size[0] / 2) & (np.abs(local[..., 1]) <= size[1] / 2) & (t > 0)
+    z = np.where(inside, t, WALL_M)
+    if occluder is not None:
+        u0, v0, u1, v1 = occluder
+        z[v0:v1, u0:u1] = np.where(inside[v0:v1, u0:u1], t[v0:v1, u0:u1] - 0.5, z[v0:v1, u0:u1])
+    return np.round((z + rng.normal(0, noise_m, z.shape)) * 1000).astype(np.uint16)
+
+
+def _wall_background(rng, k=8, noise_m=0.002):
+    frames = np.stack([_render(np.array([0, 0, 50.0]), np.eye(3), rng, noise_m=noise_m) for _ in range(k)])
+    frames[:, :5, :5] = 0  # a corner that never reads
+    return background_from_frames(frames, INTR, "empty-room")
+
+
+def test_background_model_median_mad_and_unknown_pixels():
+    rng = np.random.default_rng(0)
+    bg = _wall_background(rng, k=15, noise_m=0.01)  # well above the 1 mm quantisation of the MAD
+    assert bg.depth_m[100, 100] == pytest.approx(WALL_M, abs=0.01)
+    assert np.median(bg.sigma_m[bg.depth_m > 0]) == pytest.approx(0.01, rel=0.25)
+    assert np.all(bg.depth_m[:5, :5] == 0)
+    # The median ignores a minority of frames with something in front.
+    frames = np.stack([_render(np.array([0, 0, 50.0]), np.eye(3), rng) for _ in range(9)])
+    frames[:4, 200:220, 200:220] = 1500
+    frames[:3, 300:310, 300:310] = 0
+    bg2 = background_from_frames(frames, INTR, "temporal-median")
+    assert bg2.depth_m[210, 210] == pytest.approx(WALL_M, abs=0.005)
+    assert bg2.depth_m[305, 305] == pytest.approx(WALL_M, abs=0.005)
+    fg = foreground_mask(frames[0].astype(np.float32) / 1000, bg2)
+    assert fg[205:215, 205:215].all() and fg.sum() == 400
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_detects_a_tilted_board_plane_and_outline(stride):
+    rng = np.random.default_rng(1)
+    bg = _wall_background(rng)
+    R = Rotation.from_euler("yx", [25, -15], degrees=True).as_matrix()
+    center = np.array([0.2, 0.1, 2.6])
+    det = detect_board(_render(center, R, rng), INTR, bg, BOARD, stride=stride)
+    assert np.degrees(np.arccos(det.plane.normal @ R[:, 2])) < 0.1
+    assert det.plane.offset_m == pytest.approx(R[:, 2] @ center, abs=0.001)
+    assert np.linalg.norm(det.center_cam - center) < 0.02
+    assert np.all(np.abs(det.size_error) < 0.06)
+    assert det.rms_m == pytest.approx(0.002, rel=0.3) and det.fill > 0.9
+    # Corners of the known size around the centre, along the outline's axes.
+    sides = np.linalg.norm(np.diff(det.corners_cam[[0, 1, 2, 3, 0]], axis=0), axis=1)
+    np.testing.assert_allclose(sorted(sides), sorted([*BOARD, *BOARD]), atol=1e-9)
+    assert len(det.points_cam) <= 1500
+
+
+def test_rejects_partial_occluded_and_missing_boards():
+    rng = np.random.default_rng(2)
+    bg = _wall_background(rng)
+    R = Rotation.from_euler("y", 10, degrees=True).as_matrix()
+    with pytest.raises(BoardNotFound, match="image border"):
+        detect_board(_render(np.array([1.3, 0.0, 2.5]), R, rng), INTR, bg, BOARD, stride=2)
+    with pytest.raises(BoardNotFound, match="occluded"):  # a person in front of its middle
+        detect_board(_render(np.array([0.0, 0.0, 2.5]), R, rng, occluder=(200, 150, 300, 260)), INTR, bg, BOARD,
+                     stride=2)
+    with pytest.raises(BoardNotFound, match="partial or occluded"):  # a board half the size
+        detect_board(_render(np.array([0.0, 0.0, 2.5]), R, rng, size=(0.6, 0.45)), INTR, bg, BOARD, stride=2)
+    with pytest.raises(BoardNotFound, match="too large"):
+        detect_board(_render(np.array([0.0, 0.0, 2.5]), R, rng, size=(1.6, 1.1)), INTR, bg, BOARD, stride=2)
+    with pytest.raises(BoardNotFound, match="nothing in front"):
+        detect_board(_render(np.array([0, 0, 50.0]), np.eye(3), rng), INTR, bg, BOARD, stride=2)
