@@ -240,23 +240,14 @@ def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseM
     return out.reshape(z_m.shape)
 
 
-# Outliers inside RANSAC's band (a cable on the floor, a flying pixel) are removed by clipping at
-# 3.5 σ, iterated; a median-absolute-deviation scale would collapse to 0 on the few discrete
-# levels of v1's quantised depth on a frontal plane.  Clipping a Gaussian at 3.5 σ lowers its
-# std by 0.3 %.
+# RANSAC's band (± ransac_threshold_m) would truncate the noise of a far v1 plane (σ ≈ 26 mm at
+# 4 m), so it only finds the plane: the inliers are then re-chosen from a band WIDEN_BAND times
+# wider by clipping at 3.5 σ about a least-squares refit, iterated.  (A median-absolute-
+# deviation scale would collapse to 0 on the few discrete levels of v1's quantised depth on a
+# frontal plane.)  Clipping a Gaussian at 3.5 σ lowers its std by 0.3 %.
+_WIDEN_BAND = 5.0
 _CLIP_SIGMAS = 3.5
 _CLIP_ITERATIONS = 10
-
-
-def _clipped_std(x: np.ndarray) -> float:
-    keep = np.ones(len(x), dtype=bool)
-    for _ in range(_CLIP_ITERATIONS):
-        centre, sigma = np.median(x[keep]), np.std(x[keep])
-        new = np.abs(x - centre) <= _CLIP_SIGMAS * sigma
-        if np.array_equal(new, keep):
-            break
-        keep = new
-    return float(np.std(x[keep]))
 
 
 @dataclass(frozen=True)
@@ -266,7 +257,7 @@ class PlaneNoise:
     sigma_m : σ of the depth residual z − z_plane along each pixel's ray, outliers clipped at 3.5 σ.
     plane_cam : (4,) n, d with n·p + d = 0 (n unit, towards the camera), least squares on inliers.
     z_m, theta_rad : (K,) depth and incidence angle of each inlier.
-    n_points, inlier_fraction : size of the patch and RANSAC's share.
+    n_points, inlier_fraction : size of the patch and the inliers' share.
     """
 
     sigma_m: float
@@ -277,28 +268,43 @@ class PlaneNoise:
     inlier_fraction: float
 
 
+def _fit_plane(p: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane through points (K, 3): unit normal towards the origin, offset d."""
+    centre = p.mean(axis=0)
+    n = np.linalg.eigh(np.cov((p - centre).T))[1][:, 0]  # smallest-variance direction
+    if n @ centre > 0:
+        n = -n
+    return n, float(-n @ centre)
+
+
 def measure_plane_noise(points_cam: np.ndarray, *, ransac_threshold_m: float = 0.03, iterations: int = 1000,
                         seed: int = 0) -> PlaneNoise:
-    """Fit a plane to a cropped patch (open3d RANSAC, then least squares on the inliers) and
-    measure the depth residual's spread.
+    """Fit a plane to a cropped patch and measure the spread of the depth residual.
 
     points_cam : (N, 3) float64 camera-frame points (m) of one planar patch — crop first: on a
     whole frame RANSAC finds the biggest plane, not the one meant (API-NOTES).
+    open3d's RANSAC finds the plane; the inliers are then re-chosen in a wider band by iterated
+    3.5 σ clipping about a least-squares refit (see _WIDEN_BAND).
     """
     points_cam = np.asarray(points_cam, dtype=np.float64)
     if points_cam.ndim != 2 or points_cam.shape[1] != 3 or len(points_cam) < 100:
         raise InputError(f"need (N ≥ 100, 3) points of a planar patch, got {points_cam.shape}")
     o3d.utility.random.seed(seed)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_cam))
-    _, inliers = cloud.segment_plane(distance_threshold=ransac_threshold_m, ransac_n=3, num_iterations=iterations)
-    p = points_cam[np.asarray(inliers, dtype=np.int64)]
-    centre = p.mean(axis=0)
-    n = np.linalg.eigh(np.cov((p - centre).T))[1][:, 0]  # smallest-variance direction
-    if n @ centre > 0:
-        n = -n
-    d = -n @ centre
-    rays = p / p[:, 2:3]  # z = 1: the depth residual of a point is (n·p + d) / (n·ray)
-    residual = (p @ n + d) / (rays @ n)
-    sigma = _clipped_std(residual)
-    theta = np.arccos(np.minimum(np.abs(rays @ n) / np.linalg.norm(rays, axis=1), 1.0))
-    return PlaneNoise(sigma, np.append(n, d), p[:, 2], theta, len(points_cam), len(p) / len(points_cam))
+    _, ransac_inliers = cloud.segment_plane(distance_threshold=ransac_threshold_m, ransac_n=3,
+                                            num_iterations=iterations)
+    n, d = _fit_plane(points_cam[np.asarray(ransac_inliers, dtype=np.int64)])
+    rays = points_cam / points_cam[:, 2:3]  # z = 1: a point's depth residual is (n·p + d) / (n·ray)
+    keep = np.abs(points_cam @ n + d) < _WIDEN_BAND * ransac_threshold_m
+    for _ in range(_CLIP_ITERATIONS):
+        n, d = _fit_plane(points_cam[keep])
+        residual = (points_cam @ n + d) / (rays @ n)
+        centre, sigma = np.median(residual[keep]), np.std(residual[keep])
+        new = np.abs(residual - centre) <= _CLIP_SIGMAS * sigma
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    p = points_cam[keep]
+    theta = np.arccos(np.minimum(np.abs(rays[keep] @ n) / np.linalg.norm(rays[keep], axis=1), 1.0))
+    return PlaneNoise(float(np.std(residual[keep])), np.append(n, d), p[:, 2], theta, len(points_cam),
+                      float(keep.mean()))
