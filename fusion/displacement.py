@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusion.garment import Garment
-from fusion.kinematics import EULER_ORDER, segment_imus, segment_orientations
+from fusion.kinematics import EULER_ORDER, quat_conjugate, quat_multiply, segment_imus, segment_orientations
 from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import InputError
 
@@ -70,10 +70,7 @@ def segment_orientations_from_truth(q_earth_imu: np.ndarray, q_parent_child: np.
     out = np.full(head.shape, np.nan)
     out[:, a] = head[:, a]
     for j, src, dst, forward in _chain_from(anchor):
-        ok = np.all(np.isfinite(out[:, src]), axis=1) & np.all(np.isfinite(q_pc[:, j]), axis=1)
-        R_src = Rotation.from_quat(out[ok, src])
-        R_joint = Rotation.from_quat(q_pc[ok, j])
-        out[ok, dst] = (R_src * (R_joint if forward else R_joint.inv())).as_quat()
+        out[:, dst] = quat_multiply(out[:, src], q_pc[:, j] if forward else quat_conjugate(q_pc[:, j]))
     return out
 
 
@@ -89,13 +86,10 @@ def quantify_displacement(q_earth_imu: np.ndarray, q_parent_child: np.ndarray, q
     q_earth_imu = np.asarray(q_earth_imu, dtype=np.float64)
     q_es = segment_orientations_from_truth(q_earth_imu, q_parent_child, q_seg_imu_anchor, garment,
                                            anchor_imu_choice=anchor_imu_choice, anchor=anchor)
+    on_model = [m.id for m in garment.imus if m.segment in SEGMENTS]
+    seg_of = [SEGMENTS.index(garment.imus[i].segment) for i in on_model]
     out = np.full(q_earth_imu.shape, np.nan)
-    for m in garment.imus:
-        if m.segment not in SEGMENTS:
-            continue
-        s = SEGMENTS.index(m.segment)
-        ok = np.all(np.isfinite(q_es[:, s]), axis=1) & np.all(np.isfinite(q_earth_imu[:, m.id]), axis=1)
-        out[ok, m.id] = (Rotation.from_quat(q_es[ok, s]).inv() * Rotation.from_quat(q_earth_imu[ok, m.id])).as_quat()
+    out[:, on_model] = quat_multiply(quat_conjugate(q_es[:, seg_of]), q_earth_imu[:, on_model])
     return out
 
 

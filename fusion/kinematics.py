@@ -15,7 +15,7 @@ Which IMU represents a segment: the paper uses one (``imu_choice="first"``: the 
 role "segment" on it in fusion/garment.json), or a mapping segment → IMU id; as an option
 ``imu_choice="robust"`` combines every IMU on the segment (both roles) with the chordal L1
 (geometric-median) mean of their segment-orientation estimates, by Weiszfeld's iteration in
-the chordal metric (Hartley, Trumpf, Dai, Li, "Rotation averaging", IJCV 103, 2013, Sec. 6):
+the quaternion chordal metric (Hartley, Trumpf, Dai, Li, "Rotation averaging", IJCV 103, 2013):
 one slipped sensor then moves the estimate far less than it would move an L2 mean.
 
 Euler angles are given in BVH's usual intrinsic Z-X-Y order (scipy "ZXY"), in degrees, only
@@ -35,6 +35,29 @@ EULER_ORDER = "ZXY"  # intrinsic rotations about z, then x, then y (BVH "Zrotati
 _SEG_INDEX = {name: i for i, name in enumerate(SEGMENTS)}
 _PARENT = np.array([_SEG_INDEX[j.parent] for j in PAPER_JOINTS])
 _CHILD = np.array([_SEG_INDEX[j.child] for j in PAPER_JOINTS])
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a ⊗ b of x,y,z,w quaternions (…, 4), broadcasting; NaN propagates.
+
+    Hand-written because scipy 1.17's ``Rotation.__mul__`` measured ≈ 1.4 µs per composition
+    here (80 ms for 57 000), which made a 75 s trial's 13 segments × 2 compositions take seconds;
+    this is a few arithmetic passes over the arrays.
+    """
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], axis=-1)
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Inverse of unit x,y,z,w quaternions (…, 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
 
 
 def segment_imus(garment: Garment, imu_choice: str | dict[str, int] = "first") -> dict[str, list[int]]:
@@ -62,32 +85,34 @@ def segment_imus(garment: Garment, imu_choice: str | dict[str, int] = "first") -
     return out
 
 
-def chordal_l1_mean(R: np.ndarray, *, iterations: int = 20, eps: float = 1e-9) -> np.ndarray:
-    """Geometric median in the chordal metric of K rotations, for each of N sets.
+def chordal_l1_mean(q: np.ndarray, *, iterations: int = 30, eps: float = 1e-12) -> np.ndarray:
+    """Geometric median of K rotations in the quaternion chordal metric, for each of N sets.
 
-    R : (N, K, 3, 3), NaN entries ignored (a set with none gives NaN).  Returns (N, 3, 3).
-    Weiszfeld: start from the chordal L2 mean (SVD projection of the arithmetic mean), then
-    repeat M = Σ w_k R_k / Σ w_k with w_k = 1 / ‖R − R_k‖_F, projected back onto SO(3).
+    q : (N, K, 4) x,y,z,w; NaN members are ignored (a set with none gives NaN).  Returns (N, 4).
+    d(q, q_k) = min ‖q ∓ q_k‖ (Hartley et al. 2013, d_quat = 2 sin(θ/4)): start from the
+    sign-aligned normalised mean, then Weiszfeld's iteration q ← normalise(Σ w_k s_k q_k),
+    w_k = 1 / d(q, q_k), with s_k = sign(q · q_k) re-chosen every step, until no component
+    moves by 1e-10 or `iterations` steps.
     """
-    R = np.asarray(R, dtype=np.float64)
-    ok = np.all(np.isfinite(R), axis=(-2, -1))  # (N, K)
-    Rz = np.where(ok[..., None, None], R, 0.0)
+    q = np.asarray(q, dtype=np.float64)
+    ok = np.all(np.isfinite(q), axis=-1)  # (N, K)
+    qz = np.where(ok[..., None], q, 0.0)
+    first = qz[np.arange(len(q)), np.argmax(ok, axis=1)]  # a valid member per set (zeros if none)
     w = ok.astype(np.float64)
-    est = _project_so3(np.einsum("nk,nkij->nij", w, Rz))
-    for _ in range(iterations):
-        d = np.linalg.norm(Rz - est[:, None], axis=(-2, -1))
-        w = ok / np.maximum(d, eps)
-        est = _project_so3(np.einsum("nk,nkij->nij", w, Rz))
+    est = first
+    for _ in range(iterations + 1):
+        sign = np.where((qz * est[:, None]).sum(axis=-1) < 0.0, -1.0, 1.0)
+        aligned = qz * sign[..., None]
+        m = (w[..., None] * aligned).sum(axis=1)
+        new = m / np.maximum(np.linalg.norm(m, axis=-1, keepdims=True), eps)
+        converged = np.max(np.abs(new - est)) < 1e-10
+        est = new
+        if converged:
+            break
+        d = np.linalg.norm(aligned - est[:, None], axis=-1)
+        w = ok / np.maximum(d, 1e-9)
     est[~ok.any(axis=1)] = np.nan
     return est
-
-
-def _project_so3(M: np.ndarray) -> np.ndarray:
-    """Closest rotation (Frobenius) to each M (N, 3, 3): U diag(1, 1, det(U Vᵀ)) Vᵀ."""
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
-    d[d == 0] = 1.0
-    return U @ (np.concatenate([np.ones(M.shape[:-2] + (2,)), d[..., None]], axis=-1)[..., None] * Vt)
 
 
 def segment_orientations(q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment: Garment, *,
@@ -105,16 +130,12 @@ def segment_orientations(q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment
     if q_seg_imu.shape != (n_imus, 4):
         raise InputError(f"q_seg_imu must be ({n_imus}, 4), got {q_seg_imu.shape}")
     chosen = segment_imus(garment, imu_choice)
-    n = len(q_earth_imu)
-    out = np.full((n, len(SEGMENTS), 4), np.nan)
+    q_imu_seg = quat_conjugate(q_seg_imu)
+    out = np.empty((len(q_earth_imu), len(SEGMENTS), 4))
     for s, seg in enumerate(SEGMENTS):
         ids = chosen[seg]
-        if len(ids) == 1:
-            out[:, s] = _compose_masked(q_earth_imu[:, ids[0]], Rotation.from_quat(q_seg_imu[ids[0]]).inv())
-        else:
-            R = np.stack([_as_matrix_masked(_compose_masked(q_earth_imu[:, k], Rotation.from_quat(q_seg_imu[k]).inv()))
-                          for k in ids], axis=1)
-            out[:, s] = _as_quat_masked(chordal_l1_mean(R))
+        estimates = quat_multiply(q_earth_imu[:, ids], q_imu_seg[ids])  # (N, K, 4), NaN stays NaN
+        out[:, s] = estimates[:, 0] if len(ids) == 1 else chordal_l1_mean(estimates)
     return out
 
 
@@ -127,11 +148,7 @@ def joint_rotations(q_earth_seg: np.ndarray) -> np.ndarray:
     q = np.asarray(q_earth_seg, dtype=np.float64)
     if q.ndim != 3 or q.shape[1:] != (len(SEGMENTS), 4):
         raise InputError(f"q_earth_seg must be (N, {len(SEGMENTS)}, 4), got {q.shape}")
-    qp, qc = q[:, _PARENT].reshape(-1, 4), q[:, _CHILD].reshape(-1, 4)
-    out = np.full(qp.shape, np.nan)
-    ok = np.all(np.isfinite(qp), axis=1) & np.all(np.isfinite(qc), axis=1)
-    out[ok] = (Rotation.from_quat(qp[ok]).inv() * Rotation.from_quat(qc[ok])).as_quat()
-    return out.reshape(len(q), len(PAPER_JOINTS), 4)
+    return quat_multiply(quat_conjugate(q[:, _PARENT]), q[:, _CHILD])
 
 
 def joint_angles(q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment: Garment, *,
@@ -155,28 +172,6 @@ def euler_angles_deg(q: np.ndarray, order: str = EULER_ORDER) -> np.ndarray:
     ok = np.all(np.isfinite(flat), axis=1)
     out[ok] = Rotation.from_quat(flat[ok]).as_euler(order, degrees=True)
     return out.reshape(q.shape[:-1] + (3,))
-
-
-def _compose_masked(q_a: np.ndarray, rot_b: Rotation) -> np.ndarray:
-    """(N, 4) x,y,z,w ⊗ a fixed rotation, NaN rows kept NaN."""
-    out = np.full(q_a.shape, np.nan)
-    ok = np.all(np.isfinite(q_a), axis=1)
-    out[ok] = (Rotation.from_quat(q_a[ok]) * rot_b).as_quat()
-    return out
-
-
-def _as_matrix_masked(q: np.ndarray) -> np.ndarray:
-    out = np.full(q.shape[:-1] + (3, 3), np.nan)
-    ok = np.all(np.isfinite(q), axis=-1)
-    out[ok] = Rotation.from_quat(q[ok]).as_matrix()
-    return out
-
-
-def _as_quat_masked(R: np.ndarray) -> np.ndarray:
-    out = np.full(R.shape[:-2] + (4,), np.nan)
-    ok = np.all(np.isfinite(R), axis=(-2, -1))
-    out[ok] = Rotation.from_matrix(R[ok]).as_quat()
-    return out
 
 
 def resample_rotations(t_src_s: np.ndarray, q_src: np.ndarray, t_dst_s: np.ndarray) -> np.ndarray:

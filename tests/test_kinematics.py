@@ -134,18 +134,24 @@ def test_robust_segment_ignores_a_slipped_sensor(rigid_trial, garment):
 def test_chordal_l1_mean_properties():
     rng = np.random.default_rng(3)
     base = Rotation.random(5, random_state=4)
-    noise = Rotation.from_rotvec(rng.normal(0, 0.05, (5 * 4, 3)))
-    R = (Rotation.from_quat(np.repeat(base.as_quat(), 4, axis=0)) * noise).as_matrix().reshape(5, 4, 3, 3)
-    m = chordal_l1_mean(R)
+    noise = Rotation.from_rotvec(rng.normal(0, 0.01, (5 * 4, 3)))
+    q = (Rotation.from_quat(np.repeat(base.as_quat(), 4, axis=0)) * noise).as_quat().reshape(5, 4, 4)
+    q[:, 1] *= -1.0  # q ≡ −q
+    m = chordal_l1_mean(q)
     # equivariance: rotating every input rotates the median
-    R0 = Rotation.random(random_state=5).as_matrix()
-    np.testing.assert_allclose(chordal_l1_mean(R0 @ R), R0 @ m, atol=1e-7)
+    q0 = Rotation.random(random_state=5)
+    turned = (q0 * Rotation.from_quat(q.reshape(-1, 4))).as_quat().reshape(q.shape)
+    assert geodesic_deg(chordal_l1_mean(turned), (q0 * Rotation.from_quat(m)).as_quat()).max() < 1e-4
+    # close to the L2 mean for a tight cluster, and the median of 2 equal + 1 outlier is the pair
+    assert geodesic_deg(m, np.array([Rotation.from_quat(s).mean().as_quat() for s in q])).max() < 1.0
+    pair = np.stack([base.as_quat(), base.as_quat(), Rotation.random(5, random_state=6).as_quat()], axis=1)
+    assert geodesic_deg(chordal_l1_mean(pair), base.as_quat()).max() < 1e-4
     # a NaN member is ignored; an all-NaN set gives NaN
-    R_nan = R.copy()
-    R_nan[:, 0] = np.nan
-    assert np.all(np.isfinite(chordal_l1_mean(R_nan)))
-    R_nan[0] = np.nan
-    assert np.isnan(chordal_l1_mean(R_nan)[0]).all()
+    q_nan = q.copy()
+    q_nan[:, 0] = np.nan
+    assert np.all(np.isfinite(chordal_l1_mean(q_nan)))
+    q_nan[0] = np.nan
+    assert np.isnan(chordal_l1_mean(q_nan)[0]).all()
 
 
 def test_imu_choice_rules(garment):
