@@ -1,5 +1,9 @@
-"""Receiver throughput on loopback: the highest rate of 1600-byte datagrams it logs to disk with
+"""Receiver throughput on loopback: the highest rate of ≈1600-byte datagrams it logs to disk with
 zero loss for a whole run, as a ratio to the paper's link (27 Mbps ≈ 2,100 packets/s).
+
+The datagrams are real garment packets (CPU 0: 20 samples, 1592 bytes, the largest the wire
+format makes) with consecutive sequence numbers and valid CRCs, so the receiver does all its
+per-packet work (header, size and CRC checks, sequence tracking) as in a recording.
 
 Reference measured in the same run: a bare Python `recv_into` loop (same socket buffer, no
 logging, no statistics) and the receiver itself, each draining a flood from the same sender
@@ -18,25 +22,58 @@ import multiprocessing as mp
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
 import time
+import zlib
 from pathlib import Path
+
+import numpy as np
+
+from fusion import wire
+from fusion.garment import load_garment
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_PACKETS_PER_S = 27e6 / (1600 * 8)  # the paper's 27 Mbps in 1600-byte payloads ≈ 2,109/s
-DATAGRAM_BYTES = 1600
 RECEIVER = [sys.executable, "-c",
             "import sys, argparse; from fusion import wearable_cli as w; p = argparse.ArgumentParser(); "
             "w.register(p.add_subparsers(dest='command', required=True)); a = p.parse_args(); sys.exit(a.func(a))"]
+
+
+def template_packet() -> bytearray:
+    layout = wire.cpu_layouts(load_garment())[0]
+    k = layout.samples_per_packet
+    rng = np.random.default_rng(0)
+    (pk,) = wire.encode_packets(layout, 0, np.arange(k, dtype=np.int64) * 1316, np.ones(k, np.uint16),
+                                rng.normal(size=(k, layout.n_imu, 3, 3)).astype(np.float32))
+    return bytearray(pk)
+
+
+DATAGRAM_BYTES = len(template_packet())
+
+
+class PacketMaker:
+    """Consecutive packets of CPU 0: sequence number and CRC rewritten in place."""
+
+    def __init__(self):
+        self.buf = template_packet()
+        self.view = memoryview(self.buf)
+        self.seq = 0
+
+    def next(self) -> bytearray:
+        struct.pack_into("<I", self.buf, 8, self.seq & 0xFFFFFFFF)
+        struct.pack_into("<I", self.buf, len(self.buf) - 4, zlib.crc32(self.view[:-4]))
+        self.seq += 1
+        return self.buf
 
 
 def send_paced(address, rate_hz: float, seconds: float, out) -> None:
     """Send `rate_hz` datagrams/s for `seconds`, in 1-ms slots; put the number sent on `out`."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-    payload = bytes(DATAGRAM_BYTES)
+    maker = PacketMaker()
     start = time.perf_counter()
     sent = 0
     while True:
@@ -45,7 +82,7 @@ def send_paced(address, rate_hz: float, seconds: float, out) -> None:
             break
         due = int(rate_hz * min(elapsed + 0.001, seconds))
         while sent < due:
-            sock.sendto(payload, address)
+            sock.sendto(maker.next(), address)
             sent += 1
         time.sleep(max(0.0, start + elapsed + 0.001 - time.perf_counter()))
     out.put(sent)
@@ -53,12 +90,12 @@ def send_paced(address, rate_hz: float, seconds: float, out) -> None:
 
 def send_flood(address, seconds: float, out) -> None:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    payload = bytes(DATAGRAM_BYTES)
+    maker = PacketMaker()
     end = time.perf_counter() + seconds
     sent = 0
     while time.perf_counter() < end:
         for _ in range(100):
-            sock.sendto(payload, address)
+            sock.sendto(maker.next(), address)
         sent += 100
     out.put(sent)
 
@@ -105,6 +142,8 @@ def receiver_at_rate(tmp: Path, rate: float, seconds: float) -> dict:
     path.unlink()
     return {"target_packets_per_s": rate, "sent": sent, "sent_per_s": sent / seconds,
             "logged": summary["packets_logged"], "socket_drops": summary["socket_drops"],
+            "receiver_counted_lost": sum(c["lost"] for c in summary["cpus"].values()),
+            "receiver_crc_failures": summary["crc_failures"],
             "lost": sent - summary["packets_logged"], "log_bytes": size, "rss_kib_before": rss0,
             "rss_kib_after": rss1, "rcvbuf_bytes": summary["rcvbuf_bytes"]}
 
@@ -158,7 +197,7 @@ def flood_rates(tmp: Path, seconds: float, rcvbuf: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--ratios", default="25,50,75,100", help="rates to try, as multiples of the paper's rate")
+    ap.add_argument("--ratios", default="25,35,50,70,100", help="rates to try, as multiples of the paper's rate")
     ap.add_argument("--dir", type=Path, help="directory for the logs (default: a temporary one)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(dir=args.dir) as d:

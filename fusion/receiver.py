@@ -1,12 +1,13 @@
 """The base-station receiver: UDP datagrams → the crash-safe capture log, with live link statistics.
 
 Every datagram from an allowed source is logged exactly as received with its host receive time
-(fusion/capture_log.py), whatever it contains; the statistics parse only its header.  Datagrams
-from other sources are counted and dropped, never logged.  The hot loop receives straight into
-one preallocated batch buffer (no per-datagram allocation besides the address tuple) and writes
-each drained batch with one `os.write`, so memory stays bounded under a flood: the kernel socket
-buffer overflows instead, and those drops are counted with SO_RXQ_OVFL (Linux: the socket's drop
-counter arrives as ancillary data, read once per batch).
+(fusion/capture_log.py), whatever it contains.  Datagrams from other sources are counted and
+dropped, never logged.  The hot loop only receives straight into one preallocated batch buffer
+and stamps each datagram's receive time; each drained batch is written with one `os.write` and
+then classified in one vectorised step (wire.classify: header, size, CRC; sequence tracking per
+CPU).  Memory stays bounded under a flood: the kernel socket buffer overflows instead, and those
+drops are counted with SO_RXQ_OVFL (Linux: the socket's drop counter arrives as ancillary data
+of the first datagram of each batch).
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ import socket
 import struct
 import sys
 import time
-import zlib
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from fusion import capture_log, wire
 
@@ -25,8 +27,10 @@ from fusion import capture_log, wire
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 DEFAULT_RCVBUF_BYTES = 64 * 1024 * 1024
 BATCH_BYTES = 1 << 20
+# Pause after a batch that did not fill the buffer.  An 8 MB socket buffer holds ~3,500 garment
+# packets, i.e. > 60 ms at 25× the paper's rate, so 2 ms of waiting never risks an overflow.
+COALESCE_S = 0.002
 MAX_SOURCES_TRACKED = 64
-_HEADER = struct.Struct("<4sBBBBIQHHI")
 _U32 = struct.Struct("<I")
 _OVFL_SPACE = socket.CMSG_SPACE(4)
 
@@ -34,7 +38,8 @@ _OVFL_SPACE = socket.CMSG_SPACE(4)
 @dataclass
 class LinkStats:
     """Counters of everything received, from the datagrams' headers (nothing here grows with
-    traffic: at most 256 CPUs and MAX_SOURCES_TRACKED refused sources are tracked)."""
+    traffic: at most 256 CPUs, each a bounded SequenceTracker, and MAX_SOURCES_TRACKED refused
+    sources are tracked)."""
 
     packets: int = 0
     bytes: int = 0
@@ -46,28 +51,28 @@ class LinkStats:
     refused_sources: dict = field(default_factory=dict)
     cpus: dict = field(default_factory=dict)  # cpu id → SequenceTracker
 
-    def observe(self, view: memoryview, n: int, t_host_s: float) -> None:
-        """Classify one logged datagram (view of at least n bytes)."""
-        self.packets += 1
-        self.bytes += n
-        if n < wire.HEADER_SIZE + wire.CRC_SIZE:
-            self.malformed += 1
+    def observe_batch(self, buf, starts: list[int], lengths: list[int], t_host_s: list[float]) -> None:
+        """Classify a batch of logged datagrams at starts/lengths in buf (vectorised: wire.classify)."""
+        self.packets += len(starts)
+        self.bytes += sum(lengths)
+        status, hdr = wire.classify(buf, np.array(starts, dtype=np.int64), np.array(lengths, dtype=np.int64))
+        counts = np.bincount(status, minlength=len(wire.STATUS_NAMES))
+        self.malformed += int(counts[wire.STATUS_MALFORMED])
+        self.truncated += int(counts[wire.STATUS_TRUNCATED])
+        self.crc_failures += int(counts[wire.STATUS_CRC])
+        ok = np.flatnonzero(status == wire.STATUS_OK)
+        if not len(ok):
             return
-        magic, version, cpu, n_imu, n_ir, seq, t0_us, n_samples, _, _ = _HEADER.unpack_from(view)
-        if magic != wire.MAGIC or version != wire.VERSION or n_samples == 0 or n_imu > wire.MAX_IMUS_PER_CPU:
-            self.malformed += 1
-            return
-        if n != wire.packet_size(n_imu, n_ir, n_samples):
-            self.truncated += 1
-            return
-        if zlib.crc32(view[:n - wire.CRC_SIZE]) != _U32.unpack_from(view, n - wire.CRC_SIZE)[0]:
-            self.crc_failures += 1
-            return
-        tracker = self.cpus.get(cpu)
-        if tracker is None:
-            tracker = self.cpus[cpu] = wire.SequenceTracker()
+        cpu = hdr["cpu"][ok]
+        seq = hdr["seq"][ok].astype(np.int64)
         # the packet's first-sample time stands in for its last: the boot test needs only ~1 s
-        tracker.observe(seq, t_host_s - t0_us * 1e-6)
+        off = np.array(t_host_s)[ok] - hdr["t0_cpu_us"][ok] * 1e-6
+        for c in np.unique(cpu).tolist():
+            tracker = self.cpus.get(c)
+            if tracker is None:
+                tracker = self.cpus[c] = wire.SequenceTracker()
+            m = cpu == c
+            tracker.observe_many(seq[m], off[m])
 
     def refuse(self, address: str) -> None:
         self.refused += 1
@@ -138,11 +143,14 @@ class Receiver:
         t_status, last_packets, last_bytes = t_start, 0, 0
         try:
             while not self._stop:
-                if not self._drain(mv):
+                seen, full = self._drain(mv)
+                if not seen:
                     try:
                         select.select([self.sock], [], [], 0.1)
                     except InterruptedError:
                         pass
+                elif not full:  # let a batch gather: the per-batch work then costs < 1 µs a datagram
+                    time.sleep(COALESCE_S)
                 t = time.time()
                 if duration_s is not None and t - t_start >= duration_s:
                     break
@@ -153,7 +161,7 @@ class Receiver:
                     status_out.write("\r" + status_line(stats, pps, mbps))
                     status_out.flush()
                     t_status, last_packets, last_bytes = t, stats.packets, stats.bytes
-            while self._drain(mv):
+            while self._drain(mv)[0]:
                 pass
         finally:
             self.writer.close()
@@ -167,45 +175,62 @@ class Receiver:
                              + "\n")
         return out
 
-    def _drain(self, mv: memoryview) -> int:
-        """Receive until the socket is empty or the batch is full, log the batch; datagrams seen."""
+    def _drain(self, mv: memoryview) -> tuple[int, bool]:
+        """Receive until the socket is empty or the batch is full, log the batch, then update the
+        statistics for it in one vectorised step; returns (datagrams seen, batch full)."""
         rec = capture_log.RECORD_HEADER.size
         pack_into = capture_log.RECORD_HEADER.pack_into
         recvfrom_into, now = self.sock.recvfrom_into, time.time
-        stats, allow = self.stats, self.allow
-        pos = n_rec = seen = 0
+        allow, refuse = self.allow, self.stats.refuse
+        starts: list[int] = []
+        lengths: list[int] = []
+        times: list[float] = []
+        pos = seen = 0
         try:
-            if self._ovfl:
-                pos, n_rec = self._recv_with_drops(mv, pos)
-                seen += 1
-            while pos < BATCH_BYTES:
-                n, addr = recvfrom_into(mv[pos + rec:], capture_log.MAX_DATAGRAM_BYTES)
+            if self._ovfl:  # first datagram via recvmsg: it carries the kernel's drop counter
+                n, anc, _flags, addr = self.sock.recvmsg_into([mv[rec:]], _OVFL_SPACE)
                 t = now()
                 seen += 1
+                for level, kind, data in anc:
+                    if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= 4:
+                        self.stats.socket_drops = _U32.unpack_from(data)[0]
                 if allow is not None and addr[0] not in allow:
-                    stats.refuse(addr[0])
-                    continue
-                pack_into(mv, pos, n, t)
-                stats.observe(mv[pos + rec:pos + rec + n], n, t)
-                pos += rec + n
-                n_rec += 1
+                    refuse(addr[0])
+                else:
+                    pack_into(mv, 0, n, t)
+                    starts.append(rec)
+                    lengths.append(n)
+                    times.append(t)
+                    pos = rec + n
+            if allow is None:  # recv_into: no source address to allocate
+                recv_into = self.sock.recv_into
+                while pos < BATCH_BYTES:
+                    n = recv_into(mv[pos + rec:], capture_log.MAX_DATAGRAM_BYTES)
+                    t = now()
+                    seen += 1
+                    pack_into(mv, pos, n, t)
+                    pos += rec
+                    starts.append(pos)
+                    lengths.append(n)
+                    times.append(t)
+                    pos += n
+            else:
+                while pos < BATCH_BYTES:
+                    n, addr = recvfrom_into(mv[pos + rec:], capture_log.MAX_DATAGRAM_BYTES)
+                    t = now()
+                    seen += 1
+                    if addr[0] not in allow:
+                        refuse(addr[0])
+                        continue
+                    pack_into(mv, pos, n, t)
+                    pos += rec
+                    starts.append(pos)
+                    lengths.append(n)
+                    times.append(t)
+                    pos += n
         except (BlockingIOError, InterruptedError):
             pass
         if pos:
-            self.writer.write_batch(mv[:pos], n_rec)
-        return seen
-
-    def _recv_with_drops(self, mv: memoryview, pos: int) -> tuple[int, int]:
-        """Receive one datagram with recvmsg to read the kernel's drop counter; (pos, records)."""
-        rec = capture_log.RECORD_HEADER.size
-        n, anc, _flags, addr = self.sock.recvmsg_into([mv[pos + rec:]], _OVFL_SPACE)
-        for level, kind, data in anc:
-            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= 4:
-                self.stats.socket_drops = _U32.unpack_from(data)[0]
-        t = time.time()
-        if self.allow is not None and addr[0] not in self.allow:
-            self.stats.refuse(addr[0])
-            return pos, 0
-        capture_log.RECORD_HEADER.pack_into(mv, pos, n, t)
-        self.stats.observe(mv[pos + rec:pos + rec + n], n, t)
-        return pos + rec + n, 1
+            self.writer.write_batch(mv[:pos], len(starts))
+            self.stats.observe_batch(mv, starts, lengths, times)
+        return seen, pos >= BATCH_BYTES

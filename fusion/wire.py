@@ -213,12 +213,11 @@ class DecodedPackets:
     samples: dict[int, dict[str, np.ndarray]]
 
 
-def decode_buffer(buf, offsets: np.ndarray, lengths: np.ndarray,
-                  layouts: dict[int, CpuLayout] | None = None) -> DecodedPackets:
-    """Decode P datagrams stored in one bytes-like `buf` at offsets (P,) with lengths (P,).
+def classify(buf, offsets: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Validate P datagrams in `buf` at offsets (P,) with lengths (P,), without a garment.
 
-    Never raises on bad datagrams: each gets a status.  With `layouts`, a valid packet whose CPU
-    or layout CRC is not in the garment gets STATUS_LAYOUT.
+    Returns (status (P,) uint8 of STATUS_OK/MALFORMED/TRUNCATED/CRC, header (P,) HEADER_DTYPE,
+    zeroed where malformed).  Vectorised but for one zlib.crc32 per size-consistent datagram.
     """
     data = np.frombuffer(buf, dtype=np.uint8)
     offsets = np.asarray(offsets, dtype=np.int64)
@@ -229,7 +228,7 @@ def decode_buffer(buf, offsets: np.ndarray, lengths: np.ndarray,
     long_enough = np.flatnonzero(lengths >= HEADER_SIZE + CRC_SIZE)
     if len(long_enough):
         idx = offsets[long_enough, None] + np.arange(HEADER_SIZE)
-        hdr[long_enough] = data[idx].copy().view(HEADER_DTYPE).reshape(-1)
+        hdr[long_enough] = data[idx].view(HEADER_DTYPE).reshape(-1)
     sound = ((hdr["magic"] == MAGIC) & (hdr["version"] == VERSION) & (hdr["n_imu"] <= MAX_IMUS_PER_CPU)
              & (hdr["n_samples"] >= 1) & (lengths >= HEADER_SIZE + CRC_SIZE))
     rec = _SAMPLE_PREFIX_SIZE + 4 * (9 * hdr["n_imu"].astype(np.int64) + hdr["n_ir"].astype(np.int64))
@@ -238,16 +237,32 @@ def decode_buffer(buf, offsets: np.ndarray, lengths: np.ndarray,
     sized = np.flatnonzero(sound & (expected == lengths))
     if len(sized):
         view = memoryview(data)
-        ends = (offsets[sized] + lengths[sized] - CRC_SIZE).tolist()
-        computed = np.array([zlib.crc32(view[o:e]) for o, e in zip(offsets[sized].tolist(), ends)], dtype=np.int64)
-        stored = data[np.add.outer(np.array(ends), np.arange(CRC_SIZE))].copy().view("<u4").reshape(-1)
+        ends = offsets[sized] + lengths[sized] - CRC_SIZE
+        computed = np.array([zlib.crc32(view[o:e]) for o, e in zip(offsets[sized].tolist(), ends.tolist())],
+                            dtype=np.int64)
+        stored = data[ends[:, None] + np.arange(CRC_SIZE)].view("<u4").reshape(-1)
         status[sized] = np.where(computed == stored, STATUS_OK, STATUS_CRC)
     hdr[status == STATUS_MALFORMED] = np.zeros(1, dtype=HEADER_DTYPE)
+    return status, hdr
+
+
+def decode_buffer(buf, offsets: np.ndarray, lengths: np.ndarray,
+                  layouts: dict[int, CpuLayout] | None = None) -> DecodedPackets:
+    """Decode P datagrams stored in one bytes-like `buf` at offsets (P,) with lengths (P,).
+
+    Never raises on bad datagrams: each gets a status (classify).  With `layouts`, a valid
+    packet whose CPU or layout CRC is not in the garment gets STATUS_LAYOUT; without, each CPU's
+    commonest layout is taken as its own.
+    """
+    data = np.frombuffer(buf, dtype=np.uint8)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    lengths = np.asarray(lengths, dtype=np.int64)
+    status, hdr = classify(data, offsets, lengths)
     ok = np.flatnonzero(status == STATUS_OK)
     key = np.stack([hdr["cpu"][ok], hdr["n_imu"][ok], hdr["n_ir"][ok], hdr["layout_crc"][ok]], axis=1).astype(np.int64)
     if layouts is not None:
         known = np.array([(c, lay.n_imu, lay.n_ir, lay.crc) for c, lay in layouts.items()], dtype=np.int64)
-    else:  # no garment given: each CPU's commonest layout is taken as its own
+    else:
         uniq, counts = np.unique(key, axis=0, return_counts=True)
         best = {}
         for row, count in zip(uniq, counts):
@@ -306,84 +321,118 @@ def decode_datagrams(datagrams: list[bytes], layouts: dict[int, CpuLayout] | Non
 
 
 # -- sequence numbers -----------------------------------------------------------------------------
+class _Boot:
+    __slots__ = ("id", "off", "min", "max", "unique", "seen")
+
+    def __init__(self, boot_id: int, off: float, seq: int, window: int):
+        self.id, self.off, self.min, self.max, self.unique = boot_id, off, seq, seq, 1
+        self.seen = bytearray(window)
+        self.seen[seq % window] = 1
+
+    @property
+    def lost(self) -> int:
+        return self.max - self.min + 1 - self.unique
+
+
 class SequenceTracker:
     """Duplicates, reorders and losses of one CPU's packets from (seq, host − cpu offset) pairs.
 
     A CPU reboot restarts its clock, so host − cpu of its packets jumps by the uptime; a packet
-    joins the boot whose last offset it matches within `reboot_jump_s` (else it starts a new
-    boot).  Memory is bounded: each boot remembers the last `window` sequence numbers in a
-    bitmap, and at most `max_boots` boots are kept (the oldest are forgotten).
+    joins a boot whose last offset it matches within `reboot_jump_s` (the last boot matched is
+    tried first), else it starts a new boot.  Memory is bounded: each boot remembers the last
+    `window` sequence numbers in a bitmap, and at most `max_boots` boots are kept (the oldest
+    are forgotten, their losses kept).
 
     observe(seq, offset_s) → (boot index, kind), kind one of "new", "duplicate", "reorder"
     (a new packet whose seq is below one already seen), "stale" (older than the window: not
-    checkable for duplicates, counted as a reorder).
+    checkable for duplicates, taken as new and counted as a reorder).
     """
 
     def __init__(self, *, window: int = 4096, reboot_jump_s: float = 1.0, max_boots: int = 8):
         self.window = window
         self.reboot_jump_s = reboot_jump_s
         self.max_boots = max_boots
-        self.boots: list[dict] = []
+        self.boots: list[_Boot] = []
         self.boots_seen = 0
         self.duplicates = 0
         self.reordered = 0
         self._lost_forgotten = 0
+        self._last: _Boot | None = None
+
+    def _boot_for(self, seq: int, offset_s: float) -> _Boot | None:
+        b = self._last
+        if b is not None and abs(offset_s - b.off) <= self.reboot_jump_s:
+            return b
+        best, dist = None, self.reboot_jump_s
+        for b in self.boots:
+            d = abs(offset_s - b.off)
+            if d <= dist:
+                best, dist = b, d
+        return best
 
     def observe(self, seq: int, offset_s: float) -> tuple[int, str]:
-        best, dist = -1, self.reboot_jump_s
-        for i, b in enumerate(self.boots):
-            d = abs(offset_s - b["off"])
-            if d <= dist:
-                best, dist = i, d
-        if best < 0:
+        b = self._boot_for(seq, offset_s)
+        if b is None:
             if len(self.boots) == self.max_boots:
-                self._lost_forgotten += self._lost(self.boots.pop(0))
-            self.boots.append({"off": offset_s, "min": seq, "max": seq, "unique": 1, "seen": bytearray(self.window),
-                               "id": self.boots_seen})
+                self._lost_forgotten += self.boots.pop(0).lost
+            b = _Boot(self.boots_seen, offset_s, seq, self.window)
+            self.boots.append(b)
             self.boots_seen += 1
-            self.boots[-1]["seen"][seq % self.window] = 1
-            return self.boots[-1]["id"], "new"
-        b = self.boots[best]
-        b["off"] = offset_s
-        seen, w = b["seen"], self.window
-        if seq > b["max"]:
-            step = seq - b["max"]
-            if step >= w:
+            self._last = b
+            return b.id, "new"
+        self._last = b
+        b.off = offset_s
+        seen, w = b.seen, self.window
+        if seq > b.max:
+            if seq == b.max + 1:  # the common case
+                seen[seq % w] = 1
+            elif seq - b.max >= w:
                 seen[:] = bytes(w)
-            else:  # forget the slots that now belong to seq − w … (the previous round)
-                a, e = (b["max"] + 1) % w, (seq + 1) % w
-                if a < e:
-                    seen[a:e] = bytes(e - a)
+                seen[seq % w] = 1
+            else:  # forget the slots that held seq − w … (the previous round), mark this one
+                lo, hi = (b.max + 1) % w, (seq + 1) % w
+                if lo < hi:
+                    seen[lo:hi] = bytes(hi - lo)
                 else:
-                    seen[a:] = bytes(w - a)
-                    seen[:e] = bytes(e)
-            seen[seq % w] = 1
-            b["max"] = seq
-            b["unique"] += 1
-            return b["id"], "new"
-        if b["max"] - seq >= w:
+                    seen[lo:] = bytes(w - lo)
+                    seen[:hi] = bytes(hi)
+                seen[seq % w] = 1
+            b.max = seq
+            b.unique += 1
+            return b.id, "new"
+        if b.max - seq >= w:
             self.reordered += 1
-            b["unique"] += 1
-            b["min"] = min(b["min"], seq)
-            return b["id"], "stale"
+            b.unique += 1
+            b.min = min(b.min, seq)
+            return b.id, "stale"
         if seen[seq % w]:
             self.duplicates += 1
-            return b["id"], "duplicate"
+            return b.id, "duplicate"
         seen[seq % w] = 1
-        b["unique"] += 1
-        if seq < b["min"]:
-            b["min"] = seq
+        b.unique += 1
+        if seq < b.min:
+            b.min = seq
         self.reordered += 1
-        return b["id"], "reorder"
+        return b.id, "reorder"
 
-    @staticmethod
-    def _lost(b: dict) -> int:
-        return b["max"] - b["min"] + 1 - b["unique"]
+    def observe_many(self, seqs: np.ndarray, offsets_s: np.ndarray) -> None:
+        """observe() for packets in arrival order; a run that continues the last boot's sequence
+        without a jump (the common case) is taken in one step."""
+        b, k = self._last, len(seqs)
+        if (b is not None and k and seqs[0] == b.max + 1 and k < self.window
+                and np.all(np.diff(seqs) == 1) and np.all(np.abs(offsets_s - b.off) <= self.reboot_jump_s)):
+            np.frombuffer(b.seen, dtype=np.uint8)[seqs % self.window] = 1
+            b.max += k
+            b.unique += k
+            b.off = float(offsets_s[-1])
+            return
+        for seq, off in zip(seqs.tolist(), offsets_s.tolist()):
+            self.observe(seq, off)
 
     @property
     def lost(self) -> int:
         """Holes in the sequence numbers of every boot (packets never received intact)."""
-        return self._lost_forgotten + sum(self._lost(b) for b in self.boots)
+        return self._lost_forgotten + sum(b.lost for b in self.boots)
 
     def seq_ranges(self) -> list[list[int]]:
-        return [[b["min"], b["max"]] for b in self.boots]
+        return [[b.min, b.max] for b in self.boots]

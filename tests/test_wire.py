@@ -145,3 +145,27 @@ def test_sequence_tracker_counts_duplicates_reorders_losses_and_boots():
     # older than the window: cannot be checked for duplicates, taken as a late new packet
     assert tr.observe(15, 100.0)[1] == "stale"
     assert tr.lost == 1 and tr.reordered == 3
+
+
+def test_bulk_sequence_updates_agree_with_one_at_a_time(rng):
+    seqs = list(range(3000))
+    for i in rng.choice(3000, 150, replace=False):  # losses
+        seqs[i] = -1
+    seqs = [s for s in seqs if s >= 0]
+    for i in rng.choice(len(seqs) - 3, 60, replace=False):  # swaps (reorders)
+        seqs[i], seqs[i + 2] = seqs[i + 2], seqs[i]
+    for i in sorted(rng.choice(len(seqs), 40, replace=False), reverse=True):  # duplicates
+        seqs.insert(i + 1, seqs[i])
+    offs = [50.0] * len(seqs)
+    seqs += list(range(500))  # a reboot: host − cpu jumps
+    offs += [80.0] * 500
+    one, bulk = wire.SequenceTracker(), wire.SequenceTracker()
+    for s, o in zip(seqs, offs):
+        one.observe(s, o)
+    seqs, offs = np.array(seqs), np.array(offs)
+    cut = np.sort(rng.choice(np.arange(1, len(seqs)), 200, replace=False))
+    for a, b in zip(np.r_[0, cut], np.r_[cut, len(seqs)]):
+        bulk.observe_many(seqs[a:b], offs[a:b])
+    assert (one.lost, one.duplicates, one.reordered, one.boots_seen) == \
+        (bulk.lost, bulk.duplicates, bulk.reordered, bulk.boots_seen) == (150, 40, one.reordered, 2)
+    assert one.reordered > 0
