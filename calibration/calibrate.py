@@ -27,7 +27,7 @@ from calibration.extrinsics import PoseSetGates, check_pose_set
 from calibration.poses import StreamDetections, pair_poses
 from calibration.quality import (QualityThresholds, coverage, estimate, floor_agreement, leave_one_out, pose_error,
                                  summary_text, thresholds_dict, verdict)
-from calibration.world import FloorObservation, detect_floor, world_from_floor
+from calibration.world import detect_floor, world_from_floor
 from gtcapture import atomic
 from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform
@@ -118,7 +118,7 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
         raise CalibrationFailed(f"need two or more cameras to calibrate, the session has {cams}")
     board_size_m = tuple(board_size_m or session.meta.get("board_size_m") or DEFAULT_BOARD_SIZE_M)
     ref = cams[0]
-    streams, backgrounds, detections, floors, cam_qa = {}, {}, {}, {}, {}
+    backgrounds, detections, floors, cam_qa = {}, {}, {}, {}
     for cam in cams:
         stream = session.board(cam)
         if not (stream.path / "frames.csv").is_file():
@@ -128,7 +128,6 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
             raise CalibrationFailed(f"the board recording of {cam} has only {len(table)} frames (need ≥ {MIN_FRAMES}; "
                                     "record about a second of stillness in each of ≥ 6 board poses)",
                                     source=str(stream.path))
-        streams[cam] = stream
         backgrounds[cam] = session_background(session, cam, stream)
         detections[cam] = det = detect_stream(stream, cam, backgrounds[cam], board_size_m, stride=stride,
                                               frame_step=frame_step, progress=progress)
@@ -141,7 +140,8 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
         except InputError as e:
             floors[cam] = None
             cam_qa.setdefault(cam, {})["floor_error"] = str(e)
-        cam_qa.setdefault(cam, {}).update({"frames": det.n_frames, "frames_with_board": len(det.detections),
+        cam_qa.setdefault(cam, {}).update({"frames_recorded": len(table), "frames": det.n_frames,
+                                           "frames_with_board": len(det.detections),
                                            "rejected": det.rejected, "background": backgrounds[cam].source})
 
     T_ref_cam, pairs, all_poses = {ref: np.eye(4)}, {}, []

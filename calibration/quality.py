@@ -52,8 +52,8 @@ def estimate(poses: list[BoardPose], *, max_points: int = 1000) -> tuple[np.ndar
     """T_a_b from poses: closed form, then refinement; returns (T_a_b, refined RMS m)."""
     T0 = closed_form([p.plane_a for p in poses], [p.plane_b for p in poses],
                      np.stack([p.center_a for p in poses]), np.stack([p.center_b for p in poses]))
-    res = refine(T0, [p.points_a for p in poses], [p.points_b for p in poses],
-                 [Plane(p.plane_a.normal, p.plane_a.offset_m) for p in poses], max_points=max_points)
+    res = refine(T0, [p.points_a for p in poses], [p.points_b for p in poses], [p.plane_a for p in poses],
+                 max_points=max_points)
     return res.T_a_b, res.rms_m
 
 
@@ -128,8 +128,8 @@ def summary_text(qa: dict) -> str:
     """A readable report of calibration.json's "qa" object."""
     lines = [f"calibration {'PASSED' if qa['passed'] else 'FAILED'}  (reference camera {qa['reference']})"]
     for cam, cam_qa in qa["cameras"].items():
-        lines.append(f"  {cam}: board seen in {cam_qa['frames_with_board']} of {cam_qa['frames']} frames"
-                     f" (background: {cam_qa['background']})")
+        lines.append(f"  {cam}: board accepted in {cam_qa['frames_with_board']} of {cam_qa['frames']} frames read "
+                     f"({cam_qa['frames_recorded']} recorded; background: {cam_qa['background']})")
         for reason, count in sorted(cam_qa["rejected"].items(), key=lambda kv: -kv[1])[:3]:
             lines.append(f"      rejected {count}×: {reason}")
         if "height_m" in cam_qa:
