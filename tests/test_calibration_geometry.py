@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from calibration.board import BoardDetection
 from calibration.extrinsics import DegenerateCalibration, check_pose_set, closed_form, normal_spread, refine
 from calibration.planes import Plane, oriented, ransac_plane, robust_plane, weighted_pca_plane
+from calibration.poses import StreamDetections, pair_poses
 from gtcapture.frames import apply_transform, invert_transform, make_transform, rotation_angle_rad
 
 
@@ -118,3 +120,38 @@ def test_degenerate_pose_sets_are_explained():
     flat = _poses(rng, T, k=8, tilt_deg=(0.0, 0.0))
     with pytest.raises(DegenerateCalibration, match="never tilted"):
         check_pose_set(np.stack([p.normal for p in flat["planes_a"]]))
+
+
+def _detection(plane: Plane, center: np.ndarray, rng) -> BoardDetection:
+    pts = _board_points(center, plane.normal, rng, n=2000, noise_m=0.001)
+    return BoardDetection(plane, center, np.zeros((4, 3)), pts.mean(axis=0), np.array([1.2, 0.9]), np.zeros(2),
+                          len(pts), 0.001, 1.0, pts.astype(np.float32))
+
+
+def test_pairing_uses_only_frames_where_the_board_is_still_in_both_streams():
+    """Six held poses (1 s still, 1 s moving); two free-running 30 Hz cameras with different
+    phases and host latencies; every paired frame must be inside a hold in true time."""
+    rng = np.random.default_rng(5)
+    holds = [(2.0 * k, 2.0 * k + 1.0) for k in range(6)]
+    tilts = rng.uniform(-20, 20, (6, 2))
+
+    def pose_at(t):
+        k = min(int(t // 2.0), 5)
+        s = 0.0 if t - 2.0 * k <= 1.0 or k == 5 else (t - 2.0 * k - 1.0)
+        tilt = (1 - s) * tilts[k] + s * tilts[min(k + 1, 5)]
+        n = Rotation.from_euler("yx", tilt, degrees=True).apply([0.0, 0.0, 1.0])
+        center = np.array([0.1 * k * (1 - s) + 0.1 * (k + 1) * s, 0.0, 2.5])
+        return oriented(n, n @ center), center
+
+    streams = {}
+    for cam, phase, latency in (("cam0", 0.004, 0.021), ("cam1", 0.019, 0.038)):
+        t_true = np.arange(phase, 11.0, 1 / 30.0)
+        dets = [_detection(*pose_at(t), rng) for t in t_true]
+        streams[cam] = (StreamDetections(cam, np.arange(len(t_true)), t_true + latency, dets, len(t_true)), t_true)
+    poses = pair_poses(streams["cam0"][0], streams["cam1"][0])
+    assert len(poses) == 6
+    for pose in poses:
+        for cam, frames in (("cam0", pose.frames_a), ("cam1", pose.frames_b)):
+            t = streams[cam][1][frames]
+            assert any(lo <= t.min() and t.max() <= hi for lo, hi in holds), (cam, t.min(), t.max())
+        assert np.degrees(np.arccos(pose.plane_a.normal @ pose.plane_b.normal)) < 0.05  # same frame here
