@@ -11,7 +11,8 @@ Each step, with q = ^S_E q̂ the orientation of the sensor relative to the earth
   ``MadgwickAHRS.c`` sets "2b_x" to √(h_x² + h_y²), a reference field of half that length;
   it is not the published algorithm.  BROAD's published Madgwick results (Laidig et al. 2021,
   `example_code/madgwick_mahony_c_code`) were computed with that port, so
-  ``reference_field="madgwick_ahrs_c"`` reproduces them; the default is the paper's field.
+  ``reference_field="madgwick_ahrs_c"`` reproduces them (≤ 2.3e-4° per trial, measured); the
+  paper's field, the default, gives RMSEs 0.2–1.6° different on the same trials.
 - objective f = (q* ⊗ ĝ ⊗ q − â ; q* ⊗ b ⊗ q − m̂) with ĝ = (0, 0, 1) (eqs. 25, 29),
   gradient ∇f = Jᵀ f (eqs. 26, 30, 34), step direction q̂̇_ε = ∇f / ‖∇f‖ (eq. 44)
 - gyroscope bias drift: ω_ε = 2 q* ⊗ q̂̇_ε, ω_b += ζ ω_ε Δt (eqs. 47–48)
@@ -26,9 +27,12 @@ once at its edge; the kernels work in Madgwick's own terms (NWU, w,x,y,z).
 
 Two implementations of the same update: `madgwick_reference` is a plain per-sample loop over
 one sensor written in the report's vector/Jacobian form, for reading and for testing;
-`_madgwick_kernel` is the expanded scalar form compiled with numba that runs all sensors of a
-trial in one call (numba because no library offers a batched Madgwick: ahrs' is a Python loop
-at ≈ 14k samples/s).
+`_madgwick_kernel` (numba) runs all sensors of a trial in one call: per sample it gathers the
+sensors into (I,) arrays and `_madgwick_step` applies the expanded equations to all of them
+without branches, so the update is vectorised across sensors (≈ 29 M IMU-samples/s on one
+core here, 45× imufusion; bench/bench_filters.py).  Numba because no library offers a batched
+Madgwick: ahrs' is a Python loop at ≈ 14k samples/s.  Output conversion to ENU x,y,z,w happens
+inside the kernel; `enu_from_nwu_wxyz` converts the reference's output the same way.
 """
 
 from __future__ import annotations
