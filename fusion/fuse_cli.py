@@ -80,6 +80,10 @@ def run_fuse(args: argparse.Namespace) -> int:
     facing = _facing(args.facing)
     calib = calibrate_segments(q, window, facing=facing, garment=garment)
     heading = calib.facing_heading_rad
+    uncalibrated = np.flatnonzero(~np.isfinite(calib.q_seg_imu).all(axis=1))
+    if uncalibrated.size:
+        print(f"warning: IMUs {uncalibrated.tolist()} have no valid sample in the T-pose window; they stay "
+              f"uncalibrated and the joints they carry are NaN", file=sys.stderr)
     q_pc = joint_angles(q, calib.q_seg_imu, garment, imu_choice=args.imu_choice)
 
     atomic.write_npz(trial.wearable_dir / ORIENTATIONS_NAME, t_s=samples.t_s, q_earth_imu=q, q_seg_imu=calib.q_seg_imu,

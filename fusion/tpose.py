@@ -30,6 +30,7 @@ from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation
 
 from fusion.garment import Garment
+from fusion.kinematics import quat_multiply
 from gtcapture.errors import InputError
 from gtcapture.frames import R_EARTH_BODY_TPOSE
 
@@ -133,7 +134,10 @@ def facing_heading_rad(q_earth_imu_tpose: np.ndarray, garment: Garment, *, outli
     R_seg_imu_nominal = np.array([m.R_seg_imu for m in garment.imus])
     forward_body = np.array([0.0, 0.0, 1.0])
     # forward_earth = R_earth_imu R_seg_imuᵀ forward_seg; the segment is body-aligned at the T-pose
-    forward = Rotation.from_quat(q_earth_imu_tpose).apply(np.einsum("kji,j->ki", R_seg_imu_nominal, forward_body))
+    have = np.all(np.isfinite(q_earth_imu_tpose), axis=1)  # sensors without data do not vote
+    forward = np.full((len(have), 3), np.nan)
+    forward[have] = Rotation.from_quat(q_earth_imu_tpose[have]).apply(
+        np.einsum("kji,j->ki", R_seg_imu_nominal[have], forward_body))
     heading = np.arctan2(-forward[:, 0], forward[:, 1])  # Rz(ψ) (0, 1, 0) = (−sin ψ, cos ψ, 0)
     ok = np.isfinite(heading) & (np.hypot(forward[:, 0], forward[:, 1]) > 0.3)
     if not ok.any():
@@ -155,7 +159,8 @@ def calibrate_segments(q_earth_imu: np.ndarray, window: TposeWindow, *, facing: 
         with `facing_heading_rad`, needs `garment`), or a heading in rad (counter-clockwise from
         north, ENU).
     Returns a TposeCalibration whose q_seg_imu (I, 4) x,y,z,w is R_seg_imu =
-    (R_z(ψ) R_EARTH_BODY_TPOSE)ᵀ mean R_earth_imu over the window (scipy's chordal quaternion mean).
+    (R_z(ψ) R_EARTH_BODY_TPOSE)ᵀ mean R_earth_imu over the window (scipy's chordal quaternion mean);
+    NaN rows for sensors with no valid sample in the window (InputError if that is all of them).
     """
     q = np.asarray(q_earth_imu, dtype=np.float64)
     if q.ndim != 3 or q.shape[2] != 4:
@@ -166,10 +171,11 @@ def calibrate_segments(q_earth_imu: np.ndarray, window: TposeWindow, *, facing: 
     mean = np.empty((q.shape[1], 4))
     for i in range(q.shape[1]):
         rows = held[:, i][np.all(np.isfinite(held[:, i]), axis=1)]
-        if len(rows) == 0:
-            raise InputError(f"IMU {i} has no valid orientation in the T-pose window "
-                             f"{window.t_start_s:.2f}–{window.t_stop_s:.2f} s")
-        mean[i] = Rotation.from_quat(rows).mean().as_quat()
+        # a sensor without data in the window (dead, or lost packets) stays uncalibrated: NaN
+        mean[i] = Rotation.from_quat(rows).mean().as_quat() if len(rows) else np.nan
+    if not np.isfinite(mean).all(axis=1).any():
+        raise InputError(f"no IMU has a valid orientation in the T-pose window "
+                         f"{window.t_start_s:.2f}–{window.t_stop_s:.2f} s")
     if isinstance(facing, str):
         if facing == "north":
             psi = 0.0
@@ -184,4 +190,4 @@ def calibrate_segments(q_earth_imu: np.ndarray, window: TposeWindow, *, facing: 
     else:
         psi = float(facing)
     R_earth_seg_tpose = Rotation.from_euler("z", psi) * Rotation.from_matrix(R_EARTH_BODY_TPOSE)
-    return TposeCalibration((R_earth_seg_tpose.inv() * Rotation.from_quat(mean)).as_quat(), psi, window)
+    return TposeCalibration(quat_multiply(R_earth_seg_tpose.inv().as_quat(), mean), psi, window)

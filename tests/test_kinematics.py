@@ -17,7 +17,7 @@ from fusion.kinematics import (
     segment_orientations,
 )
 from fusion.tpose import TposeWindow, calibrate_segments, detect_tpose_window
-from gtcapture.body import SEGMENTS
+from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import InputError
 from gtcapture.garment_sim import Site, simulate_garment
 from gtcapture.motion import TPOSE_HOLD_S, procedural_motion
@@ -219,3 +219,19 @@ def test_fuse_cli_reports_missing_samples(tmp_path, capsys):
     trial = session.create_trial("t1")
     assert main(["fuse", str(trial.path)]) == 2
     assert "imu.npz" in capsys.readouterr().err
+
+
+def test_a_dead_sensor_is_left_uncalibrated(rigid_trial, garment):
+    s = rigid_trial.clean
+    q = estimate_orientations(s.acc_mps2, s.gyr_radps, s.mag_uT, RATE_HZ, beta=BETA)
+    w = detect_tpose_window(s.t_s, s.gyr_radps, s.acc_mps2)
+    dead = segment_imus(garment)["LShoulder"][0]
+    q[:, dead] = np.nan
+    calib = calibrate_segments(q, w, facing="estimate", garment=garment)
+    assert np.isnan(calib.q_seg_imu[dead]).all() and np.isfinite(np.delete(calib.q_seg_imu, dead, 0)).all()
+    q_pc = joint_angles(q, calib.q_seg_imu, garment)
+    lost = [i for i, j in enumerate(PAPER_JOINTS) if "LShoulder" in (j.parent, j.child)]
+    assert np.isnan(q_pc[:, lost]).all() and np.isfinite(np.delete(q_pc, lost, 1)).all()
+    q[:] = np.nan
+    with pytest.raises(InputError, match="no IMU has a valid orientation"):
+        calibrate_segments(q, w)
