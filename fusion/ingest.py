@@ -8,7 +8,8 @@ Steps (each reported in the ingest report):
    `reboot_jump_s`), drop duplicates (same boot and sequence number), count reorders (a sequence
    number below one already seen) and losses (holes in the sequence numbers of a boot);
 3. per boot, fit the CPU clock to host time from below (fusion/clock_sync.py), reject packets
-   that arrive impossibly early, flag late ones;
+   that arrive impossibly early, flag late ones; a "boot" of fewer than MIN_BOOT_PACKETS packets
+   (a packet delayed by more than reboot_jump_s) is rejected as outliers;
 4. map every sample to host time, report gaps, and resample every channel onto one uniform grid
    (fusion/resample.py): accelerometer and gyroscope from every poll, magnetometer from its own
    updates only (the `fresh` bits, not the held values), IR from its updates; never across a gap
@@ -31,6 +32,7 @@ REPORT_VERSION = 1
 REBOOT_JUMP_S = 1.0  # host − cpu change that means a new boot (delays stay far below, uptimes above)
 DEFAULT_MAX_GAP_S = 0.05
 GAP_FACTOR = 1.5  # an interval longer than this many nominal periods is a gap
+MIN_BOOT_PACKETS = 5  # fewer packets with one host − cpu offset are outliers, not a CPU boot
 
 
 @dataclass
@@ -102,14 +104,20 @@ def ingest(log: CaptureLog, garment, *, rate_hz: float | None = None, max_gap_s:
         stats["crc_failures"] = int(((dec.status == wire.STATUS_CRC) & (dec.cpu == cpu)).sum())
         stats["truncated"] = int(((dec.status == wire.STATUS_TRUNCATED) & (dec.cpu == cpu)).sum())
         fits, accepted = [], np.zeros(len(keep), dtype=bool)
+        short = 0
         for b in range(int(boot.max()) + 1 if len(boot) else 0):
             members = np.flatnonzero(boot == b)
+            if len(members) < MIN_BOOT_PACKETS:  # a packet delayed past reboot_jump_s, not a clock
+                fits.append(None)
+                short += len(members)
+                continue
             fit = clock_sync.fit_lower_envelope(t_last_cpu_s[keep[members]], log.t_host_s[keep[members]])
             accepted[members] = ~fit.early
             fits.append(fit)
-        stats["clock_fits"] = [f.summary() for f in fits]
-        stats["outliers_rejected"] = int(sum(f.early.sum() for f in fits))
-        stats["late_flagged"] = int(sum(f.late.sum() for f in fits))
+        stats["clock_fits"] = [f.summary() if f else {"packets": int((boot == b).sum()), "fitted": False}
+                               for b, f in enumerate(fits)]
+        stats["outliers_rejected"] = int(sum(f.early.sum() for f in fits if f)) + short
+        stats["late_flagged"] = int(sum(f.late.sum() for f in fits if f))
         per_cpu[cpu] = stats
         if cpu not in dec.samples or not accepted.any():
             continue
@@ -120,9 +128,14 @@ def ingest(log: CaptureLog, garment, *, rate_hz: float | None = None, max_gap_s:
         use = sb >= 0
         t_host = np.full(len(sb), np.nan)
         for b, fit in enumerate(fits):
-            m = use & (sb == b)
-            t_host[m] = fit.host_s(s["t_cpu_us"][m] * 1e-6)
+            if fit is not None:
+                m = use & (sb == b)
+                t_host[m] = fit.host_s(s["t_cpu_us"][m] * 1e-6)
         order = np.flatnonzero(use)[np.argsort(t_host[use], kind="stable")]
+        # boots whose mapped times overlap (only after a mis-split) would break strict ordering
+        later = np.r_[True, np.diff(t_host[order]) > 0]
+        stats["overlapping_samples_dropped"] = int((~later).sum())
+        order = order[later]
         host_times[cpu] = (t_host[order], {k: v[order] for k, v in s.items()})
         stats["samples_recovered"] = int(len(order))
     if not host_times:

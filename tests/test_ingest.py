@@ -235,3 +235,22 @@ def test_cli_ingest_writes_samples_and_report(tmp_path):
     assert rep["format"] == ingest.REPORT_FORMAT and rep["grid"]["max_gap_s"] == 0.02
     assert sum(c["lost"] for c in rep["cpus"].values()) > 0
     assert cli.main(["ingest", str(tmp_path / "s" / "trials" / "nope")]) == 2
+
+
+def test_a_packet_delayed_by_seconds_is_an_outlier_not_a_reboot(tmp_path):
+    s = synthetic_samples(2.0)
+    events, _ = emulator.cpu_packets(s, GARMENT, rng=np.random.default_rng(4))
+    dec = wire.decode_datagrams([d for _, d in events])
+    victim = int(np.flatnonzero((dec.cpu == 1) & (dec.seq == 50))[0])
+    times = np.array([t for t, _ in events]) + HOST_OFFSET_S + 0.0005
+    times[victim] += 2.5  # stuck in a queue for 2.5 s
+    order = np.argsort(times, kind="stable")
+    path = capture_log.write_capture_log(tmp_path / "p.bin", times[order], [events[i][1] for i in order])
+    res = ingest.ingest(capture_log.read_capture_log(path), GARMENT)
+    got = res.report["cpus"]["1"]
+    # it cannot be told from a reboot by its offset alone; as a one-packet "boot" it is rejected,
+    # so its own boot shows the hole
+    assert got["boots"] == 2 and got["outliers_rejected"] == 1 and got["lost"] == 1
+    assert got["clock_fits"][1] == {"packets": 1, "fitted": False}
+    assert got["samples_recovered"] == len(s.t_s) - LAYOUTS[1].samples_per_packet
+    assert got["gaps"]["count"] == 1 and not got["gaps"]["invalid_spans"]  # 7 samples: interpolated over
