@@ -73,8 +73,11 @@ def trajectory():
 def test_kernel_matches_reference(trajectory, reference_field, with_mag):
     d = trajectory
     n = 1500
-    acc, gyr = d["acc"][:n], d["gyr"][:n] + 0.02  # a gyro bias so ζ has something to do
-    mag = d["mag"][:n] if with_mag else None
+    acc, gyr = d["acc"][:n].copy(), d["gyr"][:n] + 0.02  # a gyro bias so ζ has something to do
+    acc[300:310] = 0.0  # no accelerometer reading: gyroscope-only steps
+    mag = d["mag"][:n].copy() if with_mag else None
+    if with_mag:
+        mag[100:150] = 0.0  # no magnetometer reading: IMU-mode steps
     # Start 10° off the truth: at an exact start f ≈ 0 and the normalised gradient (eq. 44) is
     # the direction of rounding noise, which two correct implementations round differently.
     q0 = (Rotation.from_quat([R[0].as_quat() for R in d["rots"]]) * Rotation.from_rotvec([0.17, 0.0, 0.05])).as_quat()
