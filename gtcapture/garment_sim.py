@@ -129,7 +129,7 @@ class DisplacementModel:
     segment_gain : per segment, multiplies every displacement term.
     play_twist_deg / play_tilt_deg : backlash about the bone / perpendicular to it, at gain 1.
     drift_twist / drift_tilt : OU driving noise, °/√s at drive 1; drift_slide_m: m/√s.
-    drift_tau_s : OU relaxation time.  drive = drive_rest + min(|ω_segment| / drive_ref_dps, drive_cap) ** drive_exponent
+    drift_tau_s : OU relaxation time; drift_smooth_s: time constant smoothing the creep.  drive = drive_rest + min(|ω_segment| / drive_ref_dps, drive_cap) ** drive_exponent
         (+ the coupling term below): sub-linear, so fast punches do not tear the garment apart.
     slip_rate_hz : Poisson rate per unit of drive above slip_threshold; slip_twist_deg,
         slip_tilt_deg: σ of a jump; slip_smooth_s: time constant of the jump's onset.
@@ -158,6 +158,7 @@ class DisplacementModel:
     slip_twist_deg: float = 12.0
     slip_tilt_deg: float = 4.0
     slip_smooth_s: float = 0.08
+    drift_smooth_s: float = 0.4
     correlation_length_m: float = 0.15
     coupling: float = 1.0
     coupling_length_m: float = 0.5
@@ -269,12 +270,15 @@ def garment_displacement(t_s: np.ndarray, R_world_joint: np.ndarray, garment: Ga
     jumps = rng.standard_normal((n, 4, n_imu)) * np.array(
         [model.slip_twist_deg * _DEG, model.slip_tilt_deg * _DEG, model.slip_tilt_deg * _DEG, 0.0])[None, :, None]
     C = L @ L.T
-    incr += np.einsum("nci,ik->nck", jumps * events[:, None, :], C) * gain[None, None, :]
+    slips = np.einsum("nci,ik->nck", jumps * events[:, None, :], C) * gain[None, None, :]
     a = 1.0 - dt / model.drift_tau_s
-    drift = lfilter([1.0], [1.0, -a], incr, axis=0)
-    # smooth the onset (critically damped 2nd order), so the sensor moves, not teleports
-    b = np.exp(-dt / model.slip_smooth_s)
-    drift = lfilter([(1.0 - b) ** 2], [1.0, -2.0 * b, b * b], drift, axis=0)
+    drift = np.zeros_like(incr)
+    # both relax with drift_tau_s (OU); the creep is smoothed over drift_smooth_s, a slip's onset
+    # over slip_smooth_s (critically damped 2nd order), so the sensor moves, never teleports
+    for part, smooth_s in ((incr, model.drift_smooth_s), (slips, model.slip_smooth_s)):
+        b = np.exp(-dt / smooth_s)
+        ou = lfilter([1.0], [1.0, -a], part, axis=0)
+        drift += lfilter([(1.0 - b) ** 2], [1.0, -2.0 * b, b * b], ou, axis=0)
     drift = np.swapaxes(drift, 1, 2)  # (N, I, 4)
 
     disp_local = lag + drift[..., :3]

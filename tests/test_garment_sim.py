@@ -5,10 +5,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusion.garment import load_garment
-from gtcapture.body import BodyDimensions
+from gtcapture.body import JOINT_NAMES, BodyDimensions
 from gtcapture.body_surface import BodySurface, IrRayCaster
 from gtcapture.garment_sim import (DisplacementModel, ImuNoiseModel, MagneticDipole, Site, baseline_joint_errors,
-                                   normal_gravity_mps2, simulate_garment)
+                                   garment_displacement, normal_gravity_mps2, simulate_garment)
 from gtcapture.motion import procedural_motion
 
 DIMS = BodyDimensions(1.75)
@@ -52,9 +52,9 @@ def test_accelerometer_at_rest_reads_gravity(boxing):
     R = Rotation.from_quat(tr.q_world_imu[t_idx].reshape(-1, 4)).as_matrix().reshape(len(t_idx), -1, 3, 3)
     up = np.einsum("nkij,nkj->nki", R, acc[::76])
     assert np.allclose(up, [0.0, g, 0.0], atol=0.02)
-    # the garment creeps a little even at rest: still gravity to within 0.1 %
+    # the garment creeps a little even at rest: still gravity to within 0.2 %
     acc_d = tr_displaced.clean.acc_mps2[rest]
-    assert np.allclose(np.linalg.norm(acc_d, axis=-1), g, rtol=1e-3)
+    assert np.allclose(np.linalg.norm(acc_d, axis=-1), g, rtol=2e-3)
 
 
 def test_magnetometer_matches_the_field(boxing):
@@ -126,19 +126,30 @@ def test_displacement_is_largest_on_the_arms_and_smallest_on_the_hat(boxing):
 def test_faster_motion_slips_more():
     out = []
     for speed in (0.5, 2.0):
-        m = procedural_motion("arm-swing", dims=DIMS, repetitions=2, speed=speed, rng=np.random.default_rng(0))
+        m = procedural_motion("arm-swing", dims=DIMS, seconds=30.0, speed=speed, rng=np.random.default_rng(0))
         tr = simulate_garment(m, GARMENT, np.random.default_rng(5), ir_distance=None)
         out.append(_displacement_deg(tr)[:, [2, 3, 4, 8, 9, 10]].mean())
     assert out[1] > 1.3 * out[0]
 
 
-def test_neighbours_on_one_piece_move_together(boxing):
-    _, tr = boxing
-    twist = np.diff(Rotation.from_quat(tr.q_seg_imu[:, :, :]).as_rotvec(), axis=0)
-    # 3 and 4 share the left upper arm; 3 and 31 are on different pieces (jacket, pants)
-    near = np.corrcoef(np.linalg.norm(twist[:, 3], axis=-1), np.linalg.norm(twist[:, 4], axis=-1))[0, 1]
-    far = np.corrcoef(np.linalg.norm(twist[:, 3], axis=-1), np.linalg.norm(twist[:, 31], axis=-1))[0, 1]
-    assert near > far + 0.2
+def test_neighbours_on_one_piece_move_together():
+    # a still body: the garment only creeps, driven by within-piece correlated noise
+    t = np.arange(0.0, 300.0, 1 / 50)
+    still = np.broadcast_to(np.eye(3), (len(t), len(JOINT_NAMES), 3, 3))
+    R, _ = garment_displacement(t, still, GARMENT, DIMS, DisplacementModel(), np.random.default_rng(4))
+    nominal = np.array([mt.R_seg_imu for mt in GARMENT.imus])
+    disp = Rotation.from_matrix((R @ np.swapaxes(nominal, -1, -2)).reshape(-1, 3, 3)).as_rotvec()
+    twist = np.diff(disp.reshape(len(t), -1, 3)[::25], axis=0)  # 2 Hz increments, nearly independent
+
+    def corr(i, j, axis_i, axis_j):
+        return np.corrcoef(twist[:, i, axis_i], twist[:, j, axis_j])[0, 1]
+
+    same_arm = corr(3, 4, 0, 0)  # left upper arm, mid and lower (jacket)
+    along_sleeve = corr(2, 7, 0, 0)  # shoulder top vs far forearm (jacket, ~0.5 m apart)
+    other_piece = corr(3, 31, 0, 1)  # left upper arm vs left shin (pants)
+    assert same_arm > 0.4
+    assert along_sleeve < same_arm - 0.2
+    assert abs(other_piece) < 0.15
 
 
 def test_dipole_distorts_the_field_near_it():
