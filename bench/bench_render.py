@@ -9,7 +9,9 @@ Measured in the same run, per camera frame (median):
 - reference: the obvious implementation — a new RaycastingScene of studio + body and a full
   cast of open3d's own pinhole rays for every pixel each frame, no noise;
 - PNG encoding of the frame (cv2), which a recording adds.
-Frames/s for the camera pair is compared with the real-time budget: 30 Hz × 2 cameras.
+Frames/s for the camera pair is compared with the real-time budget: 30 Hz × 2 cameras.  CPU
+time (all threads; open3d casts on every core) is printed beside wall time: on a shared
+machine it is the steadier figure.
 
     .venv/bin/python bench/bench_render.py [--frames 60]
 Prints one JSON object.
@@ -52,13 +54,21 @@ def naive_full_cast(camera: DepthCamera, meshes: list[trimesh.Trimesh]) -> np.nd
     return scene.cast_rays(rays)["t_hit"].numpy()
 
 
-def median_ms(fn, n: int) -> float:
-    times = []
+def median_ms(fn, n: int) -> tuple[float, float]:
+    """Median wall time and median CPU time (all threads) of fn(k), k = 0..n−1, in ms."""
+    wall, cpu = [], []
     for k in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn(k)
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
+
+
+def per_camera(fn, cameras, n: int) -> tuple[float, float]:
+    """Mean over cameras of median_ms(lambda k: fn(camera, k))."""
+    ms = np.array([median_ms(lambda k: fn(cam, k), n) for cam in cameras])
+    return tuple(ms.mean(axis=0))
 
 
 def main() -> None:
@@ -75,11 +85,11 @@ def main() -> None:
     for cam in cameras:  # warm-up: builds each camera's cached studio depth
         cam.render([bodies[0]], rng)
 
-    render = sum(median_ms(lambda k: cam.render([bodies[k]], rng), n) for cam in cameras) / len(cameras)
-    clean = sum(median_ms(lambda k: cam.render_clean([bodies[k]]), n) for cam in cameras) / len(cameras)
-    naive = sum(median_ms(lambda k: naive_full_cast(cam, studio + [bodies[k]]), n) for cam in cameras) / len(cameras)
+    render, render_cpu = per_camera(lambda cam, k: cam.render([bodies[k]], rng), cameras, n)
+    clean, clean_cpu = per_camera(lambda cam, k: cam.render_clean([bodies[k]]), cameras, n)
+    naive, naive_cpu = per_camera(lambda cam, k: naive_full_cast(cam, studio + [bodies[k]]), cameras, n)
     frame = cameras[0].render([bodies[n // 2]], rng)
-    png = median_ms(lambda k: cv2.imencode(".png", frame), n)
+    png, _ = median_ms(lambda k: cv2.imencode(".png", frame), n)
     valid = float(np.mean(frame > 0))
 
     per_pair_ms = 2 * render
@@ -88,9 +98,9 @@ def main() -> None:
         "cameras": 2, "model": "v2", "resolution": [intr.width, intr.height],
         "body_triangles": int(len(body.faces)), "studio_triangles": int(sum(len(m.faces) for m in studio)),
         "frames_per_camera": n, "valid_pixel_fraction": round(valid, 3),
-        "render_ms_per_camera_frame": round(render, 2),
-        "render_clean_ms_per_camera_frame": round(clean, 2),
-        "reference_naive_full_cast_ms": round(naive, 2),
+        "render_ms_per_camera_frame": round(render, 2), "render_cpu_ms": round(render_cpu, 2),
+        "render_clean_ms_per_camera_frame": round(clean, 2), "render_clean_cpu_ms": round(clean_cpu, 2),
+        "reference_naive_full_cast_ms": round(naive, 2), "reference_naive_full_cast_cpu_ms": round(naive_cpu, 2),
         "png_encode_ms": round(png, 2),
         "pair_frames_per_s": round(1e3 / per_pair_ms, 2),
         "pair_frames_per_s_with_png": round(1e3 / (per_pair_ms + 2 * png), 2),

@@ -107,6 +107,12 @@ def noise_model(model: str) -> DepthNoiseModel:
     return NOISE_MODELS[model]
 
 
+def _float(x) -> np.ndarray:
+    """An array in float32 or float64 (kept: the renderer works in float32), else float64."""
+    x = np.asarray(x)
+    return x if x.dtype in (np.float32, np.float64) else x.astype(np.float64)
+
+
 def _angle_ratio(theta_rad: np.ndarray) -> np.ndarray:
     """θ / (π/2 − θ), kept finite at θ → 90° (those pixels drop out anyway)."""
     theta = np.clip(theta_rad, 0.0, HALF_PI - 1e-3)
@@ -115,8 +121,7 @@ def _angle_ratio(theta_rad: np.ndarray) -> np.ndarray:
 
 def nguyen_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
     """Kinect v1 axial σ_z (m) at depth z (m) and incidence θ (rad), Nguyen et al. 2012."""
-    z = np.asarray(z_m, dtype=np.float64)
-    theta = np.asarray(theta_rad, dtype=np.float64)
+    z, theta = _float(z_m), _float(theta_rad)
     base = 0.0012 + 0.0019 * (z - 0.4) ** 2
     angle = 0.0001 * _angle_ratio(theta) ** 2 / np.sqrt(np.maximum(z, 1e-6))
     return base + np.where(theta > NGUYEN_ANGLE_TERM_FROM_RAD, angle, 0.0)
@@ -124,8 +129,8 @@ def nguyen_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
 
 def fankhauser_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
     """Kinect v2 axial σ_z (m) at depth z (m) and incidence θ (rad), Fankhauser et al. 2015."""
-    z = np.asarray(z_m, dtype=np.float64)
-    sigma_mm = 1.5 - 0.5 * z + 0.3 * z * z + 0.1 * z * np.sqrt(z) * _angle_ratio(np.asarray(theta_rad)) ** 2
+    z = _float(z_m)
+    sigma_mm = 1.5 - 0.5 * z + 0.3 * z * z + 0.1 * z * np.sqrt(z) * _angle_ratio(_float(theta_rad)) ** 2
     return sigma_mm * 1e-3
 
 
@@ -138,22 +143,22 @@ def axial_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray
 
 def lateral_sigma_px(model: DepthNoiseModel, theta_rad: np.ndarray) -> np.ndarray:
     """Lateral σ_L (px) of edge positions, Nguyen et al. 2012 (reused for v2, see module doc)."""
-    return 0.8 + 0.035 * _angle_ratio(np.asarray(theta_rad, dtype=np.float64))
+    return 0.8 + 0.035 * _angle_ratio(_float(theta_rad))
 
 
 def v1_disparity_from_depth(z_m: np.ndarray) -> np.ndarray:
     """Continuous Kinect v1 raw disparity for depth z (m) (NYU toolbox conversion, inverted)."""
-    return NYU_DISPARITY_OFFSET - NYU_DEPTH_NUM_M / np.asarray(z_m, dtype=np.float64)
+    return NYU_DISPARITY_OFFSET - NYU_DEPTH_NUM_M / _float(z_m)
 
 
 def v1_depth_from_disparity(disparity: np.ndarray) -> np.ndarray:
     """Depth (m) for a Kinect v1 raw disparity value (NYU toolbox conversion)."""
-    return NYU_DEPTH_NUM_M / (NYU_DISPARITY_OFFSET - np.asarray(disparity, dtype=np.float64))
+    return NYU_DEPTH_NUM_M / (NYU_DISPARITY_OFFSET - _float(disparity))
 
 
 def quantisation_step_m(model: DepthNoiseModel, z_m: np.ndarray) -> np.ndarray:
     """Depth step (m) between adjacent raw values at depth z: one disparity step for v1."""
-    z = np.asarray(z_m, dtype=np.float64)
+    z = _float(z_m)
     if model.disparity_quantised:
         return z ** 2 / NYU_DEPTH_NUM_M
     return np.full_like(z, OUTPUT_STEP_M)
@@ -171,8 +176,8 @@ def gaussian_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndar
 def dropout_probability(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
     """Probability (H, W) that a pixel reports no reading: out of range → 1, a smooth ramp at
     grazing incidence, and the model's random dropout rate everywhere."""
-    z = np.asarray(z_m, dtype=np.float64)
-    ramp = np.clip((np.asarray(theta_rad) - model.grazing_start_rad)
+    z = _float(z_m)
+    ramp = np.clip((_float(theta_rad) - model.grazing_start_rad)
                    / (model.grazing_full_rad - model.grazing_start_rad), 0.0, 1.0)
     grazing = ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep
     p = 1.0 - (1.0 - grazing) * (1.0 - model.random_dropout)
@@ -206,7 +211,7 @@ def depth_edges(z_m: np.ndarray, *, jump_min_m: float = EDGE_JUMP_MIN_M, jump_re
 
 def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseModel,
                       rng: np.random.Generator, *, behind_edge_m: np.ndarray | None = None) -> np.ndarray:
-    """Noisy depth (H, W) float64 metres from the clean one; 0 = no reading.
+    """Noisy depth (H, W) metres from the clean one (float32 or float64 as z_m); 0 = no reading.
 
     z_m : (H, W) float clean depth along the optical axis, NaN = nothing hit.
     theta_rad : (H, W) incidence angle between surface normal and viewing ray.
@@ -214,28 +219,28 @@ def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseM
     Order: flying pixels at edges, Gaussian axial noise, quantisation (v1 disparity), dropouts
     (range, grazing angle, random, edges), rounding to the 1 mm output step.
     """
-    z_m = np.asarray(z_m, dtype=np.float64)
+    z_m = _float(z_m)
     hit = np.flatnonzero(np.isfinite(z_m))
     z = z_m.reshape(-1)[hit]  # a copy: only pixels that see something get noise
-    theta = np.asarray(theta_rad, dtype=np.float64).reshape(-1)[hit]
+    theta = _float(theta_rad).reshape(-1)[hit]
     theta[np.isnan(theta)] = HALF_PI
     edge_drop = np.zeros(0, dtype=np.int64)
     if behind_edge_m is not None:
-        behind = np.asarray(behind_edge_m, dtype=np.float64).reshape(-1)[hit]
+        behind = _float(behind_edge_m).reshape(-1)[hit]
         edge = np.flatnonzero(~np.isnan(behind))
         with np.errstate(invalid="ignore"):
             farther = np.isfinite(behind[edge]) & (behind[edge] > z[edge])
         fly = edge[farther & (rng.random(len(edge)) < model.flying_pixel_prob)]
         z[fly] += rng.random(len(fly)) * (behind[fly] - z[fly])
         edge_drop = edge[rng.random(len(edge)) < model.edge_dropout_prob]
-    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * gaussian_sigma_m(model, z, theta)
+    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * gaussian_sigma_m(model, z, theta).astype(z.dtype)
     if model.disparity_quantised:
         z_noisy = v1_depth_from_disparity(np.rint(v1_disparity_from_depth(np.maximum(z_noisy, 1e-3))))
     drop = rng.random(len(z), dtype=np.float32) < dropout_probability(model, z_noisy, theta)
     drop[edge_drop] = True
     z_noisy = np.round(z_noisy / OUTPUT_STEP_M) * OUTPUT_STEP_M
     z_noisy[drop] = 0.0
-    out = np.zeros(z_m.size)
+    out = np.zeros(z_m.size, dtype=z_m.dtype)
     out[hit] = z_noisy
     return out.reshape(z_m.shape)
 

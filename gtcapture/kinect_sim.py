@@ -209,11 +209,11 @@ class _Scene:
             self.scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(faces))
 
     def cast(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """rays (N, 6) float32 → t_hit (N,) float64 (inf = miss), normals (N, 3) float64."""
+        """rays (N, 6) float32 → t_hit (N,) float32 (inf = miss), normals (N, 3) float32."""
         if self.scene is None:
-            return np.full(len(rays), np.inf), np.zeros((len(rays), 3))
+            return np.full(len(rays), np.inf, np.float32), np.zeros((len(rays), 3), np.float32)
         ans = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
-        return ans["t_hit"].numpy().astype(np.float64), ans["primitive_normals"].numpy().astype(np.float64)
+        return ans["t_hit"].numpy(), ans["primitive_normals"].numpy()
 
     def occluded(self, rays: np.ndarray, tfar: np.ndarray) -> np.ndarray:
         """(N,) bool: is something hit before each ray's tfar (per ray, in direction lengths)?"""
@@ -243,8 +243,8 @@ class DepthCamera:
         self.static_world = studio_scene() if static_world is None else list(static_world)
         self._dirs_cam = intrinsics.pixel_rays().reshape(-1, 3)  # (H·W, 3), z = 1
         self._rays_all = self._rays(self._dirs_cam)  # (H·W, 6) float32, origin + world direction
-        d_world = self._rays_all[:, 3:].astype(np.float64)
-        self._unit_world = d_world / np.linalg.norm(d_world, axis=1, keepdims=True)
+        d_world = self._rays_all[:, 3:]
+        self._unit_world = d_world / np.linalg.norm(d_world, axis=1, keepdims=True)  # float32
         self._static_cache: tuple[_Scene, np.ndarray, np.ndarray] | None = None
 
     # -- geometry ----------------------------------------------------------------------------
@@ -289,7 +289,7 @@ class DepthCamera:
     def _cast_all(self, scenes: list[_Scene], dirs_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest hit over all scenes: depth (N,) m (inf = miss) and world normals (N, 3)."""
         rays = self._rays(dirs_cam)
-        t_best, n_best = np.full(len(rays), np.inf), np.zeros((len(rays), 3))
+        t_best, n_best = np.full(len(rays), np.inf, np.float32), np.zeros((len(rays), 3), np.float32)
         for s in scenes:
             t, n = s.cast(rays)
             closer = t < t_best
@@ -323,15 +323,20 @@ class DepthCamera:
         """Noise-free depth (H, W) float64 metres along the optical axis; NaN where nothing is hit
         (static_world plus meshes_world, each a trimesh in world coordinates, metres)."""
         t, _, _ = self._clean(meshes_world)
-        return np.where(np.isfinite(t), t, np.nan).reshape(self.shape)
+        return np.where(np.isfinite(t), t, np.nan).reshape(self.shape).astype(np.float64)
 
     def incidence_clean(self, meshes_world: list[trimesh.Trimesh]) -> np.ndarray:
         """Incidence angle (H, W) rad between surface normal and viewing ray; NaN where nothing is hit."""
         t, theta, _ = self._clean(meshes_world)
-        return np.where(np.isfinite(t), theta, np.nan).reshape(self.shape)
+        return np.where(np.isfinite(t), theta, np.nan).reshape(self.shape).astype(np.float64)
 
     def render_m(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator) -> np.ndarray:
         """Noisy depth (H, W) float64 metres, 0 = no reading (see `render`)."""
+        return self._render_noisy(meshes_world, rng).astype(np.float64)
+
+    def _render_noisy(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator) -> np.ndarray:
+        """Noisy depth (H, W) float32 metres, 0 = no reading (the renderer works in float32,
+        open3d's ray precision; 1 mm output steps need far less)."""
         h, w = self.shape
         t, theta, scenes = self._clean(meshes_world)
         z = np.where(np.isfinite(t), t, np.nan)
@@ -363,7 +368,7 @@ class DepthCamera:
         meshes_world : the moving meshes of this frame (trimesh, world frame, metres).
         rng : numpy Generator for the noise (same seed, same image).
         """
-        return metres_to_mm(self.render_m(meshes_world, rng))
+        return metres_to_mm(self._render_noisy(meshes_world, rng))
 
     def _in_projector_shadow(self, z: np.ndarray, scenes: list[_Scene]) -> np.ndarray:
         """(H·W,) bool: hit points the structured-light projector cannot see (v1 shadows)."""
