@@ -27,9 +27,13 @@ from fusion import capture_log, wire
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 DEFAULT_RCVBUF_BYTES = 64 * 1024 * 1024
 BATCH_BYTES = 1 << 20
-# Pause after a batch that did not fill the buffer.  An 8 MB socket buffer holds ~3,500 garment
-# packets, i.e. > 60 ms at 25× the paper's rate, so 2 ms of waiting never risks an overflow.
+# Under load (a batch of ≥ COALESCE_MIN datagrams), pause before the next batch so that the
+# per-batch work (~100 µs) is shared by ~100 datagrams.  An 8 MB socket buffer holds ~3,500
+# garment packets, > 60 ms at 25× the paper's rate, so 2 ms of waiting never risks an overflow.
+# On a quiet link (the garment's ~750 packets/s) batches are single datagrams, never delayed, so
+# their receive times stay those of their arrival.
 COALESCE_S = 0.002
+COALESCE_MIN = 16
 MAX_SOURCES_TRACKED = 64
 _U32 = struct.Struct("<I")
 _OVFL_SPACE = socket.CMSG_SPACE(4)
@@ -121,13 +125,13 @@ class Receiver:
                 self._ovfl = False
             self.sock.bind((bind, port))
             self.sock.setblocking(False)
+            self.writer = capture_log.CaptureLogWriter(out_path)
         except BaseException:
             self.sock.close()
             raise
         self.address = self.sock.getsockname()
         self.rcvbuf_bytes = self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         self.allow = frozenset(allow) if allow else None
-        self.writer = capture_log.CaptureLogWriter(out_path)
         self.stats = LinkStats()
         self._stop = False
 
@@ -149,7 +153,7 @@ class Receiver:
                         select.select([self.sock], [], [], 0.1)
                     except InterruptedError:
                         pass
-                elif not full:  # let a batch gather: the per-batch work then costs < 1 µs a datagram
+                elif COALESCE_MIN <= seen and not full:  # a busy link: let the next batch gather
                     time.sleep(COALESCE_S)
                 t = time.time()
                 if duration_s is not None and t - t_start >= duration_s:
