@@ -82,6 +82,8 @@ def main() -> None:
         "full_trial_s": {k: round(full / v, 4) for k, v in rate.items()},
         "ratio_to_imufusion": {k: round(v / rate["imufusion"], 2) for k, v in rate.items()},
         "goal": {"ratio_to_imufusion_min": 20, "full_trial_s_max": 0.15},
+        # the machine is shared: absolute times scale with the load, ratios much less
+        "load_average_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
         "measured_on": {"imufusion": f"{sub_n} samples x 2 IMUs", "vqf": f"{n} samples x {sub_imus} IMUs",
                         "ahrs": f"{ahrs_n} samples x 1 IMU"},
     }, indent=1))
