@@ -156,27 +156,27 @@ def ingest(log: CaptureLog, garment, *, rate_hz: float | None = None, max_gap_s:
     for cpu, (t, s) in host_times.items():
         lay = layouts[cpu]
         per_cpu[cpu]["gaps"] = _gaps(t, 1.0 / rates["gyr"], max_gap_s)
-        for k, imu_id in enumerate(lay.imu_ids):
-            block = s["imu"][:, k].astype(np.float64)  # (S, 3 [acc, mag, gyr], 3)
-            ok = np.all(np.isfinite(block), axis=(1, 2))
-            ag, v_ag = resample.resample(t, block[:, [0, 2]].reshape(len(t), 6), ok, grid, max_gap_s=gap_acc,
-                                         method=method, source_rate_hz=rates["gyr"])
-            fresh = ok & ((s["fresh"] >> np.uint16(k)) & 1).astype(bool)
-            mg, v_mg = resample.resample(t, block[:, 1], fresh, grid, max_gap_s=gap_mag, method=method,
-                                         source_rate_hz=rates["mag"])
-            acc[:, imu_id] = ag[:, :3]
-            gyr[:, imu_id] = ag[:, 3:]
-            mag[:, imu_id] = mg
-            valid[:, imu_id] = v_ag & v_mg
+        ids = list(lay.imu_ids)
+        block = s["imu"].astype(np.float64)  # (S, n_imu, 3 [acc, mag, gyr], 3)
+        ok = np.all(np.isfinite(block), axis=(2, 3))
+        ag, v_ag = _resample_sensors(t, block[:, :, [0, 2]].reshape(len(t), len(ids), 6), ok, grid,
+                                     max_gap_s=gap_acc, method=method, source_rate_hz=rates["gyr"])
+        bits = np.uint16(1) << np.arange(len(ids), dtype=np.uint16)
+        fresh = ok & ((s["fresh"][:, None] & bits) != 0)
+        mg, v_mg = _resample_sensors(t, block[:, :, 1], fresh, grid, max_gap_s=gap_mag, method=method,
+                                     source_rate_hz=rates["mag"])
+        acc[:, ids] = ag[:, :, :3]
+        gyr[:, ids] = ag[:, :, 3:]
+        mag[:, ids] = mg
+        valid[:, ids] = v_ag & v_mg
         if lay.n_ir:
             ir = s["ir"].astype(np.float64)
             fresh = ((s["fresh"] >> np.uint16(wire.IR_FRESH_BIT)) & 1).astype(bool)
-            for k, ir_id in enumerate(lay.ir_ids):
-                ok = fresh & (ir[:, k] != wire.IR_READ_FAILED_MM)
-                v, vv = resample.resample(t, ir[:, k:k + 1], ok, grid, max_gap_s=gap_ir, method="linear",
-                                          source_rate_hz=rates["ir"])
-                ir_mm[:, ir_id] = v[:, 0]
-                ir_valid[:, ir_id] = vv
+            ok = fresh[:, None] & (ir != wire.IR_READ_FAILED_MM)
+            v, vv = _resample_sensors(t, ir[:, :, None], ok, grid, max_gap_s=gap_ir, method="linear",
+                                      source_rate_hz=rates["ir"])
+            ir_mm[:, list(lay.ir_ids)] = v[:, :, 0]
+            ir_valid[:, list(lay.ir_ids)] = vv
     samples = GarmentSamples(grid, acc, gyr, mag, valid, grid.copy(), ir_mm, ir_valid)
     report = {
         "format": REPORT_FORMAT, "version": REPORT_VERSION,
@@ -189,6 +189,22 @@ def ingest(log: CaptureLog, garment, *, rate_hz: float | None = None, max_gap_s:
         "cpus": {str(c): v for c, v in per_cpu.items()},
     }
     return IngestResult(samples, report)
+
+
+def _resample_sensors(t, values, ok, grid, **kw):
+    """resample.resample for K sensors at once: values (S, K, D), ok (S, K) → (G, K, D), (G, K).
+    Sensors with identical validity (the usual case: every IMU of a CPU) share one call."""
+    s, k, d = values.shape
+    out = np.full((len(grid), k, d), np.nan)
+    valid = np.zeros((len(grid), k), dtype=bool)
+    groups: dict[bytes, list[int]] = {}
+    for i in range(k):
+        groups.setdefault(np.packbits(ok[:, i]).tobytes(), []).append(i)
+    for members in groups.values():
+        o, v = resample.resample(t, values[:, members].reshape(s, -1), ok[:, members[0]], grid, **kw)
+        out[:, members] = o.reshape(len(grid), len(members), d)
+        valid[:, members] = v[:, None]
+    return out, valid
 
 
 def _gaps(t: np.ndarray, period_s: float, max_gap_s: float) -> dict:
