@@ -13,10 +13,10 @@ import trimesh
 from gtcapture.errors import InputError
 from gtcapture.frames import make_transform
 
-# A small motion-capture room: x from -3.5 to 3.5 m, z from -2.5 m (the wall behind the
-# subject, inside a Kinect v2's 4.5 m range from cameras 2–3.5 m in front) to 4 m (behind the
+# A small motion-capture room: x from -3.5 to 3.5 m, z from -2 m (the wall behind the
+# subject, inside a Kinect v2's 4.5 m range from the nearer camera positions) to 4 m (behind the
 # cameras).  Walls are thin boxes.
-ROOM_MIN_XZ_M = (-3.5, -2.5)
+ROOM_MIN_XZ_M = (-3.5, -2.0)
 ROOM_MAX_XZ_M = (3.5, 4.0)
 WALL_HEIGHT_M = 3.0
 WALL_THICKNESS_M = 0.1
@@ -46,7 +46,7 @@ def studio_scene(*, room_min_xz_m: tuple[float, float] = ROOM_MIN_XZ_M,
               _box((t, h, size_z), (x0 - t / 2, h / 2, cz)), _box((t, h, size_z), (x1 + t / 2, h / 2, cz)),
               _box((size_x, h, t), (cx, h / 2, z0 - t / 2)), _box((size_x, h, t), (cx, h / 2, z1 + t / 2))]
     if props:
-        meshes.append(_box((0.6, 0.5, 0.4), (-1.6, 0.25, -1.8)))  # a crate behind-left of the subject
+        meshes.append(_box((0.6, 0.5, 0.4), (-1.6, 0.25, -1.5)))  # a crate behind-left of the subject
         stool = trimesh.creation.cylinder(radius=0.2, height=0.45,
                                           transform=make_transform(np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]]),
                                                                    (1.7, 0.225, -0.9)))

@@ -229,3 +229,17 @@ def test_depth_camera_rejects_bad_pose():
     with pytest.raises(InputError):
         DepthCamera(kinect_intrinsics("v2"), np.diag([1.0, 1.0, -1.0, 1.0]))
     assert np.allclose(invert_transform(place_cameras()["cam0"]) @ place_cameras()["cam0"], np.eye(4))
+
+
+def test_studio_floor_at_zero_and_room_bounds():
+    meshes = studio_scene()
+    floor = meshes[0]
+    assert floor.bounds[1, 1] == pytest.approx(0.0)
+    both = trimesh.util.concatenate(meshes)
+    assert both.bounds[0, 1] < 0 and both.bounds[1, 1] == pytest.approx(3.0)
+    # A camera on the floor's centre line looking down sees the floor at its height.
+    cam = DepthCamera(kinect_intrinsics("v2"), make_transform(np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]]),
+                                                              [0.0, 1.5, 0.0]), "v2")
+    assert cam.render_clean([])[212, 256] == pytest.approx(1.5, abs=1e-4)
+    with pytest.raises(InputError):
+        studio_scene(room_min_xz_m=(1.0, -1.0))
