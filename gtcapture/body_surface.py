@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import trimesh
 
-from gtcapture.body import END_SITES, JOINT_NAMES, PARENT_INDEX, BodyDimensions, tpose_offsets, tpose_positions
+from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_offsets, tpose_positions
 from gtcapture.errors import InputError
 
 _IDX = {name: i for i, name in enumerate(JOINT_NAMES)}
@@ -253,7 +253,7 @@ class IrRayCaster:
         dist = hit.min(axis=2)
         with np.errstate(divide="ignore", invalid="ignore"):
             floor = np.where(d[..., 1] < -1e-9, -o[..., 1] / d[..., 1], np.inf)
-        floor = np.where(floor >= 0, floor, np.inf)
+        floor = np.where(o[..., 1] <= 0.0, 0.0, np.where(floor >= 0, floor, np.inf))  # at/under the floor: touching
         mm = np.minimum(dist, floor) * 1000.0
         lo, hi = self.range_mm
         # touching (or pressed into) the other body part reads the minimum distance

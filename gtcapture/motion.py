@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -106,8 +107,8 @@ class Oscillator:
         return self.envelope(t) * a
 
 
-class Motion:
-    """A body-model motion, evaluable at any time.
+class Motion(Protocol):
+    """A body-model motion, evaluable at any time (ProceduralMotion, SplineMotion).
 
     duration_s : float, s.  dims : BodyDimensions of the subject.
     pose(t_s (N,)) → (root_position_m (N, 3) world metres, R_local (N, J, 3, 3) in JOINT_NAMES order).
@@ -117,12 +118,11 @@ class Motion:
     dims: BodyDimensions
     name: str
 
-    def pose(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError  # abstract: ProceduralMotion and SplineMotion implement it
+    def pose(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 @dataclass
-class ProceduralMotion(Motion):
+class ProceduralMotion:
     """Keyed poses joined by minimum-jerk slerps, times oscillators, and a root path.
 
     key_t_s : (K,) strictly increasing key times, s.  key_rotvec : (K, J, 3) local rotation vectors.
@@ -166,7 +166,7 @@ class ProceduralMotion(Motion):
 
 
 @dataclass
-class SplineMotion(Motion):
+class SplineMotion:
     """Motion given as frames (e.g. a retargeted BVH), splined in time: CubicSpline for the root,
     RotationSpline per joint.  t_s (F,), root_position_m (F, 3), R_local (F, J, 3, 3)."""
 
@@ -446,14 +446,20 @@ def _cut(tl: _Timeline, seconds: float) -> None:
         tl.hold(seconds - tl.t[-1])
 
 
-def bvh_motion(path: str | Path, *, dims: BodyDimensions | None = None, seconds: float | None = None) -> SplineMotion:
-    """A BVH file retargeted onto the body model (gtcapture.retarget) and splined in time."""
+def bvh_motion(path: str | Path, *, dims: BodyDimensions | None = None, seconds: float | None = None,
+               speed: float = 1.0) -> SplineMotion:
+    """A BVH file retargeted onto the body model (gtcapture.retarget) and splined in time.
+
+    speed : plays the file `speed` times faster; seconds : keeps the first `seconds` of the result.
+    The file's own start pose and heading are kept (it need not begin with a T-pose facing +z)."""
+    if not 0.2 <= speed <= 3.0:
+        raise InputError(f"speed factor must be within 0.2–3, got {speed}")
     from gtcapture.bvh import read_bvh
     from gtcapture.retarget import retarget_to_body
 
     res = retarget_to_body(read_bvh(path), dims=dims)
     n = len(res.root_position_m)
-    t = np.arange(n) * res.frame_time_s
+    t = np.arange(n) * res.frame_time_s / speed
     if seconds is not None:
         keep = t <= seconds + 1e-9
         t, root, R = t[keep], res.root_position_m[keep], res.R_local[keep]

@@ -121,7 +121,7 @@ def make_motion(config: SimulationConfig, dims: BodyDimensions, rng: np.random.G
         start = (0.0, -1.0) if config.motion == "walking" else (0.0, 0.0)
         return procedural_motion(config.motion, dims=dims, repetitions=config.repetitions, speed=config.speed,
                                  seconds=config.seconds, rng=rng, start_world_m=start)
-    return bvh_motion(config.motion, dims=dims, seconds=config.seconds)
+    return bvh_motion(config.motion, dims=dims, seconds=config.seconds, speed=config.speed)
 
 
 def write_truth(trial_truth_dir: Path, motion: Motion, truth: GarmentTruth) -> None:
@@ -180,7 +180,7 @@ def _render_trial(trial, cameras: dict, model: str, clocks: dict, motion: Motion
 def simulate_session(out: str | Path, config: SimulationConfig, *, progress: bool = True) -> Session:
     """Write a whole simulated session to `out` (a new directory); returns the Session."""
     from gtcapture.board_sim import simulate_background, simulate_board_recording
-    from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics, place_cameras, record_stream
+    from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
 
     config.validate()
     seeds = np.random.SeedSequence(config.seed)

@@ -136,3 +136,5 @@ def test_bvh_motion_from_a_real_file():
     root, R = m.pose(np.linspace(0.0, m.duration_s, 200))
     assert root.shape == (200, 3) and R.shape == (200, len(JOINT_NAMES), 3, 3)
     assert np.all(np.isfinite(root)) and 0.5 < root[:, 1].mean() < 1.3
+    fast = bvh_motion(path, dims=DIMS, seconds=2.0, speed=2.0)
+    assert np.allclose(fast.pose(np.array([1.0]))[1], m.pose(np.array([2.0]))[1], atol=1e-6)
