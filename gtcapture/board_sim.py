@@ -120,7 +120,7 @@ def _sample_pose(k: int, cameras: dict[str, DepthCamera], rng: np.random.Generat
                      "move the cameras closer together or use a smaller board")
 
 
-def _holder_meshes(T_world_board: np.ndarray, board_size_m) -> list[trimesh.Trimesh]:
+def holder_meshes(T_world_board: np.ndarray, board_size_m) -> list[trimesh.Trimesh]:
     """Two hands on the board's side edges and a body standing behind it (world frame)."""
     w, _ = board_size_m
     meshes = []
@@ -133,8 +133,8 @@ def _holder_meshes(T_world_board: np.ndarray, board_size_m) -> list[trimesh.Trim
     back /= max(np.linalg.norm(back), 1e-9)
     foot = T_world_board[:3, 3] + HOLDER_BEHIND_M * back
     body = trimesh.creation.capsule(height=HOLDER_HEIGHT_M - 2 * HOLDER_RADIUS_M, radius=HOLDER_RADIUS_M)
-    # trimesh's capsule runs along z from 0; stand it up on the floor.
-    up = make_transform(Rotation.from_euler("x", -90.0, degrees=True), (foot[0], HOLDER_RADIUS_M, foot[2]))
+    # trimesh's capsule is centred on the origin along z: stand it up on the floor.
+    up = make_transform(Rotation.from_euler("x", -90.0, degrees=True), (foot[0], HOLDER_HEIGHT_M / 2, foot[2]))
     meshes.append(body.apply_transform(up))
     return meshes
 
@@ -218,7 +218,7 @@ def simulate_board_recording(session: Session, cameras: dict[str, DepthCamera], 
     def scene_at(t_s: float) -> list[trimesh.Trimesh]:
         T_wb = traj.pose_at(t_s)
         meshes = [board.copy().apply_transform(T_wb)]
-        return meshes + (_holder_meshes(T_wb, board_size_m) if holder else [])
+        return meshes + (holder_meshes(T_wb, board_size_m) if holder else [])
 
     clocks = clocks or {cam: CameraClock.random(rng) for cam in cameras}
     clock_truth = {cam: record_stream(session.board(cam), dc, clocks[cam], scene_at, traj.duration_s, rng,

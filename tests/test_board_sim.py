@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gtcapture.board_sim import BoardTrajectory, simulate_background, simulate_board_recording
+from gtcapture.board_sim import BoardTrajectory, holder_meshes, simulate_background, simulate_board_recording
 from gtcapture.camera import depth_to_points
 from gtcapture.depth_noise import measure_plane_noise
 from gtcapture.errors import InputError
@@ -15,8 +15,8 @@ from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics, pl
 from gtcapture.layout import Session, read_extrinsics
 
 N_POSES = 20
-HOLD_S, MOVE_S = 0.3, 0.2
-RATE_HZ = 10.0  # a slow clock keeps the test fast; the layout does not care about the rate
+HOLD_S, MOVE_S = 0.4, 0.2
+RATE_HZ = 5.0  # a slow clock keeps the test fast; the layout does not care about the rate
 
 
 @pytest.fixture(scope="module")
@@ -145,3 +145,14 @@ def test_refuses_bad_input_and_overwrites(recorded, tmp_path):
         simulate_board_recording(s2, apart, rng, n_poses=3)
     with pytest.raises(FileExistsError):
         simulate_background(session, cameras, rng, n_frames=2)
+
+
+def test_holder_stands_on_the_floor_behind_the_board():
+    T_wb = make_transform(Rotation.from_euler("YX", [20, -15], degrees=True), [0.3, 1.2, 0.4])
+    hands_l, hands_r, body = holder_meshes(T_wb, (1.2, 0.9))
+    assert body.bounds[0, 1] == pytest.approx(0.0, abs=1e-6) and body.bounds[1, 1] == pytest.approx(1.75, abs=1e-6)
+    centre_b = apply_transform(invert_transform(T_wb), body.bounds.mean(axis=0)[None])[0]
+    assert centre_b[2] < -0.2  # behind the front face
+    for hand in (hands_l, hands_r):  # over a side edge, in front of the face
+        c_b = apply_transform(invert_transform(T_wb), hand.bounds.mean(axis=0)[None])[0]
+        assert abs(abs(c_b[0]) - 0.6) < 0.05 and c_b[2] > 0
