@@ -226,7 +226,7 @@ class _Scene:
 class DepthCamera:
     """A virtual Kinect at T_world_cam that renders noisy depth images of a world of meshes.
 
-    intrinsics : CameraIntrinsics (see `kinect_intrinsics`).
+    intrinsics : CameraIntrinsics without distortion (see `kinect_intrinsics`).
     T_world_cam : (4, 4) OpenCV optical frame in the world, metres.
     model : "v2" or "v1", selects the noise model (gtcapture.depth_noise).
     static_world : meshes that never move, ray-cast once and cached; default the studio
@@ -236,6 +236,8 @@ class DepthCamera:
 
     def __init__(self, intrinsics: CameraIntrinsics, T_world_cam: np.ndarray, model: str = "v2", *,
                  static_world: list[trimesh.Trimesh] | None = None):
+        if any(k != 0.0 for k in intrinsics.distortion):
+            raise InputError(f"a virtual Kinect is an ideal pinhole; got distortion {intrinsics.distortion}")
         self.intrinsics = intrinsics
         self.T_world_cam = check_transform(T_world_cam, "T_world_cam")
         self.model = model

@@ -1,5 +1,6 @@
 """Virtual Kinects (gtcapture.kinect_sim): intrinsics, placement, clocks, ray casting, realism."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -11,7 +12,7 @@ from gtcapture.depth_formats import read_depth
 from gtcapture.depth_noise import axial_sigma_m, measure_plane_noise, noise_model
 from gtcapture.camera import depth_to_points
 from gtcapture.errors import InputError
-from gtcapture.frames import check_transform, invert_transform, make_transform
+from gtcapture.frames import check_transform, make_transform
 from gtcapture.kinect_sim import (CameraClock, DepthCamera, kinect_intrinsics, place_cameras, plane_mesh,
                                   plane_realism, record_stream)
 from gtcapture.layout import Session
@@ -225,10 +226,13 @@ def test_record_stream_writes_a_valid_layout_stream(tmp_path):
         record_stream(session.background("cam0"), cam, clock, scene_at, 0.5, np.random.default_rng(2))
 
 
-def test_depth_camera_rejects_bad_pose():
+def test_depth_camera_rejects_bad_input():
     with pytest.raises(InputError):
         DepthCamera(kinect_intrinsics("v2"), np.diag([1.0, 1.0, -1.0, 1.0]))
-    assert np.allclose(invert_transform(place_cameras()["cam0"]) @ place_cameras()["cam0"], np.eye(4))
+    with pytest.raises(InputError, match="distortion"):
+        DepthCamera(replace(kinect_intrinsics("v2"), distortion=(0.1, 0, 0, 0, 0)), np.eye(4))
+    with pytest.raises(InputError):
+        DepthCamera(kinect_intrinsics("v2"), np.eye(4), "v3")
 
 
 def test_studio_floor_at_zero_and_room_bounds():
