@@ -37,6 +37,7 @@ the published variance (`gaussian_sigma_m`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,11 +45,12 @@ import open3d as o3d
 
 from gtcapture.errors import InputError
 
-HALF_PI = np.pi / 2.0
+# Constants are Python floats: a numpy float64 scalar would promote the renderer's float32 arrays.
+HALF_PI = math.pi / 2.0
 # Output unit of the layout's PNGs: rounding to 1 mm adds 1/12 mm² of variance.
 OUTPUT_STEP_M = 0.001
 # Nguyen et al. 2012: the hyperbolic angle term applies beyond 60°.
-NGUYEN_ANGLE_TERM_FROM_RAD = np.deg2rad(60.0)
+NGUYEN_ANGLE_TERM_FROM_RAD = math.radians(60.0)
 # NYU Depth v2 toolbox raw-disparity conversion: z = NYU_DEPTH_NUM_M / (NYU_DISPARITY_OFFSET − d).
 NYU_DEPTH_NUM_M = 351.3
 NYU_DISPARITY_OFFSET = 1092.5
@@ -89,12 +91,12 @@ NOISE_MODELS: dict[str, DepthNoiseModel] = {
     # Kinect v1 through OpenNI returns ≈ 0.5–5 m (Khoshelham 2012 measured 0.5–5 m; Microsoft's
     # SDK clamps to 0.8–4 m); beyond 4.5 m a disparity step exceeds 5 cm, so we stop there.
     "v1": DepthNoiseModel("v1", z_min_m=0.5, z_max_m=4.5,
-                          grazing_start_rad=np.deg2rad(70.0), grazing_full_rad=np.deg2rad(84.0),
+                          grazing_start_rad=math.radians(70.0), grazing_full_rad=math.radians(84.0),
                           random_dropout=0.002, flying_pixel_prob=0.1, edge_dropout_prob=0.3,
                           disparity_quantised=True, projector_baseline_m=0.075),
     # Kinect v2: 0.5–4.5 m (Microsoft Kinect for Windows v2 specification; Fankhauser 2015).
     "v2": DepthNoiseModel("v2", z_min_m=0.5, z_max_m=4.5,
-                          grazing_start_rad=np.deg2rad(70.0), grazing_full_rad=np.deg2rad(85.0),
+                          grazing_start_rad=math.radians(70.0), grazing_full_rad=math.radians(85.0),
                           random_dropout=0.001, flying_pixel_prob=0.5, edge_dropout_prob=0.1,
                           disparity_quantised=False, projector_baseline_m=0.0),
 }
