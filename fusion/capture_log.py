@@ -176,6 +176,18 @@ class CaptureLogWriter:
         self.records += n_records
         self.bytes += len(records)
 
+    def write_vectors(self, records: list) -> None:
+        """Write whole records given as separate buffers (one each) with writev(2)."""
+        n = len(records)
+        total = sum(len(r) for r in records)
+        done = os.writev(self._fd, records) if records else 0
+        if done < total:  # a partial writev (rare on files): finish the rest in order
+            rest = memoryview(b"".join(records))[done:]
+            while len(rest):
+                rest = rest[os.write(self._fd, rest):]
+        self.records += n
+        self.bytes += total
+
     def close(self) -> None:
         if self._fd >= 0:
             os.fsync(self._fd)

@@ -39,8 +39,13 @@ def _start_receiver(out: Path, *extra) -> tuple[subprocess.Popen, tuple[str, int
     return proc, (host, int(port))
 
 
-def _thread_receiver(path, **kw):
-    rx = receiver.Receiver(path, port=0, **kw)
+BOTH_PATHS = pytest.mark.parametrize("batched", [True, False], ids=["recvmmsg", "recv_into"])
+
+
+def _thread_receiver(path, batched=True, **kw):
+    rx = receiver.Receiver(path, port=0, use_recvmmsg=batched, **kw)
+    if batched and not rx.batched:
+        pytest.skip("recvmmsg is not available on this platform")
     result = {}
     th = threading.Thread(target=lambda: result.update(rx.run(status_out=None)), daemon=True)
     th.start()
@@ -85,13 +90,14 @@ def test_loopback_end_to_end_matches_truth(tmp_path):
         assert np.abs(res.samples.gyr_radps[v][:, ids] - want).max() < 1e-3
 
 
-def test_faults_over_loopback_are_counted_live_and_by_ingest(tmp_path):
+@BOTH_PATHS
+def test_faults_over_loopback_are_counted_live_and_by_ingest(tmp_path, batched):
     s = synthetic_samples(2.0)
     faults = emulator.Faults(loss=0.05, duplicate=0.02, reorder=0.05, corrupt=0.01, truncate=0.01,
                              reboot_cpu=1, reboot_at_s=1.0, reboot_downtime_s=0.3)
     events, truth = emulator.cpu_packets(s, GARMENT, rng=np.random.default_rng(11), faults=faults)
     path = tmp_path / "packets.bin"
-    rx, th, live = _thread_receiver(path)
+    rx, th, live = _thread_receiver(path, batched)
     sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     emulator.stream_events(events, rx.address)
     for junk in (b"", b"hello", os.urandom(3000)):
@@ -165,8 +171,9 @@ def test_sigterm_stops_cleanly_with_a_summary(tmp_path):
     assert "pkt/s" in err and "Mbps" in err and "lost" in err
 
 
-def test_allow_list_refuses_and_never_logs_others(tmp_path):
-    rx, th, result = _thread_receiver(tmp_path / "refused.bin", allow=["192.0.2.1"])  # TEST-NET-1
+@BOTH_PATHS
+def test_allow_list_refuses_and_never_logs_others(tmp_path, batched):
+    rx, th, result = _thread_receiver(tmp_path / "refused.bin", batched, allow=["192.0.2.1"])  # TEST-NET-1
     sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     for _ in range(10):
         sk.sendto(b"not from the garment", rx.address)
@@ -177,9 +184,10 @@ def test_allow_list_refuses_and_never_logs_others(tmp_path):
     assert result["packets_logged"] == 0 and len(capture_log.read_capture_log(tmp_path / "refused.bin")) == 0
 
 
-def test_garbage_of_every_size_is_logged_exactly(tmp_path):
+@BOTH_PATHS
+def test_garbage_of_every_size_is_logged_exactly(tmp_path, batched):
     rng = np.random.default_rng(9)
-    rx, th, result = _thread_receiver(tmp_path / "garbage.bin", allow=["127.0.0.1"])
+    rx, th, result = _thread_receiver(tmp_path / "garbage.bin", batched, allow=["127.0.0.1"])
     sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sk.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
     junk = [b"", b"GTWR", b"GTWR\x01" + bytes(40), rng.bytes(capture_log.MAX_DATAGRAM_BYTES)]
@@ -193,10 +201,12 @@ def test_garbage_of_every_size_is_logged_exactly(tmp_path):
     log = capture_log.read_capture_log(tmp_path / "garbage.bin")
     assert [log.datagram(i) for i in range(len(log))] == junk
     assert result["malformed"] + result["truncated"] + result["crc_failures"] == len(junk)
+    assert np.all(np.diff(log.t_host_s) >= 0) and log.t_host_s[-1] - log.t_host_s[0] < 5.0
 
 
-def test_socket_overflow_is_counted_not_grown(tmp_path):
-    rx = receiver.Receiver(tmp_path / "flood.bin", port=0, rcvbuf_bytes=64 * 1024)
+@BOTH_PATHS
+def test_socket_overflow_is_counted_not_grown(tmp_path, batched):
+    rx = receiver.Receiver(tmp_path / "flood.bin", port=0, rcvbuf_bytes=64 * 1024, use_recvmmsg=batched)
     sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     n_flood = 2000
     for _ in range(n_flood):  # nobody is reading yet: the kernel buffer overflows
