@@ -76,3 +76,13 @@ def test_garbled_length_stops_the_walk(tmp_path):
     raw = capture_log.file_header() + capture_log.encode_records([1.0], [b"ok"]) + struct.pack("<Id", 10**6, 2.0)
     log = capture_log.parse_capture_log(raw)
     assert len(log) == 1 and log.torn_tail_bytes == 12 and "not a record" in log.torn_reason
+
+
+def test_vectored_writes_make_the_same_file(tmp_path, rng):
+    data = _datagrams(rng, 20)
+    t = np.arange(len(data), dtype=float)
+    with capture_log.CaptureLogWriter(tmp_path / "v.bin") as w:
+        w.write_vectors([struct.pack("<Id", len(d), ti) + d for ti, d in zip(t, data)])
+        assert w.records == len(data)
+    expected = capture_log.write_capture_log(tmp_path / "a.bin", t, data)
+    assert (tmp_path / "v.bin").read_bytes() == expected.read_bytes()
