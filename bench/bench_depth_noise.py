@@ -19,10 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gtcapture.camera import depth_to_points
 from gtcapture.depth_formats import read_depth
-from gtcapture.depth_noise import axial_sigma_m, measure_plane_noise, noise_model
-from gtcapture.kinect_sim import DepthCamera, kinect_intrinsics, plane_mesh, plane_realism
+from gtcapture.kinect_sim import plane_realism, simulated_plane_noise
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "depth"
 PCL = "pcl/grabber_sequences/tiff/frame_20121214T1422{}_depth.tiff"
@@ -42,22 +40,13 @@ PATCHES = [
 def simulated_grid() -> list[dict]:
     out = []
     for model in ("v1", "v2"):
-        intr = kinect_intrinsics(model)
-        cam = DepthCamera(intr, np.eye(4), model, static_world=[])
         for z_m in (1.0, 2.0, 3.0, 4.0):
             for tilt_deg in (0.0, 30.0, 60.0):
-                tilt = np.deg2rad(tilt_deg)
-                n = np.array([0.0, np.sin(tilt), -np.cos(tilt)])
-                depth = cam.render_m([plane_mesh(np.append(n, z_m * np.cos(tilt)), [0, 0, z_m])],
-                                     np.random.default_rng(1))
-                v, u = intr.height // 2, intr.width // 2
-                crop = np.zeros_like(depth)
-                crop[v - 40:v + 40, u - 60:u + 60] = depth[v - 40:v + 40, u - 60:u + 60]
-                pn = measure_plane_noise(depth_to_points(crop, intr)[0])
-                model_sigma = float(np.sqrt(np.mean(axial_sigma_m(noise_model(model), pn.z_m, pn.theta_rad) ** 2)))
-                out.append({"model": model, "z_m": z_m, "tilt_deg": tilt_deg, "sim_sigma_mm": round(1e3 * pn.sigma_m, 3),
-                            "model_sigma_mm": round(1e3 * model_sigma, 3),
-                            "sim_over_model": round(pn.sigma_m / model_sigma, 3)})
+                r = simulated_plane_noise(model, z_m, np.deg2rad(tilt_deg), np.random.default_rng(1))
+                out.append({"model": model, "z_m": z_m, "tilt_deg": tilt_deg,
+                            "sim_sigma_mm": round(1e3 * r["sim_sigma_m"], 3),
+                            "model_sigma_mm": round(1e3 * r["model_sigma_m"], 3),
+                            "sim_over_model": round(r["sim_sigma_m"] / r["model_sigma_m"], 3)})
     return out
 
 

@@ -10,8 +10,8 @@
   and cached; per frame only the dynamic meshes (the body, a board) are cast, and only over
   their bounding rectangle in the image.
 - `record_stream` — renders a scene over time on a camera's clock into a layout DepthStream.
-- `plane_realism` — the realism check: noise on a planar patch of a real depth frame, on the
-  same plane simulated, and as the model predicts.
+- `plane_realism`, `simulated_plane_noise` — the realism checks: noise on a planar patch of a
+  real depth frame, on the same plane simulated, and as the model predicts.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import trimesh
 
 from gtcapture.camera import CameraIntrinsics, depth_to_points
 from gtcapture.depth_formats import metres_to_mm
-from gtcapture.depth_noise import (DepthNoiseModel, apply_depth_noise, axial_sigma_m, depth_edges,
+from gtcapture.depth_noise import (DepthNoiseModel, PlaneNoise, apply_depth_noise, axial_sigma_m, depth_edges,
                                    lateral_sigma_px, measure_plane_noise, noise_model)
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
@@ -437,6 +437,41 @@ def plane_mesh(plane: np.ndarray, centre: np.ndarray, half_size_m: float = 10.0)
     return trimesh.Trimesh(verts, [[0, 1, 2], [0, 2, 3]], process=False)
 
 
+def _crop(depth: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
+    """depth with everything outside rows v0:v1, columns u0:u1 set to 0 (no reading)."""
+    v0, v1, u0, u1 = rect
+    out = np.zeros_like(depth)
+    out[v0:v1, u0:u1] = depth[v0:v1, u0:u1]
+    return out
+
+
+def _rendered_plane_noise(intrinsics: CameraIntrinsics, model: str, plane_cam: np.ndarray, centre_cam: np.ndarray,
+                          rect: tuple[int, int, int, int], rng: np.random.Generator) -> PlaneNoise:
+    camera = DepthCamera(intrinsics, np.eye(4), model, static_world=[])
+    depth_m = camera.render_m([plane_mesh(plane_cam, centre_cam)], rng)
+    return measure_plane_noise(depth_to_points(_crop(depth_m, rect), intrinsics)[0])
+
+
+def _model_sigma_m(model: str, plane: PlaneNoise) -> float:
+    """RMS of the model's σ_z over a measured patch's inlier depths and angles."""
+    return float(np.sqrt(np.mean(axial_sigma_m(noise_model(model), plane.z_m, plane.theta_rad) ** 2)))
+
+
+def simulated_plane_noise(model: str, z_m: float, tilt_rad: float, rng: np.random.Generator, *,
+                          half_crop_px: tuple[int, int] = (40, 60)) -> dict:
+    """Render a plane through (0, 0, z_m) tilted by tilt_rad about the camera's x axis with a
+    virtual Kinect `model` and measure its noise over the central (2·40) × (2·60) px patch.
+
+    Returns {"sim_sigma_m", "model_sigma_m", "inlier_fraction"} (see `measure_plane_noise`).
+    """
+    intr = kinect_intrinsics(model)
+    n = np.array([0.0, np.sin(tilt_rad), -np.cos(tilt_rad)])
+    v, u = intr.height // 2, intr.width // 2
+    rect = (v - half_crop_px[0], v + half_crop_px[0], u - half_crop_px[1], u + half_crop_px[1])
+    pn = _rendered_plane_noise(intr, model, np.append(n, z_m * np.cos(tilt_rad)), np.array([0.0, 0.0, z_m]), rect, rng)
+    return {"sim_sigma_m": pn.sigma_m, "model_sigma_m": _model_sigma_m(model, pn), "inlier_fraction": pn.inlier_fraction}
+
+
 def plane_realism(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, rect: tuple[int, int, int, int], *,
                   model: str = "v1", rng: np.random.Generator) -> dict:
     """Compare depth noise on a planar patch of a real frame with the simulation and the model.
@@ -450,18 +485,10 @@ def plane_realism(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, rect: tupl
     "inlier_fraction"}.
     """
     v0, v1, u0, u1 = rect
-    crop = np.zeros_like(depth_mm)
-    crop[v0:v1, u0:u1] = depth_mm[v0:v1, u0:u1]
-    real = measure_plane_noise(depth_to_points(crop, intrinsics)[0])
-    model_sigma = float(np.sqrt(np.mean(axial_sigma_m(noise_model(model), real.z_m, real.theta_rad) ** 2)))
+    real = measure_plane_noise(depth_to_points(_crop(depth_mm, rect), intrinsics)[0])
     pixel = np.array([(u0 + u1) / 2.0, (v0 + v1) / 2.0])
     centre = np.array([(pixel[0] - intrinsics.cx) / intrinsics.fx, (pixel[1] - intrinsics.cy) / intrinsics.fy, 1.0])
-    centre *= np.median(real.z_m)
-    camera = DepthCamera(intrinsics, np.eye(4), model, static_world=[])
-    sim_m = camera.render_m([plane_mesh(real.plane_cam, centre)], rng)
-    sim_crop = np.zeros_like(sim_m)
-    sim_crop[v0:v1, u0:u1] = sim_m[v0:v1, u0:u1]
-    sim = measure_plane_noise(depth_to_points(sim_crop, intrinsics)[0])
-    return {"real_sigma_m": real.sigma_m, "sim_sigma_m": sim.sigma_m, "model_sigma_m": model_sigma,
+    sim = _rendered_plane_noise(intrinsics, model, real.plane_cam, centre * np.median(real.z_m), rect, rng)
+    return {"real_sigma_m": real.sigma_m, "sim_sigma_m": sim.sigma_m, "model_sigma_m": _model_sigma_m(model, real),
             "z_median_m": float(np.median(real.z_m)), "theta_median_deg": float(np.rad2deg(np.median(real.theta_rad))),
             "n_points": real.n_points, "inlier_fraction": real.inlier_fraction}

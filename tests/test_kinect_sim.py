@@ -9,12 +9,11 @@ import pytest
 import trimesh
 
 from gtcapture.depth_formats import read_depth
-from gtcapture.depth_noise import axial_sigma_m, measure_plane_noise, noise_model
-from gtcapture.camera import depth_to_points
+from gtcapture.depth_noise import axial_sigma_m, noise_model
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.kinect_sim import (CameraClock, DepthCamera, kinect_intrinsics, place_cameras, plane_mesh,
-                                  plane_realism, record_stream)
+                                  plane_realism, record_stream, simulated_plane_noise)
 from gtcapture.layout import Session
 from gtcapture.studio_scene import studio_scene
 
@@ -129,19 +128,11 @@ def test_render_is_uint16_mm_and_seeded():
 @pytest.mark.parametrize("z_m, tilt_deg", [(1.2, 0.0), (2.5, 30.0), (3.5, 55.0)])
 def test_simulated_plane_noise_matches_the_model(model, z_m, tilt_deg):
     """Realism, part 1: a rendered plane's fitted residual has the model's σ_z at that depth and angle."""
-    intr = kinect_intrinsics(model)
-    cam = DepthCamera(intr, np.eye(4), model, static_world=[])
-    tilt = np.deg2rad(tilt_deg)
-    n = np.array([0.0, np.sin(tilt), -np.cos(tilt)])
-    plane = np.append(n, z_m * np.cos(tilt))
-    depth = cam.render_m([plane_mesh(plane, [0, 0, z_m])], np.random.default_rng(11))
-    v, u = intr.height // 2, intr.width // 2
-    crop = np.zeros_like(depth)
-    crop[v - 40:v + 40, u - 60:u + 60] = depth[v - 40:v + 40, u - 60:u + 60]
-    pn = measure_plane_noise(depth_to_points(crop, intr)[0])
-    model_sigma = np.sqrt(np.mean(axial_sigma_m(noise_model(model), pn.z_m, pn.theta_rad) ** 2))
-    assert pn.sigma_m == pytest.approx(model_sigma, rel=0.12)
-    assert pn.inlier_fraction > 0.97
+    r = simulated_plane_noise(model, z_m, np.deg2rad(tilt_deg), np.random.default_rng(11))
+    assert r["sim_sigma_m"] == pytest.approx(r["model_sigma_m"], rel=0.12)
+    assert r["inlier_fraction"] > 0.97
+    expected = axial_sigma_m(noise_model(model), z_m, np.deg2rad(tilt_deg))
+    assert r["model_sigma_m"] == pytest.approx(float(expected), rel=0.15)  # the patch spans some depth
 
 
 # Planar patches (rows v0:v1, columns u0:u1) in the real Kinect-v1 frames: floors and walls.
