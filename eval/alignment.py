@@ -54,14 +54,16 @@ def estimate_lag_s(t_ref_s: np.ndarray, x_ref: np.ndarray, t_est_s: np.ndarray, 
 def resample_rotations(t_src_s: np.ndarray, q_src_xyzw: np.ndarray, t_dst_s: np.ndarray,
                        valid_src: np.ndarray | None = None) -> np.ndarray:
     """Slerp (N, K, 4) rotations from t_src_s onto t_dst_s (M,); NaN outside the source span
-    and wherever a bracketing source sample is invalid (valid_src (N,) or (N, K) bool)."""
+    and wherever a bracketing source sample is invalid (valid_src (N,) or (N, K) bool) or NaN."""
     n, k, _ = q_src_xyzw.shape
     out = np.full((len(t_dst_s), k, 4), np.nan)
     inside = (t_dst_s >= t_src_s[0]) & (t_dst_s <= t_src_s[-1])
+    finite = np.all(np.isfinite(q_src_xyzw), axis=-1)
     if valid_src is None:
-        valid_src = np.ones((n, k), bool)
-    elif valid_src.ndim == 1:
-        valid_src = np.repeat(valid_src[:, None], k, axis=1)
+        valid_src = finite
+    else:
+        valid_src = (np.repeat(valid_src[:, None], k, axis=1) if valid_src.ndim == 1 else valid_src) & finite
+    q_src_xyzw = np.where(finite[..., None], q_src_xyzw, [0.0, 0.0, 0.0, 1.0])
     right = np.clip(np.searchsorted(t_src_s, t_dst_s[inside]), 1, n - 1)
     for j in range(k):
         slerp = Slerp(t_src_s, Rotation.from_quat(q_src_xyzw[:, j]))

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from eval.alignment import estimate_lag_s, resample_rotations
-from eval.metrics import joint_speed_dps
+from eval.metrics import mean_joint_speed_dps
 from eval.report import TrialErrors
 from gtcapture.body import PAPER_JOINTS, paper_joint_rotations
 from gtcapture.bvh import Bvh, forward_kinematics
@@ -53,8 +53,8 @@ def compare(gt: GroundTruth, t_est_s: np.ndarray, q_est: np.ndarray, valid_est: 
     """
     if q_est.shape[1:] != (len(PAPER_JOINTS), 4):
         raise InputError(f"estimate must be (N, {len(PAPER_JOINTS)}, 4) joint quaternions, got {q_est.shape}")
-    speed_gt = np.nanmean(joint_speed_dps(gt.t_s, gt.q_joints), axis=1)
-    speed_est = np.nanmean(joint_speed_dps(t_est_s, q_est), axis=1)
+    speed_gt = mean_joint_speed_dps(gt.t_s, gt.q_joints)
+    speed_est = mean_joint_speed_dps(t_est_s, q_est)
     lag_s, corr = estimate_lag_s(gt.t_s, speed_gt, t_est_s, speed_est, max_lag_s=max_lag_s)
     q_on_gt = resample_rotations(t_est_s - lag_s, q_est, gt.t_s, valid_est)
     return TrialErrors(gt.t_s, gt.q_joints, q_on_gt, lag_s, corr, motion)

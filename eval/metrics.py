@@ -58,8 +58,9 @@ def summary_by_joint(err_deg: np.ndarray) -> dict[str, np.ndarray]:
 def angle_norm_profile_deg(q_xyzw: np.ndarray) -> np.ndarray:
     """(N, K, 4) joint rotations → (N,) mean joint-angle magnitude over joints, degrees (Fig. 8)."""
     r, ok = _rotations(q_xyzw)
-    mag = np.where(ok, np.degrees(r.magnitude()), np.nan).reshape(q_xyzw.shape[:-1])
-    return np.nanmean(mag, axis=1)
+    mag = np.where(ok, np.degrees(r.magnitude()), 0.0).reshape(q_xyzw.shape[:-1])
+    count = ok.reshape(q_xyzw.shape[:-1]).sum(axis=1)
+    return np.where(count > 0, mag.sum(axis=1) / np.maximum(count, 1), np.nan)
 
 
 def joint_speed_dps(t_s: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
@@ -74,6 +75,14 @@ def joint_speed_dps(t_s: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     out[0], out[-1] = rate[0], rate[-1]
     out[1:-1] = 0.5 * (rate[1:] + rate[:-1])
     return out
+
+
+def mean_joint_speed_dps(t_s: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
+    """(N,) mean over joints of joint_speed_dps, ignoring NaN (NaN where no joint is valid)."""
+    speed = joint_speed_dps(t_s, q_xyzw)
+    ok = np.isfinite(speed)
+    count = ok.sum(axis=1)
+    return np.where(count > 0, np.where(ok, speed, 0.0).sum(axis=1) / np.maximum(count, 1), np.nan)
 
 
 def error_vs_speed(err_deg: np.ndarray, speed_dps: np.ndarray, bins_dps=SPEED_BINS_DPS) -> dict[str, np.ndarray]:

@@ -12,11 +12,12 @@ from gtcapture.errors import InputError
 # Modules that provide `register(subparsers)`; each adds one or more subcommands.
 COMMAND_MODULES = (
     "gtcapture.demo_cli",
+    "gtcapture.simulate_cli",
     "calibration.calibrate_cli",
     "fusion.wearable_cli",
-    "gtcapture.bvh_cli",
-    "gtcapture.simulate_cli",
     "fusion.fuse_cli",
+    "eval.evaluate_cli",
+    "gtcapture.bvh_cli",
 )
 
 

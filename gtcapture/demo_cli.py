@@ -1,16 +1,72 @@
-"""`gtcapture demo`: a whole synthetic studio session, end to end (grows with the pipeline)."""
+"""`gtcapture demo`: a whole synthetic studio session, end to end.
+
+Runs the stages a studio day would, each through its own subcommand so the demo shows the
+CLI a user runs: simulate (board recording, background, a trial with both Kinects and the
+garment's packet capture) → calibrate (whiteboard extrinsics, checked against the simulator's
+true extrinsics) → ingest (decode, clock sync, resample) → fuse (Madgwick, T-pose calibration,
+Eq. 2) → evaluate (alignment, the paper's error analyses, trial.rrd).
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gtcapture.errors import InputError
+from gtcapture.frames import invert_transform, rotation_angle_rad
+from gtcapture.layout import Session, read_extrinsics
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="simulate a studio session and run the pipeline on it")
-    p.add_argument("out", nargs="?", default="demo-session", help="output session directory")
+    p = sub.add_parser("demo", help="simulate a studio session and run the whole pipeline on it")
+    p.add_argument("out", nargs="?", default="demo-session", type=Path, help="new session directory (default demo-session)")
+    p.add_argument("--motion", default="upper-arms", help="motion type of the trial (default upper-arms)")
+    p.add_argument("--seconds", type=float, default=20.0, help="trial length, s (default 20)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run)
 
 
+def extrinsics_error(session: Session) -> tuple[float, float]:
+    """Rotation (deg) and translation (mm) error of the calibrated T_cam0_cam1 against the truth."""
+    est = session.read_calibration()
+    true = read_extrinsics(session.truth_dir / "extrinsics.json", session.camera_names)
+    cam_a, cam_b = session.camera_names[:2]
+    rel_est = invert_transform(est[cam_a]) @ est[cam_b]
+    rel_true = invert_transform(true[cam_a]) @ true[cam_b]
+    delta = invert_transform(rel_true) @ rel_est
+    return float(np.degrees(rotation_angle_rad(delta))), float(np.linalg.norm(delta[:3, 3]) * 1000)
+
+
 def run(args: argparse.Namespace) -> int:
-    raise NotImplementedError
+    from gtcapture.cli import main as gtcapture_main
+
+    if (args.out / "session.json").exists():
+        raise InputError("already holds a session; give the demo a new directory", source=str(args.out))
+    started = time.perf_counter()
+
+    def stage(name: str, argv: list[str]) -> None:
+        t0 = time.perf_counter()
+        print(f"\n== gtcapture {' '.join(argv)}", flush=True)
+        code = gtcapture_main(argv)
+        if code:
+            raise SystemExit(f"demo: stage {name} failed with exit code {code}")
+        print(f"   ({name}: {time.perf_counter() - t0:.1f} s)", flush=True)
+
+    out = str(args.out)
+    stage("simulate", ["simulate", out, "--motion", args.motion, "--seconds", str(args.seconds),
+                       "--seed", str(args.seed), "--quiet"])
+    session = Session.open(args.out)
+    stage("calibrate", ["calibrate", out])
+    rot_deg, trans_mm = extrinsics_error(session)
+    trial_dir = session.trial(session.trial_ids()[0]).path
+    stage("ingest", ["ingest", str(trial_dir)])
+    stage("fuse", ["fuse", str(trial_dir)])
+    stage("evaluate", ["evaluate", str(trial_dir)])
+    print(f"\nDemo finished in {time.perf_counter() - started:.0f} s.", file=sys.stdout)
+    print(f"Calibration against the simulator's truth: T_cam0_cam1 off by {rot_deg:.3f}° and {trans_mm:.2f} mm.")
+    print(f"Open the recording with `rerun {trial_dir / 'trial.rrd'}`; the report is {trial_dir / 'eval' / 'report.md'}.")
+    return 0

@@ -173,6 +173,14 @@ class Trial:
         self.trial_id = trial_id
         self.path = session.path / "trials" / trial_id
 
+    @classmethod
+    def open(cls, path: str | Path) -> "Trial":
+        """The Trial of a trial directory SESSION/trials/<trial_id> (its session is opened and checked)."""
+        path = Path(path)
+        if not (path / "trial.json").is_file():
+            raise InputError("not a trial directory (no trial.json)", source=str(path))
+        return Session.open(path.resolve().parent.parent).trial(path.name)
+
     @property
     def meta(self) -> dict:
         return _read_json(self.path / "trial.json", "trial.json")

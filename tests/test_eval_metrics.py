@@ -3,7 +3,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from eval.alignment import estimate_lag_s, resample_rotations
-from eval.metrics import (angle_norm_profile_deg, error_correlation, error_vs_speed, joint_errors, joint_speed_dps,
+from eval.metrics import (angle_norm_profile_deg, error_correlation, error_vs_speed, joint_errors, mean_joint_speed_dps,
                           summary_by_joint)
 
 
@@ -43,8 +43,8 @@ def test_lag_recovered(lag_s):
     t_imu = np.arange(0, 30, 1 / 100)
     q_gt = smooth_rotations(t_gt, 4)
     q_imu = smooth_rotations(t_imu - lag_s, 4)  # the estimate happens lag_s later
-    s_gt = np.nanmean(joint_speed_dps(t_gt, q_gt), axis=1)
-    s_imu = np.nanmean(joint_speed_dps(t_imu, q_imu), axis=1)
+    s_gt = mean_joint_speed_dps(t_gt, q_gt)
+    s_imu = mean_joint_speed_dps(t_imu, q_imu)
     lag, peak = estimate_lag_s(t_gt, s_gt, t_imu, s_imu, max_lag_s=0.5)
     assert lag == pytest.approx(lag_s, abs=0.005)
     assert peak > 0.9

@@ -1,0 +1,155 @@
+"""`gtcapture evaluate TRIAL|SESSION`: compare a trial's garment joint angles with its ground truth.
+
+Reads TRIAL/wearable/joint_angles.csv (from `gtcapture fuse`) and the ground-truth motion, and
+writes TRIAL/eval/ (per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv,
+figures, report.md) and TRIAL/trial.rrd.  Given a session, it evaluates every trial that has
+joint angles and writes SESSION/eval/table_iii.csv (mean error per motion type and joint).
+
+Ground truth: the skeleton fitter that turns the fused Kinect clouds into gt/skeleton.bvh is
+not part of this release, so the ground truth of a simulated session is the simulator's true
+motion (truth/<trial>/motion.bvh, frame 0 at trial.json's t_start_host_s on the trial clock);
+the report says so.  A session without either is refused with a clear error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from eval.evaluate import GroundTruth, compare, estimate_skeleton
+from eval.report import JOINT_LABELS, TrialErrors, write_motion_table, write_trial_report
+from eval.rerun_log import write_trial_recording
+from gtcapture import layout
+from gtcapture.body import PAPER_JOINTS
+from gtcapture.bvh import read_bvh
+from gtcapture.camera import depth_to_points
+from gtcapture.errors import FormatError, InputError
+
+RECORDING_RATE_HZ = 30.0  # skeleton frames in trial.rrd (the Kinect rate)
+CLOUD_RATE_HZ = 10.0
+CLOUD_STRIDE_PX = 4
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="garment joint angles against ground truth: tables, figures, trial.rrd")
+    p.add_argument("path", type=Path, help="a trial directory, or a session directory (all trials)")
+    p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
+    p.set_defaults(func=run)
+
+
+def read_joint_angles_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """wearable/joint_angles.csv → t_s (N,) s and q_parent_child (N, 12, 4) xyzw (NaN where empty)."""
+    if not path.is_file():
+        raise InputError("missing joint angles (run `gtcapture fuse` first)", source=str(path))
+    with path.open(newline="") as f:
+        header = next(csv.reader(f), None)
+    if not header or header[0] != "t_s":
+        raise FormatError("first column must be t_s", source=str(path), line=1)
+    columns = {name: i for i, name in enumerate(header)}
+    try:
+        q_cols = [[columns[f"{j.child}_q{c}"] for c in "xyzw"] for j in PAPER_JOINTS]
+    except KeyError as e:
+        raise FormatError(f"missing column {e.args[0]}", source=str(path), line=1) from None
+    table = np.genfromtxt(path, delimiter=",", skip_header=1, filling_values=np.nan)
+    table = table.reshape(-1, len(header))
+    return table[:, 0], table[:, np.array(q_cols)]
+
+
+def ground_truth(trial: layout.Trial) -> tuple[GroundTruth, str]:
+    """The trial's ground truth and a sentence saying where it comes from."""
+    truth_bvh = trial.session.truth_dir / trial.trial_id / "motion.bvh"
+    if not truth_bvh.is_file():
+        raise InputError("no ground truth: skeleton fitting of the Kinect clouds is not implemented yet, and this "
+                         f"is not a simulated session (no {truth_bvh.relative_to(trial.session.path)})",
+                         source=str(trial.path))
+    meta = trial.meta
+    if "t_start_host_s" not in meta:
+        raise FormatError("trial.json lacks t_start_host_s (the trial-clock time of the motion's frame 0)",
+                          source=str(trial.path / "trial.json"))
+    gt = GroundTruth.from_bvh(read_bvh(truth_bvh), float(meta["t_start_host_s"]))
+    return gt, "Ground truth: the simulator's true motion (truth/…/motion.bvh); no skeleton fit in this release."
+
+
+def _nearest_frames(stream: layout.DepthStream, t_s: np.ndarray) -> np.ndarray:
+    table = stream.frames()
+    i = np.clip(np.searchsorted(table.t_host_s, t_s), 1, len(table) - 1)
+    left_closer = (t_s - table.t_host_s[i - 1]) < (table.t_host_s[i] - t_s)
+    return table.frame[np.where(left_closer, i - 1, i)]
+
+
+def evaluate_trial(trial: layout.Trial, *, rrd: bool = True) -> TrialErrors:
+    """Evaluate one trial; writes TRIAL/eval/ and (unless rrd=False) TRIAL/trial.rrd."""
+    gt, source = ground_truth(trial)
+    t_est, q_est = read_joint_angles_csv(trial.wearable_dir / "joint_angles.csv")
+    err = compare(gt, t_est, q_est, motion=str(trial.meta.get("motion", "")))
+    write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
+                       notes=[source])
+    if rrd:
+        _write_recording(trial, gt, err)
+    return err
+
+
+def _write_recording(trial: layout.Trial, gt: GroundTruth, err: TrialErrors) -> None:
+    session = trial.session
+    step = max(1, int(round(1.0 / (gt.bvh.frame_time_s * RECORDING_RATE_HZ))))
+    frames = np.arange(0, len(gt.t_s), step)
+    positions_est = estimate_skeleton(gt, err.q_est)
+    cameras, streams, nearest = {}, {}, {}
+    extrinsics_path = session.calibration_path if session.calibration_path.is_file() \
+        else session.truth_dir / "extrinsics.json"
+    if extrinsics_path.is_file():
+        T_world = layout.read_extrinsics(extrinsics_path, session.camera_names)
+        for cam in session.camera_names:
+            stream = trial.kinect(cam)
+            if (stream.path / "frames.csv").is_file():
+                cameras[cam] = (session.intrinsics(cam), T_world[cam])
+                streams[cam] = stream
+                nearest[cam] = _nearest_frames(stream, gt.t_s[frames])
+
+    def clouds_at(k: int) -> dict[str, np.ndarray]:
+        out = {}
+        for cam, stream in streams.items():
+            pts, _ = depth_to_points(stream.read_frame(int(nearest[cam][k])), cameras[cam][0], stride=CLOUD_STRIDE_PX)
+            out[cam] = pts
+        return out
+
+    write_trial_recording(
+        trial.rrd_path, t_s=gt.t_s[frames], parents=gt.bvh.skeleton.parents, positions_gt_m=gt.positions_m[frames],
+        positions_est_m=positions_est[frames], joint_labels=JOINT_LABELS, errors_deg=err.euler_norm_deg[frames],
+        cameras=cameras, clouds_at=clouds_at if streams else None,
+        cloud_every=max(1, int(round(RECORDING_RATE_HZ / CLOUD_RATE_HZ))))
+
+
+def print_summary(trial_id: str, err: TrialErrors, out=sys.stdout) -> None:
+    mean = np.nanmean(err.euler_norm_deg, axis=0)
+    print(f"{trial_id} ({err.motion}): lag {err.lag_s * 1000:+.0f} ms, mean error per joint (Euler norm, deg):", file=out)
+    for label, m in zip(JOINT_LABELS, mean):
+        print(f"  {label:15s} {m:6.1f}", file=out)
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.path)
+    if (path / "trial.json").is_file():
+        trial = layout.Trial.open(path)
+        err = evaluate_trial(trial, rrd=not args.no_rrd)
+        print_summary(trial.trial_id, err)
+        print(f"report: {trial.eval_dir / 'report.md'}" + ("" if args.no_rrd else f"; recording: {trial.rrd_path}"))
+        return 0
+    session = layout.Session.open(path)
+    results = []
+    for tid in session.trial_ids():
+        trial = session.trial(tid)
+        if not (trial.wearable_dir / "joint_angles.csv").is_file():
+            print(f"{tid}: no joint angles, skipped (run `gtcapture fuse`)", file=sys.stderr)
+            continue
+        results.append(evaluate_trial(trial, rrd=not args.no_rrd))
+        print_summary(tid, results[-1])
+    if not results:
+        raise InputError("no trial has joint angles to evaluate", source=str(path))
+    table = write_motion_table(results, session.path / "eval" / "table_iii.csv")
+    print(f"Table III (mean error per motion type and joint): {table}")
+    return 0

@@ -1,0 +1,42 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from eval.evaluate_cli import read_joint_angles_csv
+from fusion.fuse_cli import joint_angles_csv
+from gtcapture.cli import main
+from gtcapture.errors import FormatError
+
+
+def test_joint_angles_csv_round_trip(tmp_path):
+    t = 1.0e4 + np.arange(50) / 760.0
+    q = Rotation.random(50 * 12, random_state=2).as_quat().reshape(50, 12, 4)
+    q[10, 3] = np.nan
+    path = tmp_path / "joint_angles.csv"
+    path.write_text(joint_angles_csv(t, q))
+    t2, q2 = read_joint_angles_csv(path)
+    np.testing.assert_allclose(t2, t, atol=1e-9)
+    np.testing.assert_allclose(q2, q, atol=1e-8)
+    assert np.all(np.isnan(q2[10, 3]))
+    path.write_text("time,a\n0,1\n")
+    with pytest.raises(FormatError, match="joint_angles.csv:1"):
+        read_joint_angles_csv(path)
+
+
+def test_simulated_trial_end_to_end(tmp_path, capsys):
+    """simulate (no depth) → ingest → fuse → evaluate on a short trial: the pipeline's numbers."""
+    out = tmp_path / "s"
+    assert main(["simulate", str(out), "--motion", "lower-arms", "--seconds", "12", "--no-depth", "--quiet",
+                 "--seed", "4"]) == 0
+    trial = next((out / "trials").iterdir())
+    for argv in (["ingest", str(trial)], ["fuse", str(trial)], ["evaluate", str(trial), "--no-rrd"]):
+        assert main(argv) == 0
+    rows = (trial / "eval" / "per_joint.csv").read_text().splitlines()[1:]
+    mean = {r.split(",")[0]: float(r.split(",")[1]) for r in rows}
+    assert len(mean) == 12
+    # legs barely move in lower-arms: their errors stay small; the garment-borne arms err more
+    assert max(mean[j] for j in ("Left shin", "Right shin", "Left thigh", "Right thigh")) < 15.0
+    assert max(mean["Left forearm"], mean["Right forearm"]) > min(mean["Left shin"], mean["Right shin"])
+    assert "lag" in (trial / "eval" / "report.md").read_text()
+    assert main(["evaluate", str(out), "--no-rrd"]) == 0
+    assert (out / "eval" / "table_iii.csv").read_text().startswith("motion,Middle spine")
