@@ -61,14 +61,22 @@ class LinkStats:
     crc_failures: int = 0
     refused: int = 0
     socket_drops: int = 0
+    crc_unchecked: int = 0
     refused_sources: dict = field(default_factory=dict)
     cpus: dict = field(default_factory=dict)  # cpu id → SequenceTracker
 
-    def observe_batch(self, buf, starts, lengths, t_host_s) -> None:
-        """Classify a batch of logged datagrams at starts/lengths in buf (vectorised: wire.classify)."""
+    def observe_batch(self, buf, starts, lengths, t_host_s, *, check_crc: bool = True) -> None:
+        """Classify a batch of logged datagrams at starts/lengths in buf (vectorised: wire.classify).
+
+        check_crc=False (a receiver that is behind) takes size-consistent datagrams as valid
+        without their CRC and counts them in crc_unchecked: the log stays exact, the live
+        counters approximate (ingest checks everything again)."""
         self.packets += len(starts)
         self.bytes += sum(lengths)
-        status, hdr = wire.classify(buf, np.asarray(starts, dtype=np.int64), np.asarray(lengths, dtype=np.int64))
+        status, hdr = wire.classify(buf, np.asarray(starts, dtype=np.int64), np.asarray(lengths, dtype=np.int64),
+                                    check_crc=check_crc)
+        if not check_crc:
+            self.crc_unchecked += int((status == wire.STATUS_OK).sum())
         counts = np.bincount(status, minlength=len(wire.STATUS_NAMES))
         self.malformed += int(counts[wire.STATUS_MALFORMED])
         self.truncated += int(counts[wire.STATUS_TRUNCATED])
@@ -95,7 +103,8 @@ class LinkStats:
     def summary(self) -> dict:
         return {
             "packets_logged": self.packets, "bytes_logged": self.bytes, "malformed": self.malformed,
-            "truncated": self.truncated, "crc_failures": self.crc_failures, "refused": self.refused,
+            "truncated": self.truncated, "crc_failures": self.crc_failures, "crc_unchecked": self.crc_unchecked,
+            "refused": self.refused,
             "refused_sources": dict(self.refused_sources), "socket_drops": self.socket_drops,
             "cpus": {str(c): {"lost": t.lost, "duplicates": t.duplicates, "reordered": t.reordered,
                               "boots": t.boots_seen} for c, t in sorted(self.cpus.items())},
@@ -107,7 +116,8 @@ def status_line(stats: LinkStats, pps: float, mbps: float) -> str:
     dup = sum(t.duplicates for t in stats.cpus.values())
     reo = sum(t.reordered for t in stats.cpus.values())
     return (f"{pps:8.0f} pkt/s {mbps:7.2f} Mbps | lost {loss or '-'} | dup {dup} reord {reo} "
-            f"crc {stats.crc_failures} trunc {stats.truncated} bad {stats.malformed} "
+            f"crc {stats.crc_failures}{f' (+{stats.crc_unchecked} unchecked)' if stats.crc_unchecked else ''} "
+            f"trunc {stats.truncated} bad {stats.malformed} "
             f"refused {stats.refused} overflow {stats.socket_drops}")
 
 
@@ -326,7 +336,8 @@ class Receiver:
         if len(keep):
             self.writer.write_vectors(b.stamp(keep, lengths, t))
             rec = capture_log.RECORD_HEADER.size
-            self.stats.observe_batch(b.view, (keep * b.slot + rec).tolist(), lengths.tolist(), t)
+            self.stats.observe_batch(b.view, (keep * b.slot + rec).tolist(), lengths.tolist(), t,
+                                     check_crc=k < b.n)  # a full batch: the socket queue is backing up
         return k, k == b.n
 
     def _drain_loop(self, mv: memoryview) -> tuple[int, bool]:
@@ -386,5 +397,5 @@ class Receiver:
             pass
         if pos:
             self.writer.write_batch(mv[:pos], len(starts))
-            self.stats.observe_batch(mv, starts, lengths, times)
+            self.stats.observe_batch(mv, starts, lengths, times, check_crc=pos < BATCH_BYTES)
         return seen, pos >= BATCH_BYTES

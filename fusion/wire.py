@@ -213,11 +213,14 @@ class DecodedPackets:
     samples: dict[int, dict[str, np.ndarray]]
 
 
-def classify(buf, offsets: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def classify(buf, offsets: np.ndarray, lengths: np.ndarray, *, check_crc: bool = True
+             ) -> tuple[np.ndarray, np.ndarray]:
     """Validate P datagrams in `buf` at offsets (P,) with lengths (P,), without a garment.
 
     Returns (status (P,) uint8 of STATUS_OK/MALFORMED/TRUNCATED/CRC, header (P,) HEADER_DTYPE,
-    zeroed where malformed).  Vectorised but for one zlib.crc32 per size-consistent datagram.
+    zeroed where malformed).  Vectorised but for one zlib.crc32 per size-consistent datagram;
+    check_crc=False skips that (those datagrams are then OK unverified: the receiver's choice
+    when it is behind).
     """
     data = np.frombuffer(buf, dtype=np.uint8)
     offsets = np.asarray(offsets, dtype=np.int64)
@@ -235,7 +238,9 @@ def classify(buf, offsets: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray,
     expected = HEADER_SIZE + hdr["n_samples"].astype(np.int64) * rec + CRC_SIZE
     status[sound] = STATUS_TRUNCATED
     sized = np.flatnonzero(sound & (expected == lengths))
-    if len(sized):
+    if not check_crc:
+        status[sized] = STATUS_OK
+    elif len(sized):
         view = memoryview(data)
         ends = offsets[sized] + lengths[sized] - CRC_SIZE
         computed = np.array([zlib.crc32(view[o:e]) for o, e in zip(offsets[sized].tolist(), ends.tolist())],
