@@ -224,3 +224,21 @@ def test_socket_overflow_is_counted_not_grown(tmp_path, batched):
         pytest.skip("SO_RXQ_OVFL not supported by this kernel")
     assert 0 < result["socket_drops"] < n_flood
     assert result["packets_logged"] + result["socket_drops"] == n_flood + 5
+
+
+def test_live_counters_without_crc_checks_count_what_they_skipped():
+    s = synthetic_samples(0.5)
+    events, _ = emulator.cpu_packets(s, GARMENT, rng=np.random.default_rng(0))
+    datagrams = [d for _, d in events][:40]
+    bad = bytearray(datagrams[5])
+    bad[100] ^= 1
+    datagrams[5] = bytes(bad)
+    buf = b"".join(datagrams)
+    starts = np.cumsum([0] + [len(d) for d in datagrams[:-1]])
+    lengths = [len(d) for d in datagrams]
+    checked, skipped = receiver.LinkStats(), receiver.LinkStats()
+    checked.observe_batch(buf, starts, lengths, [100.0] * 40)
+    skipped.observe_batch(buf, starts, lengths, [100.0] * 40, check_crc=False)
+    assert checked.crc_failures == 1 and checked.crc_unchecked == 0
+    assert skipped.crc_failures == 0 and skipped.crc_unchecked == 40
+    assert "unchecked" in receiver.status_line(skipped, 0.0, 0.0)
