@@ -238,3 +238,13 @@ def test_studio_floor_at_zero_and_room_bounds():
     assert cam.render_clean([])[212, 256] == pytest.approx(1.5, abs=1e-4)
     with pytest.raises(InputError):
         studio_scene(room_min_xz_m=(1.0, -1.0))
+
+
+def test_place_three_cameras_fan_out_in_front():
+    T = place_cameras(3, distance_m=2.5, separation_deg=50.0, height_m=1.5)
+    az = [np.rad2deg(np.arctan2(t[0, 3], t[2, 3])) for t in (T["cam0"], T["cam1"], T["cam2"])]
+    assert np.allclose(az, [-50.0, 0.0, 50.0])
+    with pytest.raises(InputError):
+        place_cameras(0)
+    with pytest.raises(InputError):
+        place_cameras(2, distance_m=(3.0, 2.0), rng=np.random.default_rng(0))
