@@ -112,12 +112,11 @@ class LinkStats:
 
 
 def status_line(stats: LinkStats, pps: float, mbps: float) -> str:
-    loss = " ".join(f"{c}:{t.lost}" for c, t in sorted(stats.cpus.items()))
-    dup = sum(t.duplicates for t in stats.cpus.values())
-    reo = sum(t.reordered for t in stats.cpus.values())
-    return (f"{pps:8.0f} pkt/s {mbps:7.2f} Mbps | lost {loss or '-'} | dup {dup} reord {reo} "
-            f"crc {stats.crc_failures}{f' (+{stats.crc_unchecked} unchecked)' if stats.crc_unchecked else ''} "
-            f"trunc {stats.truncated} bad {stats.malformed} "
+    """One line: rates, then per CPU lost/duplicates/reordered, then the datagram-level counters."""
+    per_cpu = " ".join(f"{c}:{t.lost}/{t.duplicates}/{t.reordered}" for c, t in sorted(stats.cpus.items()))
+    unchecked = f" (+{stats.crc_unchecked} unchecked)" if stats.crc_unchecked else ""
+    return (f"{pps:8.0f} pkt/s {mbps:7.2f} Mbps | cpu lost/dup/reord {per_cpu or '-'} | "
+            f"crc {stats.crc_failures}{unchecked} trunc {stats.truncated} bad {stats.malformed} "
             f"refused {stats.refused} overflow {stats.socket_drops}")
 
 
