@@ -141,10 +141,10 @@ class DisplacementModel:
     segment_gain: dict[str, float] = field(default_factory=lambda: {
         "Head": 0.1, "MiddleSpine": 0.3, "Hip": 0.3,
         "LShoulder": 1.0, "RShoulder": 1.0, "LForearm": 1.0, "RForearm": 1.0, "LHand": 0.4, "RHand": 0.4,
-        "LThigh": 0.45, "RThigh": 0.45, "LShin": 0.45, "RShin": 0.45, "LFoot": 0.18, "RFoot": 0.18,
+        "LThigh": 0.4, "RThigh": 0.4, "LShin": 0.4, "RShin": 0.4, "LFoot": 0.15, "RFoot": 0.15,
     })
     play_twist_deg: float = 24.0
-    play_tilt_deg: float = 10.0
+    play_tilt_deg: float = 16.0
     drift_twist: float = 8.0
     drift_tilt: float = 3.5
     drift_slide_m: float = 0.004
