@@ -18,7 +18,7 @@ Steps (each reported in the ingest report):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,20 +33,6 @@ REBOOT_JUMP_S = 1.0  # host − cpu change that means a new boot (delays stay fa
 DEFAULT_MAX_GAP_S = 0.05
 GAP_FACTOR = 1.5  # an interval longer than this many nominal periods is a gap
 MIN_BOOT_PACKETS = 5  # fewer packets with one host − cpu offset are outliers, not a CPU boot
-
-
-@dataclass
-class CpuPackets:
-    """The accepted packets of one CPU after step 2 and 3.
-
-    packet : (K,) datagram indices (into the log) of unique, accepted packets; boot : (K,) boot
-    index; fits : one ClockFit per boot; stats : counters for the report.
-    """
-
-    packet: np.ndarray
-    boot: np.ndarray
-    fits: list
-    stats: dict = field(default_factory=dict)
 
 
 def sort_packets(decoded: wire.DecodedPackets, cpu: int, t_host_s: np.ndarray, t_last_cpu_s: np.ndarray,

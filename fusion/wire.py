@@ -25,7 +25,7 @@ sample record (6 + 4·(9·n_imu + n_ir) bytes)
 crc         u4   zlib CRC32 of every preceding byte of the datagram
 
 Encoding and decoding are vectorised over packets with numpy structured dtypes; the only Python
-loop is one `zlib.crc32` call per packet (zlib is the fastest CRC32 available to Python).
+loop is one `zlib.crc32` call per packet (the standard library's C implementation).
 """
 
 from __future__ import annotations
@@ -364,7 +364,7 @@ class SequenceTracker:
         self._lost_forgotten = 0
         self._last: _Boot | None = None
 
-    def _boot_for(self, seq: int, offset_s: float) -> _Boot | None:
+    def _boot_for(self, offset_s: float) -> _Boot | None:
         b = self._last
         if b is not None and abs(offset_s - b.off) <= self.reboot_jump_s:
             return b
@@ -376,7 +376,7 @@ class SequenceTracker:
         return best
 
     def observe(self, seq: int, offset_s: float) -> tuple[int, str]:
-        b = self._boot_for(seq, offset_s)
+        b = self._boot_for(offset_s)
         if b is None:
             if len(self.boots) == self.max_boots:
                 self._lost_forgotten += self.boots.pop(0).lost
