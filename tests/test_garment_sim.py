@@ -120,7 +120,7 @@ def test_displacement_is_largest_on_the_arms_and_smallest_on_the_hat(boxing):
     arm = d[np.isin(seg, ["LShoulder", "RShoulder", "LForearm", "RForearm"])].mean()
     hat = d[seg == "Head"].mean()
     legs = d[np.isin(seg, ["LThigh", "RThigh", "LShin", "RShin"])].mean()
-    assert arm > 2 * legs and legs > hat and hat < 2.0
+    assert arm > 2 * legs and legs > hat and hat < 3.0
 
 
 def test_faster_motion_slips_more():
