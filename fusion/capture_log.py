@@ -13,6 +13,7 @@ complete record (a torn tail is cut off first: those bytes were never a record).
 
 from __future__ import annotations
 
+import mmap
 import os
 import struct
 from dataclasses import dataclass
@@ -54,13 +55,13 @@ def write_capture_log(path: str | os.PathLike, t_host_s, datagrams, *, overwrite
 class CaptureLog:
     """A capture log read into memory.
 
-    buffer : bytes of the whole file; offsets (P,) int64 and lengths (P,) int64 locate each
+    buffer : the whole file (bytes or a read-only mmap); offsets (P,) int64 and lengths (P,) int64 locate each
     datagram in it; t_host_s (P,) float64 receive times; torn_tail_bytes: bytes after the last
     complete record (0 for a cleanly closed log); torn_reason says why they are not a record.
     """
 
     path: Path
-    buffer: bytes
+    buffer: bytes | mmap.mmap
     offsets: np.ndarray
     lengths: np.ndarray
     t_host_s: np.ndarray
@@ -129,7 +130,11 @@ def read_capture_log(path: str | os.PathLike) -> CaptureLog:
     path = Path(path)
     if not path.is_file():
         raise InputError("missing capture log", source=str(path))
-    log = parse_capture_log(path.read_bytes(), str(path))
+    with path.open("rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        # memory-mapped, not read: a long trial's log is hundreds of MB and is touched once
+        buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size >= FILE_HEADER.size else f.read()
+    log = parse_capture_log(buf, str(path))
     log.path = path
     return log
 
@@ -151,9 +156,12 @@ class CaptureLogWriter:
             if size == 0:
                 os.write(fd, file_header())
             else:
-                existing = parse_capture_log(_read_all(fd, size), str(self.path))
-                if existing.torn_tail_bytes:
-                    os.ftruncate(fd, existing.end_of_records)
+                if size < FILE_HEADER.size:
+                    _check_file_header(os.pread(fd, size, 0), str(self.path))
+                with mmap.mmap(fd, 0, access=mmap.ACCESS_READ) as buf:
+                    end = parse_capture_log(buf, str(self.path)).end_of_records
+                if end < size:  # a torn tail: never a record, cut before appending
+                    os.ftruncate(fd, end)
         except BaseException:
             os.close(fd)
             raise
@@ -200,14 +208,3 @@ class CaptureLogWriter:
     def __exit__(self, *exc) -> None:
         self.close()
 
-
-def _read_all(fd: int, size: int) -> bytes:
-    os.lseek(fd, 0, os.SEEK_SET)
-    chunks, left = [], size
-    while left:
-        b = os.read(fd, left)
-        if not b:
-            break
-        chunks.append(b)
-        left -= len(b)
-    return b"".join(chunks)
