@@ -25,10 +25,10 @@ from fusion.garment import load_garment
 from fusion.kinematics import EULER_ORDER, euler_angles_deg, joint_angles
 from fusion.samples import GarmentSamples
 from fusion.tpose import calibrate_segments, detect_tpose_window
-from fusion.wearable_cli import open_trial
 from gtcapture import atomic
 from gtcapture.body import PAPER_JOINTS
 from gtcapture.errors import InputError
+from gtcapture.layout import Trial
 
 ORIENTATIONS_NAME = "orientations.npz"
 JOINT_ANGLES_NAME = "joint_angles.csv"
@@ -60,7 +60,7 @@ def _facing(text: str) -> str | float:
 
 
 def run_fuse(args: argparse.Namespace) -> int:
-    trial = open_trial(args.trial)
+    trial = Trial.open(args.trial)
     garment = load_garment()
     samples = GarmentSamples.load(trial.imu_path)
     if samples.n_imus != len(garment.imus):

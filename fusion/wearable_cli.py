@@ -18,7 +18,7 @@ from fusion.garment import load_garment
 from fusion.samples import GarmentSamples
 from gtcapture import atomic
 from gtcapture.errors import InputError
-from gtcapture.layout import Session, Trial
+from gtcapture.layout import Trial
 
 REPORT_NAME = "ingest_report.json"
 
@@ -79,16 +79,8 @@ def _host_port(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
-def open_trial(path: Path) -> Trial:
-    """The Trial of a trial directory SESSION/trials/<trial_id>."""
-    path = Path(path)
-    if not (path / "trial.json").is_file():
-        raise InputError("not a trial directory (no trial.json)", source=str(path))
-    return Session.open(path.parent.parent).trial(path.name)
-
-
 def run_emulate(args: argparse.Namespace) -> int:
-    trial = open_trial(args.trial)
+    trial = Trial.open(args.trial)
     path = args.samples or trial.session.truth_dir / trial.trial_id / "imu_samples.npz"
     samples = GarmentSamples.load(path)
     faults = emulator.Faults(args.loss, args.duplicate, args.reorder, args.corrupt, args.truncate,
@@ -119,7 +111,7 @@ def run_receive(args: argparse.Namespace) -> int:
 
 
 def run_ingest(args: argparse.Namespace) -> int:
-    trial = open_trial(args.trial)
+    trial = Trial.open(args.trial)
     log = capture_log.read_capture_log(trial.packets_path)
     result = ingest.ingest(log, load_garment(), rate_hz=args.rate, max_gap_s=args.max_gap_s, method=args.method)
     result.samples.save(trial.imu_path)
