@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/gtcapture demo demo-session
+	$(BIN)/gtcapture demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -23,7 +23,8 @@ from gtcapture.layout import Session, read_extrinsics
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="simulate a studio session and run the whole pipeline on it")
-    p.add_argument("out", nargs="?", default="demo-session", type=Path, help="new session directory (default demo-session)")
+    p.add_argument("out", nargs="?", type=Path,
+                   help="new session directory (default: demo-session, or demo-session-N if that exists)")
     p.add_argument("--motion", default="upper-arms", help="motion type of the trial (default upper-arms)")
     p.add_argument("--seconds", type=float, default=20.0, help="trial length, s (default 20)")
     p.add_argument("--seed", type=int, default=0)
@@ -44,6 +45,9 @@ def extrinsics_error(session: Session) -> tuple[float, float]:
 def run(args: argparse.Namespace) -> int:
     from gtcapture.cli import main as gtcapture_main
 
+    if args.out is None:
+        args.out = next(Path(name) for name in ("demo-session", *(f"demo-session-{n}" for n in range(2, 10000)))
+                        if not Path(name).exists())
     if (args.out / "session.json").exists():
         raise InputError("already holds a session; give the demo a new directory", source=str(args.out))
     started = time.perf_counter()
