@@ -265,21 +265,32 @@ def _ray_round_cones(o: np.ndarray, d: np.ndarray, ends: np.ndarray, radii: np.n
     """First hit distance (M, R, P) of rays o + t d (M, R, 3) on round cones (M, P, 2, 3) with radii (P, 2).
 
     Sphere tracing of the round-cone distance (a closed form ray–round-cone intersection is a
-    quartic; marching the exact distance function is simpler and vectorises): the ray origin is
-    taken outside each cone (t ≥ 0 only)."""
-    a = ends[:, None, :, 0]  # (M, 1, P, 3)
-    ab = ends[:, None, :, 1] - a
-    L2 = np.einsum("...i,...i->...", ab, ab)
-    o = o[:, :, None]
-    d = d[:, :, None]
-    t = np.zeros(o.shape[:2] + (ends.shape[1],))
-    hit = np.full_like(t, np.inf)
+    quartic; marching the exact distance function is simpler and vectorises).  Only the
+    ray–cone pairs that can hit within max_m are marched, and marching stops when all are done."""
+    m, r, p = o.shape[0], o.shape[1], ends.shape[1]
+    hit = np.full((m, r, p), np.inf)
+    a_all = np.broadcast_to(ends[:, None, :, 0], (m, r, p, 3))
+    ab_all = np.broadcast_to(ends[:, None, :, 1] - ends[:, None, :, 0], (m, r, p, 3))
+    o_all = np.broadcast_to(o[:, :, None], (m, r, p, 3))
+    d_all = np.broadcast_to(d[:, :, None], (m, r, p, 3))
+    rad_all = np.broadcast_to(radii[None, None], (m, r, p, 2))
+
+    def sdf(x, a, ab, rad):
+        L2 = np.einsum("ki,ki->k", ab, ab)
+        s = np.clip(np.einsum("ki,ki->k", x - a, ab) / L2, 0.0, 1.0)
+        return np.linalg.norm(x - (a + s[:, None] * ab), axis=-1) - (rad[:, 0] * (1 - s) + rad[:, 1] * s)
+
+    idx = np.arange(m * r * p)
+    a, ab, o1, d1, rad = (arr.reshape(-1, arr.shape[-1])[idx] for arr in (a_all, ab_all, o_all, d_all, rad_all))
+    t = np.zeros(len(idx))
+    flat_hit = hit.reshape(-1)
     for _ in range(n_steps):
-        x = o + t[..., None] * d
-        s = np.clip(np.einsum("...i,...i->...", x - a, ab) / L2, 0.0, 1.0)
-        r = radii[None, None, :, 0] * (1 - s) + radii[None, None, :, 1] * s
-        sdf = np.linalg.norm(x - (a + s[..., None] * ab), axis=-1) - r
-        newly = (sdf < 5e-4) & np.isinf(hit)
-        hit = np.where(newly, t, hit)
-        t = np.minimum(t + np.maximum(sdf, 1e-3), max_m)
+        dist = sdf(o1 + t[:, None] * d1, a, ab, rad)
+        done = dist < 5e-4
+        flat_hit[idx[done]] = t[done]
+        t = t + np.maximum(dist, 1e-3)
+        keep = ~done & (t < max_m)
+        if not keep.any():
+            break
+        idx, a, ab, o1, d1, rad, t = idx[keep], a[keep], ab[keep], o1[keep], d1[keep], rad[keep], t[keep]
     return hit

@@ -78,6 +78,8 @@ class SimulationConfig:
             raise InputError("no such BVH file", source=str(self.motion))
         if self.trials < 1:
             raise InputError(f"trials must be ≥ 1, got {self.trials}")
+        if self.workers < 1:
+            raise InputError(f"workers must be ≥ 1, got {self.workers}")
         if self.kinect not in ("v1", "v2"):
             raise InputError(f"kinect must be v1 or v2, got {self.kinect!r}")
 
@@ -229,7 +231,8 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
 
     motion_name = config.motion if config.motion in MOTION_TYPES else Path(config.motion).stem
     for i, s_trial in enumerate(s_trials.spawn(config.trials)):
-        r_motion, r_garment, r_packets, r_render = (np.random.default_rng(s) for s in s_trial.spawn(4))
+        s_motion, s_garment, s_packets, s_render = s_trial.spawn(4)
+        r_motion, r_garment, r_packets = (np.random.default_rng(s) for s in (s_motion, s_garment, s_packets))
         trial_id = f"{motion_name}-{i + 1:02d}"
         bar.set_description(f"{trial_id} motion+IMU")
         t0 = time.perf_counter()
@@ -256,8 +259,7 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
             bar.set_description(f"{trial_id} depth")
             bar.total = (bar.total or 0) + int(np.ceil(motion.duration_s * 30.0)) * len(cameras)
             bar.refresh()
-            rngs = dict(zip(cameras, (np.random.default_rng(s) for s in r_render.bit_generator.seed_seq.spawn(
-                len(cameras)))))
+            rngs = dict(zip(cameras, (np.random.default_rng(s) for s in s_render.spawn(len(cameras)))))
             cam_truth = _render_trial(trial, cameras, config.kinect, clocks_at(timeline_s), motion, surface, rngs,
                                       host_offset_s, config.workers, bar)
             timing["depth"] = time.perf_counter() - t0 - sum(timing.values())
