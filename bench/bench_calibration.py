@@ -10,6 +10,7 @@ even seeds only (odd seeds use the recording's own temporal median); then
 - the camera-moved check on trials of empty-room frames: cam1 untouched, rotated 0.5°, moved
   5 mm (random axis / direction), cam0 always untouched.
 Prints one JSON object.  Usage: python bench/bench_calibration.py [--seeds 5] [--poses 15]
+[--workdir DIR]  (sessions kept in DIR are reused: only the calibration and checks run again).
 """
 
 from __future__ import annotations
@@ -56,16 +57,21 @@ def run_seed(seed: int, n_poses: int, root: Path) -> dict:
     rng = np.random.default_rng(seed)
     intr = kinect_intrinsics("v2")
     T_true = place_cameras(2, rng=rng)
-    session = Session.create(root / f"seed{seed}", {c: intr for c in T_true})
-    cameras = {c: DepthCamera(intr, T, "v2") for c, T in T_true.items()}
-    if seed % 2 == 0:
-        simulate_background(session, cameras, rng, n_frames=10)
-    truth = simulate_board_recording(session, cameras, rng, n_poses=n_poses)
+    path = root / f"seed{seed}"
+    if (path / "truth" / "board_poses.json").is_file():  # kept from an earlier run (--workdir)
+        session = Session.open(path)
+        truth = json.loads((path / "truth" / "board_poses.json").read_text())
+    else:
+        session = Session.create(path, {c: intr for c in T_true})
+        cameras = {c: DepthCamera(intr, T, "v2") for c, T in T_true.items()}
+        if seed % 2 == 0:
+            simulate_background(session, cameras, rng, n_frames=10)
+        truth = simulate_board_recording(session, cameras, rng, n_poses=n_poses)
 
     t0 = time.perf_counter()
     result = calibrate_session(session)
     runtime_s = time.perf_counter() - t0
-    write_calibration(session, result)
+    write_calibration(session, result, force=True)
     T_true = read_extrinsics(session.truth_dir / "extrinsics.json")
     T = result.T_world_cam
     d = invert_transform(invert_transform(T_true["cam0"]) @ T_true["cam1"]) @ (invert_transform(T["cam0"]) @ T["cam1"])
@@ -80,11 +86,14 @@ def run_seed(seed: int, n_poses: int, root: Path) -> dict:
              "rot_0.5deg": make_transform(Rotation.from_rotvec(np.deg2rad(0.5) * axis), np.zeros(3)),
              "trans_5mm": make_transform(np.eye(3), 0.005 * direction)}
     for name, T_cam_moved in moves.items():
-        trial = session.create_trial(f"check-{name}")
-        for cam, T_wc in T_true.items():
-            moved = T_wc @ T_cam_moved if cam == "cam1" else T_wc
-            record_stream(trial.kinect(cam), DepthCamera(intr, moved, "v2"), CameraClock.random(rng),
-                          lambda t: [], 0.5, rng)
+        if f"check-{name}" in session.trial_ids():
+            trial = session.trial(f"check-{name}")
+        else:
+            trial = session.create_trial(f"check-{name}")
+            for cam, T_wc in T_true.items():
+                moved = T_wc @ T_cam_moved if cam == "cam1" else T_wc
+                record_stream(trial.kinect(cam), DepthCamera(intr, moved, "v2"), CameraClock.random(rng),
+                              lambda t: [], 0.5, rng)
         report = {r.camera: r for r in check_session(session, trial_id=trial.trial_id)}
         drift[name] = {"cam1_moved": report["cam1"].moved, "cam0_moved": report["cam0"].moved,
                        "cam1_rotation_deg": round(report["cam1"].rotation_deg, 4),
@@ -107,9 +116,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--poses", type=int, default=15)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--workdir", help="keep the simulated sessions here (default: a temporary directory)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        runs = [run_seed(seed, args.poses, Path(tmp)) for seed in range(args.seeds)]
+        root = Path(args.workdir or tmp)
+        runs = [run_seed(seed, args.poses, root) for seed in range(args.first_seed, args.first_seed + args.seeds)]
     summary = {
         "max_rotation_error_deg": max(r["rotation_error_deg"] for r in runs),
         "max_translation_error_mm": max(r["translation_error_mm"] for r in runs),

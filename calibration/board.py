@@ -96,11 +96,8 @@ def detect_board(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, background
         raise InputError(f"depth frame is {depth_raw.shape[1]}×{depth_raw.shape[0]}, camera is "
                          f"{intrinsics.width}×{intrinsics.height}")
     z = depth_raw[::stride, ::stride].astype(np.float32) * np.float32(intrinsics.depth_scale_m)
-    bg = background if stride == 1 else BackgroundModel(background.depth_m[::stride, ::stride],
-                                                        background.sigma_m[::stride, ::stride],
-                                                        background.source, background.n_frames)
     valid = z > 0
-    fg = foreground_mask(z, bg).astype(np.uint8)
+    fg = foreground_mask(z, background.strided(stride)).astype(np.uint8)
     # Close single missing readings inside the board first (eroding around every dropout would
     # punch holes), cut the mask at depth discontinuities (the board's edge in front of the
     # person holding it), then erode: flying pixels sit on both kinds of edge.

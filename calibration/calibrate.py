@@ -61,11 +61,11 @@ class CalibrationResult:
 
 
 def session_background(session: Session, cam: str, recording: DepthStream) -> BackgroundModel:
-    """Empty-room frames when the session has them, else the recording's temporal quantile."""
+    """Empty-room frames when the session has them, else the recording's farthest readings."""
     bg = session.background(cam)
     if (bg.path / "frames.csv").is_file() and len(bg.frames()):
         return stream_background(bg, "empty-room")
-    return stream_background(recording, "temporal-quantile")
+    return stream_background(recording, "temporal-far")
 
 
 def detect_stream(stream: DepthStream, camera: str, background: BackgroundModel, board_size_m, *,
@@ -202,7 +202,7 @@ def write_calibration(session: Session, result: CalibrationResult, *, force: boo
     refs = {}
     for cam, bg in result.backgrounds.items():
         rel = REFERENCE_DIR / f"{cam}.png"
-        ok, png = cv2.imencode(".png", bg.to_depth_mm())
+        ok, png = cv2.imencode(".png", bg.median_mm())
         if not ok:
             raise OSError(f"could not encode the reference background of {cam}")
         atomic.write_bytes(session.path / rel, png.tobytes())

@@ -2,8 +2,8 @@
 
 The static room is enough to tell: the reference background stored with the calibration
 (``calibration/reference/<cam>.png``) is registered to the background of a new recording (a
-trial or a new board recording; a high per-pixel temporal quantile drops the moving person or
-board) by robust point-to-plane ICP (open3d, Tukey loss).  The result is the camera's motion
+trial or a new board recording; its per-pixel median, with what stands in front of the
+reference room left out, drops the moving person or board) by robust point-to-plane ICP (open3d, Tukey loss).  The result is the camera's motion
 since calibration; the floor seen now against the floor of the calibration gives its tilt and
 height change independently.  A camera has moved when the rotation or translation exceeds the
 thresholds — half of the 0.5° / 5 mm the check is specified to detect.
@@ -49,16 +49,22 @@ class CameraDrift:
 
 
 def _cloud(bg: BackgroundModel, intrinsics: CameraIntrinsics, stride: int, voxel_m: float) -> o3d.geometry.PointCloud:
-    z = bg.depth_m[::stride, ::stride].astype(np.float64)
+    z = bg.median_m[::stride, ::stride].astype(np.float64)
     sel = z > 0
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cached_rays(intrinsics, stride)[sel] * z[sel, None]))
     return cloud.voxel_down_sample(voxel_m)
 
 
 def background_motion(reference: BackgroundModel, current: BackgroundModel, intrinsics: CameraIntrinsics, *,
-                      stride: int = 2, voxel_m: float = 0.02, max_correspondence_m: float = 0.05) -> tuple[np.ndarray, float]:
+                      stride: int = 2, voxel_m: float = 0.02, max_correspondence_m: float = 0.05,
+                      front_m: float = 0.1) -> tuple[np.ndarray, float]:
     """T_ref_now (4, 4): the current camera pose in the reference camera frame, by registering
-    the current background to the reference one; returns it and the ICP fitness (0..1)."""
+    the current background's median to the reference one; pixels now more than `front_m` in
+    front of the reference are left out.  Returns T_ref_now and the ICP fitness (0..1)."""
+    # What stands in front of the reference room now (a person, the board) is not background.
+    in_front = current.median_m < reference.median_m - front_m
+    current = BackgroundModel(current.depth_m, np.where(in_front, 0.0, current.median_m).astype(np.float32),
+                              current.sigma_m, current.source, current.n_frames)
     target = _cloud(reference, intrinsics, stride, voxel_m)
     source = _cloud(current, intrinsics, stride, voxel_m)
     if len(target.points) < 500 or len(source.points) < 500:
@@ -77,7 +83,8 @@ def background_motion(reference: BackgroundModel, current: BackgroundModel, intr
 
 def camera_drift(camera: str, reference: BackgroundModel, current: BackgroundModel, intrinsics: CameraIntrinsics,
                  T_world_cam: np.ndarray) -> CameraDrift:
-    """Compare one camera's current background with its reference and calibrated floor."""
+    """Compare one camera's current background with its reference (both registered through
+    their medians: the farthest readings are biased by the noise) and its calibrated floor."""
     T, fitness = background_motion(reference, current, intrinsics)
     rot, trans = float(np.degrees(rotation_angle_rad(T))), 1000.0 * float(np.linalg.norm(T[:3, 3]))
     tilt = height = None
@@ -109,11 +116,11 @@ def check_session(session: Session, *, trial_id: str | None = None) -> list[Came
     for cam in session.camera_names:
         intr = session.intrinsics(cam)
         ref_raw = read_depth_png(session.path / refs[cam], intr)
-        reference = BackgroundModel(ref_raw.astype(np.float32) * np.float32(intr.depth_scale_m),
-                                    np.zeros(ref_raw.shape, np.float32), "reference", 1)
+        ref_m = ref_raw.astype(np.float32) * np.float32(intr.depth_scale_m)
+        reference = BackgroundModel(ref_m, ref_m, np.zeros(ref_raw.shape, np.float32), "reference", 1)
         stream: DepthStream = session.trial(trial_id).kinect(cam) if trial_id else session.board(cam)
         stream.validate()
-        current = stream_background(stream, "temporal-quantile")
+        current = stream_background(stream, "temporal-far")
         out.append(camera_drift(cam, reference, current, intr, T_world_cam[cam]))
     return out
 

@@ -11,8 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import threading
+
 import numpy as np
 import open3d as o3d
+
+_O3D_RANDOM = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -51,15 +55,23 @@ def depth_sigma_m(z_m: np.ndarray) -> np.ndarray:
     return 1e-3 * (1.5 - 0.5 * z + 0.3 * z ** 2)
 
 
+def segment_plane(points: np.ndarray, threshold_m: float, *, iterations: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """open3d RANSAC plane of points (N, 3): coefficients (a, b, c, d) of a·x + b·y + c·z + d = 0
+    and the inlier indices (M,).  Seeded, and safe to call from several threads."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    with _O3D_RANDOM:  # open3d's generator is global: seeding and sampling must not interleave across threads
+        o3d.utility.random.seed(seed)
+        coeffs, inliers = cloud.segment_plane(distance_threshold=threshold_m, ransac_n=3, num_iterations=iterations)
+    return np.asarray(coeffs, dtype=np.float64), np.asarray(inliers, dtype=np.int64)
+
+
 def ransac_plane(points: np.ndarray, threshold_m: float, *, iterations: int = 200,
                  max_points: int = 4000, seed: int = 0) -> Plane:
-    """RANSAC plane (open3d `segment_plane`) of points (N, 3); fits a random subset of at most
+    """RANSAC plane of points (N, 3) (`segment_plane`) fitted to a random subset of at most
     `max_points` (a board-sized crop fits in about a millisecond)."""
     rng = np.random.default_rng(seed)
     sample = points if len(points) <= max_points else points[rng.choice(len(points), max_points, replace=False)]
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
-    o3d.utility.random.seed(seed)
-    (a, b, c, d), _ = cloud.segment_plane(distance_threshold=threshold_m, ransac_n=3, num_iterations=iterations)
+    (a, b, c, d), _ = segment_plane(sample, threshold_m, iterations=iterations, seed=seed)
     return oriented(np.array([a, b, c]), -d)
 
 

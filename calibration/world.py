@@ -12,11 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from calibration.background import BackgroundModel
 from calibration.board import cached_rays
-from calibration.planes import Plane, robust_plane
+from calibration.planes import Plane, robust_plane, segment_plane
 from gtcapture.camera import CameraIntrinsics
 from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform, make_transform
@@ -39,10 +38,10 @@ class FloorObservation:
 def detect_floor(background: BackgroundModel, intrinsics: CameraIntrinsics, *, down_cam=(0.0, 1.0, 0.0),
                  max_tilt_deg: float = 45.0, min_height_m: float = 0.3, max_range_m: float = 6.0,
                  stride: int = 2, max_points: int = 20000, seed: int = 0) -> FloorObservation:
-    """The floor in a background model: of up to five RANSAC planes (open3d, peeled off one by
+    """The floor in a background model (its median): of up to five RANSAC planes (open3d, peeled off one by
     one), the lowest whose normal is within `max_tilt_deg` of the camera's nominal down
     direction (optical y for a level camera) and that lies at least `min_height_m` below it."""
-    z = background.depth_m[::stride, ::stride].astype(np.float64)
+    z = background.median_m[::stride, ::stride].astype(np.float64)
     sel = (z > 0) & (z <= max_range_m)
     points = cached_rays(intrinsics, stride)[sel] * z[sel, None]
     rng = np.random.default_rng(seed)
@@ -54,9 +53,7 @@ def detect_floor(background: BackgroundModel, intrinsics: CameraIntrinsics, *, d
     for _ in range(5):
         if len(remaining) < 500:
             break
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
-        o3d.utility.random.seed(seed)
-        (a, b, c, d), idx = cloud.segment_plane(distance_threshold=0.02, ransac_n=3, num_iterations=300)
+        (a, b, c, d), idx = segment_plane(remaining, 0.02, iterations=300, seed=seed)
         n = np.array([a, b, c])
         if n @ down < 0:
             n, d = -n, -d

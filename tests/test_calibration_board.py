@@ -41,17 +41,21 @@ def test_background_model_median_mad_and_unknown_pixels():
     rng = np.random.default_rng(0)
     bg = _wall_background(rng, k=15, noise_m=0.01)  # well above the 1 mm quantisation of the MAD
     assert bg.depth_m[100, 100] == pytest.approx(WALL_M, abs=0.01)
+    np.testing.assert_array_equal(bg.depth_m, bg.median_m)
     assert np.median(bg.sigma_m[bg.depth_m > 0]) == pytest.approx(0.01, rel=0.25)
     assert np.all(bg.depth_m[:5, :5] == 0)
-    # The median ignores a minority of frames with something in front.
-    frames = np.stack([_render(np.array([0, 0, 50.0]), np.eye(3), rng) for _ in range(9)])
-    frames[:4, 200:220, 200:220] = 1500
+    # A recording with something moving in front: the farthest reading is the room, even
+    # behind what stood in front in 8 of 10 frames (the median is not); a pixel without reading
+    # in 3 of 10 frames has no background (what it sees sometimes is in front of nothing).
+    frames = np.stack([_render(np.array([0, 0, 50.0]), np.eye(3), rng) for _ in range(10)])
+    frames[:8, 200:220, 200:220] = 1500
     frames[:3, 300:310, 300:310] = 0
-    bg2 = background_from_frames(frames, INTR, "temporal-median")
-    assert bg2.depth_m[210, 210] == pytest.approx(WALL_M, abs=0.005)
-    assert bg2.depth_m[305, 305] == pytest.approx(WALL_M, abs=0.005)
-    fg = foreground_mask(frames[0].astype(np.float32) / 1000, bg2)
-    assert fg[205:215, 205:215].all() and fg.sum() == 400
+    bg2 = background_from_frames(frames, INTR, "temporal-far", moving=True)
+    assert bg2.depth_m[210, 210] == pytest.approx(WALL_M, abs=0.01)
+    assert bg2.median_m[210, 210] == pytest.approx(1.5)
+    assert bg2.depth_m[305, 305] == 0 and bg2.median_m[305, 305] == pytest.approx(WALL_M, abs=0.005)
+    fg = foreground_mask(frames[5].astype(np.float32) / 1000, bg2)
+    assert fg[200:220, 200:220].all() and fg.sum() == 400 + 100
 
 
 @pytest.mark.parametrize("stride", [1, 2])
