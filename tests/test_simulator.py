@@ -121,3 +121,34 @@ def test_the_posed_body_is_in_view_of_both_cameras(session):
         body = np.isfinite(with_body) & ~(np.abs(with_body - empty) < 1e-6)
         assert body.sum() > 2000  # the person covers thousands of pixels
         assert 1.5 < np.nanmedian(with_body[body]) < 4.0  # at the cameras' working distance
+
+
+def test_trial_depth_renders_the_same_in_parallel_and_inline(session, tmp_path):
+    from tqdm import tqdm
+
+    from gtcapture.body import BodyDimensions
+    from gtcapture.body_surface import BodySurface
+    from gtcapture.camera import CameraIntrinsics
+    from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics
+    from gtcapture.motion import procedural_motion
+    from gtcapture.simulator import _render_trial
+
+    dims = BodyDimensions(1.7)
+    motion = procedural_motion("boxing", dims=dims, seconds=4.0)
+    surface = BodySurface.build(dims)
+    T = read_extrinsics(session.truth_dir / "extrinsics.json")
+    intr: CameraIntrinsics = kinect_intrinsics("v2")
+    cameras = {cam: DepthCamera(intr, T[cam]) for cam in T}
+    clocks = {cam: CameraClock(rate_hz=2.0) for cam in cameras}  # 8 frames per camera
+    out = {}
+    for workers in (1, 2):
+        s = Session.create(tmp_path / f"w{workers}", {cam: intr for cam in cameras})
+        trial = s.create_trial("t")
+        rngs = {cam: np.random.default_rng(i) for i, cam in enumerate(cameras)}
+        truth = _render_trial(trial, cameras, "v2", clocks, motion, surface, rngs, 100.0, workers,
+                              tqdm(disable=True))
+        assert truth["cam0"]["n_frames"] == 8
+        trial.validate()
+        out[workers] = [trial.kinect(cam).read_frame(5) for cam in cameras]
+    assert all(np.array_equal(a, b) for a, b in zip(out[1], out[2]))
+    assert (out[1][0] > 0).mean() > 0.5
