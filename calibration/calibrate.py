@@ -159,7 +159,7 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
     if floors[ref] is None:
         raise CalibrationFailed(f"no floor in {ref}'s view, so no world frame: {cam_qa[ref]['floor_error']}")
     centers_ref = np.stack([p.center_a for p in all_poses])
-    T_world_cam, floor_ref = world_from_floor(T_ref_cam, {c: f for c, f in floors.items() if f is not None},
+    T_world_cam, floor_joint = world_from_floor(T_ref_cam, {c: f for c, f in floors.items() if f is not None},
                                               centers_ref, ref)
     origin_ref = apply_transform(invert_transform(T_world_cam[ref]), np.zeros((1, 3)))[0]
     for cam in cams:
@@ -172,6 +172,7 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
     failures = [f"{name}: {f}" for name, pair in pairs.items() for f in verdict(pair, thresholds)]
     qa = {"passed": not failures, "failures": failures, "reference": ref, "board_size_m": list(board_size_m),
           "stride": stride, "frame_step": frame_step, "cameras": cam_qa, "pairs": pairs,
+          "floor_plane_ref": [*floor_joint.normal.tolist(), floor_joint.offset_m],
           "coverage": coverage(apply_transform(T_world_cam[ref], centers_ref),
                                np.stack([p.plane_a.normal for p in all_poses])),
           "thresholds": thresholds_dict(thresholds),
