@@ -36,6 +36,9 @@ from gtcapture.layout import DepthFrames, DepthStream, Session, extrinsics_to_js
 DEFAULT_BOARD_SIZE_M = (1.2, 0.9)
 MIN_FRAMES = 30  # one second at 30 Hz: fewer cannot hold the board still in several poses
 REFERENCE_DIR = Path("calibration") / "reference"
+# A new calibration is "worse" when its leave-one-out score exceeds the stored one by more than
+# this (a re-run of the same recording differs in the last digits: open3d's RANSAC is threaded).
+WORSE_FACTOR, WORSE_MARGIN_MM = 1.1, 0.01
 
 
 class CalibrationFailed(InputError):
@@ -185,7 +188,8 @@ def write_calibration(session: Session, result: CalibrationResult, *, force: boo
     """Write calibration.json and the reference backgrounds (calibration/reference/<cam>.png).
 
     Refuses (CalibrationFailed) a failed calibration, and (FileExistsError) replacing a passed
-    calibration whose leave-one-out score is better, unless force.
+    calibration whose leave-one-out score is clearly better (WORSE_FACTOR, WORSE_MARGIN_MM),
+    unless force.
     """
     if not result.passed:
         raise CalibrationFailed("calibration failed its quality checks; nothing was written:\n  "
@@ -196,9 +200,10 @@ def write_calibration(session: Session, result: CalibrationResult, *, force: boo
             old_qa = json.loads(path.read_text(encoding="utf-8")).get("qa", {})
         except json.JSONDecodeError:
             old_qa = {}
-        if old_qa.get("passed") and float(old_qa.get("score_mm", np.inf)) < result.qa["score_mm"]:
-            raise FileExistsError(f"{path} holds a better calibration (leave-one-out {old_qa['score_mm']:.2f} mm vs "
-                                  f"{result.qa['score_mm']:.2f} mm now); use --force to replace it (e.g. after a "
+        old_score = float(old_qa.get("score_mm", np.inf))
+        if old_qa.get("passed") and result.qa["score_mm"] > WORSE_FACTOR * old_score + WORSE_MARGIN_MM:
+            raise FileExistsError(f"{path} holds a better calibration (leave-one-out {old_score:.3f} mm vs "
+                                  f"{result.qa['score_mm']:.3f} mm now); use --force to replace it (e.g. after a "
                                   "camera was moved)")
     refs = {}
     for cam, bg in result.backgrounds.items():

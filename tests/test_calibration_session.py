@@ -77,6 +77,8 @@ def test_write_rules_never_lose_a_better_calibration(sim_session, result, tmp_pa
     np.testing.assert_allclose(saved["cam1"], result.T_world_cam["cam1"])
     qa = json.loads(path.read_text())["qa"]
     assert all((session.path / p).is_file() for p in qa["reference_backgrounds"].values())
+    rerun = dataclasses.replace(result, qa={**result.qa, "score_mm": result.qa["score_mm"] * 1.01})
+    write_calibration(session, rerun)  # the same recording again: a last-digit difference is no worse
     before = path.read_bytes()
     worse = dataclasses.replace(result, qa={**result.qa, "score_mm": result.qa["score_mm"] + 1.0})
     with pytest.raises(FileExistsError, match="better calibration"):
