@@ -24,9 +24,9 @@ from gtcapture.frames import apply_transform, invert_transform, rotation_angle_r
 
 @dataclass(frozen=True)
 class QualityThresholds:
-    """Pass/fail limits (stated in the report).  They are a few times what a good recording
-    with Kinect v2 noise gives (bench/bench_calibration.py) and well inside the accuracy the
-    skeleton fit needs: 2 mm at the board is 0.1° over a metre."""
+    """Pass/fail limits (stated in the report).  Good recordings with Kinect v2 noise stay
+    below 0.35 mm and 0.03° per pose and held-out pose (bench/bench_calibration.py), so these
+    flag a broken calibration (a moved camera, a bent board, wrong pairing), not noise."""
 
     max_pose_offset_mm: float = 3.0
     max_pose_angle_deg: float = 0.2
