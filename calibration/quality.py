@@ -24,16 +24,17 @@ from gtcapture.frames import apply_transform, invert_transform, rotation_angle_r
 
 @dataclass(frozen=True)
 class QualityThresholds:
-    """Pass/fail limits (stated in the report).  Good recordings with Kinect v2 noise stay
-    below 0.35 mm and 0.03° per pose and held-out pose (bench/bench_calibration.py), so these
-    flag a broken calibration (a moved camera, a bent board, wrong pairing), not noise."""
+    """Pass/fail limits (stated in the report), at the accuracy the studio needs (2 mm, 0.1°
+    between the cameras, 0.2° for the floor).  Good simulated recordings with Kinect v2 noise
+    stay below 0.35 mm, 0.03° per pose and held-out pose and 0.2 mm, 0.04° between the floors
+    (bench/bench_calibration.py), so the limits leave room for a real sensor's biases."""
 
-    max_pose_offset_mm: float = 3.0
-    max_pose_angle_deg: float = 0.2
-    max_loo_offset_mm: float = 4.0
-    max_loo_angle_deg: float = 0.25
-    max_floor_angle_deg: float = 0.5
-    max_floor_offset_mm: float = 10.0
+    max_pose_offset_mm: float = 2.0
+    max_pose_angle_deg: float = 0.1
+    max_loo_offset_mm: float = 2.0
+    max_loo_angle_deg: float = 0.15
+    max_floor_angle_deg: float = 0.2
+    max_floor_offset_mm: float = 5.0
     min_poses: int = 6
 
 
