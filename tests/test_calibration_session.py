@@ -7,6 +7,8 @@ import dataclasses
 import json
 import shutil
 
+import cv2
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -153,3 +155,21 @@ def test_board_turned_about_one_axis_only_is_refused_with_advice(tmp_path):
             traj.pose_at(t))], traj.duration_s, rng)
     with pytest.raises(DegenerateCalibration, match="one axis only.*forward-back"):
         calibrate_session(session, frame_step=1, pose_gates=PoseSetGates(min_poses=3))
+
+
+def test_a_camera_bumped_during_the_recording_fails_the_quality_gate(sim_session, tmp_path):
+    """cam1's second half is shifted by 3 pixels (≈ 0.5° of pan): no single transform fits all
+    poses, the report says so, and nothing is written."""
+    session = _copy(sim_session, tmp_path)
+    stream = session.board("cam1")
+    frames = stream.frames().frame
+    for i in frames[len(frames) // 2:]:
+        path = stream.frame_path(int(i))
+        cv2.imwrite(str(path), np.roll(stream.read_frame(int(i)), 3, axis=1))
+    bumped = calibrate_session(session, frame_step=1)
+    assert not bumped.passed
+    assert any("pose" in f or "leave-one-out" in f for f in bumped.qa["failures"])
+    assert "FAILED" in bumped.summary
+    with pytest.raises(CalibrationFailed, match="nothing was written"):
+        write_calibration(session, bumped)
+    assert not session.calibration_path.exists()
