@@ -25,8 +25,8 @@ from calibration.background import BackgroundModel, stream_background
 from calibration.board import BoardNotFound, detect_board
 from calibration.extrinsics import PoseSetGates, check_pose_set
 from calibration.poses import StreamDetections, pair_poses
-from calibration.quality import (QualityThresholds, coverage, estimate, floor_agreement, leave_one_out, pose_error,
-                                 summary_text, thresholds_dict, verdict)
+from calibration.quality import (QualityThresholds, coverage, coverage_warnings, estimate, floor_agreement,
+                                 leave_one_out, pose_error, summary_text, thresholds_dict, verdict)
 from calibration.world import detect_floor, world_from_floor
 from gtcapture import atomic
 from gtcapture.errors import InputError
@@ -173,11 +173,12 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
                 pairs[f"{ref}-{cam}"]["floor_agreement"] = floor_agreement(T_ref_cam[cam], floors[ref].plane,
                                                                            floors[cam].plane, origin_ref)
     failures = [f"{name}: {f}" for name, pair in pairs.items() for f in verdict(pair, thresholds)]
-    qa = {"passed": not failures, "failures": failures, "reference": ref, "board_size_m": list(board_size_m),
+    cov = coverage(apply_transform(T_world_cam[ref], centers_ref), np.stack([p.plane_a.normal for p in all_poses]))
+    qa = {"passed": not failures, "failures": failures, "warnings": coverage_warnings(cov, thresholds),
+          "reference": ref, "board_size_m": list(board_size_m),
           "stride": stride, "frame_step": frame_step, "cameras": cam_qa, "pairs": pairs,
           "floor_plane_ref": [*floor_joint.normal.tolist(), floor_joint.offset_m],
-          "coverage": coverage(apply_transform(T_world_cam[ref], centers_ref),
-                               np.stack([p.plane_a.normal for p in all_poses])),
+          "coverage": cov,
           "thresholds": thresholds_dict(thresholds),
           "score_mm": max(p["leave_one_out"]["rms_offset_mm"] for p in pairs.values()),
           "world_frame": "origin on the floor below the mean board centre, +y up, +z towards the cameras"}

@@ -36,6 +36,10 @@ class QualityThresholds:
     max_floor_angle_deg: float = 0.2
     max_floor_offset_mm: float = 5.0
     min_poses: int = 6
+    # Coverage advice (warnings only).
+    min_height_span_m: float = 0.3
+    min_floor_area_m2: float = 0.25
+    advised_tilt_deg: float = 10.0
 
 
 def _angle_deg(n1: np.ndarray, n2: np.ndarray) -> float:
@@ -94,6 +98,22 @@ def coverage(centers_world: np.ndarray, normals_ref: np.ndarray) -> dict:
     return {"x_range_m": [float(lo[0]), float(hi[0])], "height_range_m": [float(lo[1]), float(hi[1])],
             "z_range_m": [float(lo[2]), float(hi[2])], "floor_area_m2": area,
             "tilt_spread_deg": spread.round(2).tolist()}
+
+
+def coverage_warnings(cov: dict, thresholds: QualityThresholds) -> list[str]:
+    """Advice (not failures) when the board poses cover the capture volume poorly."""
+    t, out = thresholds, []
+    height = cov["height_range_m"][1] - cov["height_range_m"][0]
+    if height < t.min_height_span_m:
+        out.append(f"the board centres span only {height:.2f} m in height (advised ≥ {t.min_height_span_m} m): "
+                   "hold it higher and lower too")
+    if cov["floor_area_m2"] < t.min_floor_area_m2:
+        out.append(f"the board centres cover only {cov['floor_area_m2']:.2f} m² of floor (advised ≥ "
+                   f"{t.min_floor_area_m2} m²): use more of the capture volume, nearer and farther, left and right")
+    if min(cov["tilt_spread_deg"]) < t.advised_tilt_deg:
+        out.append(f"the board was tilted by only ±{min(cov['tilt_spread_deg']):.0f}° about one axis (advised "
+                   f"±{t.advised_tilt_deg:.0f}°)")
+    return out
 
 
 def verdict(pair_qa: dict, thresholds: QualityThresholds) -> list[str]:
@@ -156,6 +176,8 @@ def summary_text(qa: dict) -> str:
     lines.append(f"  thresholds: pose ≤ {t['max_pose_offset_mm']} mm / {t['max_pose_angle_deg']}°, leave-one-out ≤ "
                  f"{t['max_loo_offset_mm']} mm / {t['max_loo_angle_deg']}°, floors ≤ {t['max_floor_offset_mm']} mm / "
                  f"{t['max_floor_angle_deg']}°, ≥ {t['min_poses']} poses")
+    for w in qa.get("warnings", []):
+        lines.append(f"  advice: {w}")
     for f in qa["failures"]:
         lines.append(f"  FAIL: {f}")
     return "\n".join(lines)

@@ -11,6 +11,7 @@ from calibration.board import BoardDetection
 from calibration.extrinsics import DegenerateCalibration, check_pose_set, closed_form, normal_spread, refine
 from calibration.planes import Plane, oriented, ransac_plane, robust_plane, weighted_pca_plane
 from calibration.poses import StreamDetections, pair_poses
+from calibration.quality import QualityThresholds, coverage_warnings, verdict
 from gtcapture.frames import apply_transform, invert_transform, make_transform, rotation_angle_rad
 
 
@@ -155,3 +156,20 @@ def test_pairing_uses_only_frames_where_the_board_is_still_in_both_streams():
             t = streams[cam][1][frames]
             assert any(lo <= t.min() and t.max() <= hi for lo, hi in holds), (cam, t.min(), t.max())
         assert np.degrees(np.arccos(pose.plane_a.normal @ pose.plane_b.normal)) < 0.05  # same frame here
+
+
+def test_verdict_and_coverage_advice_name_the_failed_check():
+    t = QualityThresholds()
+    good = {"n_poses": 8, "poses": [{"offset_mm": 0.2, "angle_deg": 0.01}] * 8,
+            "leave_one_out": {"max_offset_mm": 0.3, "max_angle_deg": 0.02},
+            "floor_agreement": {"angle_deg": 0.02, "offset_mm": 0.5}}
+    assert verdict(good, t) == []
+    bad = dict(good, poses=good["poses"][:7] + [{"offset_mm": -2.5, "angle_deg": 0.01}],
+               floor_agreement={"angle_deg": 0.3, "offset_mm": 0.5})
+    fails = verdict(bad, t)
+    assert len(fails) == 2 and "2.50 mm" in fails[0] and "floors disagree by 0.30°" in fails[1]
+    cov = {"height_range_m": [1.0, 1.1], "floor_area_m2": 0.1, "tilt_spread_deg": [20.0, 4.0]}
+    advice = coverage_warnings(cov, t)
+    assert len(advice) == 3 and "higher and lower" in advice[0]
+    assert coverage_warnings({"height_range_m": [0.9, 1.5], "floor_area_m2": 0.5, "tilt_spread_deg": [20.0, 15.0]},
+                             t) == []

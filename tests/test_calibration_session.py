@@ -68,6 +68,7 @@ def test_calibration_matches_truth_and_reports_quality(sim_session, result):
     assert max(abs(p["offset_mm"]) for p in pair["poses"]) < result.qa["thresholds"]["max_pose_offset_mm"]
     assert pair["floor_agreement"]["angle_deg"] < 0.2
     assert result.qa["coverage"]["floor_area_m2"] > 0
+    assert all(f"advice: {w}" in result.summary for w in result.qa["warnings"])
     text = result.summary
     assert "PASSED" in text and "leave-one-out" in text and "thresholds" in text
 
