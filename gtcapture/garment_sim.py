@@ -127,7 +127,8 @@ class DisplacementModel:
     """Garment displacement parameters (module docstring; tuned in docs/simulator.md).
 
     segment_gain : per segment, multiplies every displacement term.
-    play_twist_deg / play_tilt_deg : backlash about the bone / perpendicular to it, at gain 1.
+    play_twist_deg / play_tilt_deg : backlash about the bone / perpendicular to it, at gain 1;
+        each sensor's play is drawn within ×(1 ± play_spread) per axis.
     drift_twist / drift_tilt : OU driving noise, °/√s at drive 1; drift_slide_m: m/√s.
     drift_tau_s : OU relaxation time; drift_smooth_s: time constant smoothing the creep.  drive = drive_rest + min(|ω_segment| / drive_ref_dps, drive_cap) ** drive_exponent
         (+ the coupling term below): sub-linear, so fast punches do not tear the garment apart.
@@ -139,12 +140,13 @@ class DisplacementModel:
     """
 
     segment_gain: dict[str, float] = field(default_factory=lambda: {
-        "Head": 0.1, "MiddleSpine": 0.3, "Hip": 0.3,
+        "Head": 0.1, "MiddleSpine": 0.2, "Hip": 0.25,
         "LShoulder": 1.0, "RShoulder": 1.0, "LForearm": 1.0, "RForearm": 1.0, "LHand": 0.4, "RHand": 0.4,
         "LThigh": 0.4, "RThigh": 0.4, "LShin": 0.4, "RShin": 0.4, "LFoot": 0.15, "RFoot": 0.15,
     })
-    play_twist_deg: float = 24.0
-    play_tilt_deg: float = 16.0
+    play_twist_deg: float = 20.0
+    play_tilt_deg: float = 13.0
+    play_spread: float = 0.5
     drift_twist: float = 8.0
     drift_tilt: float = 3.5
     drift_slide_m: float = 0.004
@@ -254,7 +256,9 @@ def garment_displacement(t_s: np.ndarray, R_world_joint: np.ndarray, garment: Ga
     step_local = np.einsum("kji,nkj->nki", B, step_rv)  # in (u, a, b)
 
     # 1. fabric lag: backlash in the local basis, a box of half-widths (twist, tilt, tilt)
-    play = np.outer(gain, [model.play_twist_deg, model.play_tilt_deg, model.play_tilt_deg]) * _DEG
+    # each sensor's play differs (how tight the fabric sits there), so neighbours do not lag alike
+    play = (np.outer(gain, [model.play_twist_deg, model.play_tilt_deg, model.play_tilt_deg]) * _DEG
+            * rng.uniform(1.0 - model.play_spread, 1.0 + model.play_spread, (n_imu, 3)))
     lag = np.zeros((n, n_imu, 3))
     e = np.zeros((n_imu, 3))
     for i in range(1, n):  # sequential by nature (hysteresis); vectorised over sensors
