@@ -1,7 +1,10 @@
 """Board detection and background models on analytically rendered depth frames (a rectangle
-in front of a wall, pinhole ray–plane intersection; no simulator)."""
+in front of a wall, pinhole ray–plane intersection; no simulator), and the floor detector on
+real Kinect-class frames from ../shared/data."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from calibration.background import background_from_frames, foreground_mask
 from calibration.board import BoardNotFound, detect_board
+from calibration.world import FloorNotFound, detect_floor
 from gtcapture.camera import CameraIntrinsics
 
 INTR = CameraIntrinsics(512, 424, 365.0, 365.0, 255.5, 211.5)
@@ -91,3 +95,28 @@ def test_rejects_partial_occluded_and_missing_boards():
         detect_board(_render(np.array([0.0, 0.0, 2.5]), R, rng, size=(1.6, 1.1)), INTR, bg, BOARD, stride=2)
     with pytest.raises(BoardNotFound, match="nothing in front"):
         detect_board(_render(np.array([0, 0, 50.0]), np.eye(3), rng), INTR, bg, BOARD, stride=2)
+
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def test_floor_of_a_real_kinect_recording():
+    """PCL's grabber frames (a laptop and a box on a floor, Kinect-class sensor, camera pitched
+    about 45° down): the floor is the dominant, lowest plane with Kinect-sized residuals."""
+    from gtcapture.depth_formats import read_depth
+
+    files = sorted((SHARED / "depth" / "pcl" / "grabber_sequences" / "tiff").glob("*_depth.tiff"))
+    if not files:
+        pytest.skip(f"real depth frames not found under {SHARED} (../shared/data is not part of the repository)")
+    frames = [read_depth(f) for f in files]
+    intr = frames[0].intrinsics
+    bg = background_from_frames(np.stack([f.depth_mm for f in frames]), intr, "empty-room")
+    floor = detect_floor(bg, intr, down_cam=(0.0, 1.0, 1.0))
+    n_valid = int((bg.median_m[::2, ::2] > 0).sum())
+    assert len(floor.points_cam) > 0.1 * n_valid
+    assert floor.rms_m < 0.005
+    angle_to_axis = np.degrees(np.arccos(floor.plane.normal[2]))
+    assert 30.0 < angle_to_axis < 60.0
+    # The other planes in view (box, laptop) are nearer to the camera than the floor.
+    with pytest.raises(FloorNotFound):
+        detect_floor(bg, intr, down_cam=(0.0, 1.0, 1.0), min_height_m=floor.plane.offset_m + 0.05)
