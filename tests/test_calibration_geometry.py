@@ -173,3 +173,42 @@ def test_verdict_and_coverage_advice_name_the_failed_check():
     assert len(advice) == 3 and "higher and lower" in advice[0]
     assert coverage_warnings({"height_range_m": [0.9, 1.5], "floor_area_m2": 0.5, "tilt_spread_deg": [20.0, 15.0]},
                              t) == []
+
+
+def test_refine_agrees_with_scipy_least_squares_on_the_same_objective():
+    """The block Gauss–Newton of `refine` against scipy's least_squares (dense, Huber) on the
+    same residuals: weighted point-to-plane distances of both cameras' points to each pose's
+    plane, planes parameterised by (normal, offset) in frame a."""
+    from scipy.optimize import least_squares
+
+    from calibration.planes import depth_sigma_m
+
+    rng = np.random.default_rng(7)
+    T = _random_transform(rng)
+    s = _poses(rng, T, k=5, noise_m=0.003)
+    pa = [p[:150] for p in s["pa"]]
+    pb = [p[:150] for p in s["pb"]]
+    pb[0][:10] += 0.05  # a few outliers for the Huber loss to matter
+    huber = 0.003
+    T_start = make_transform(Rotation.from_rotvec([0.004, -0.003, 0.002]).as_matrix() @ T[:3, :3], T[:3, 3] + 0.01)
+    ours = refine(T_start, pa, pb, s["planes_a"], huber_m=huber, max_points=1000)
+
+    w_ref = depth_sigma_m(2.0)
+
+    def residuals(x):
+        R = Rotation.from_rotvec(x[:3]).as_matrix() @ T_start[:3, :3]
+        t = T_start[:3, 3] + x[3:6]
+        out = []
+        for i in range(len(pa)):
+            n = x[6 + 4 * i: 9 + 4 * i]
+            n = n / np.linalg.norm(n)
+            d = x[9 + 4 * i]
+            out.append((pa[i] @ n - d) * w_ref / depth_sigma_m(pa[i][:, 2]))
+            out.append(((pb[i] @ R.T + t) @ n - d) * w_ref / depth_sigma_m(pb[i][:, 2]))
+        return np.concatenate(out)
+
+    x0 = np.concatenate([np.zeros(6)] + [np.r_[p.normal, p.offset_m] for p in s["planes_a"]])
+    ref = least_squares(residuals, x0, loss="huber", f_scale=huber, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    T_ref = make_transform(Rotation.from_rotvec(ref.x[:3]).as_matrix() @ T_start[:3, :3], T_start[:3, 3] + ref.x[3:6])
+    rot, trans = _errors(ours.T_a_b, T_ref)
+    assert rot < 1e-4 and trans < 1e-6
