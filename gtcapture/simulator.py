@@ -216,6 +216,8 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
     if config.depth:
         rng_board = np.random.default_rng(s_board)
         bar.set_description("board")
+        bar.total = len(cameras) * int(30.0 * config.board_poses * 2.0)  # ≈ 1 s hold + 1 s move per pose
+        bar.refresh()
         t0 = time.perf_counter()
         board = simulate_board_recording(session, cameras, rng_board, n_poses=config.board_poses,
                                          clocks=clocks_at(timeline_s), host_offset_s=host_offset0_s + timeline_s,
