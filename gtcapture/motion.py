@@ -446,26 +446,55 @@ def _cut(tl: _Timeline, seconds: float) -> None:
         tl.hold(seconds - tl.t[-1])
 
 
+BVH_LEAD_IN_S = 1.5  # min-jerk blend from the held T-pose into the file's first frame
+
+
 def bvh_motion(path: str | Path, *, dims: BodyDimensions | None = None, seconds: float | None = None,
-               speed: float = 1.0) -> SplineMotion:
+               speed: float = 1.0, calibration_pose: bool = True) -> SplineMotion:
     """A BVH file retargeted onto the body model (gtcapture.retarget) and splined in time.
 
     speed : plays the file `speed` times faster; seconds : keeps the first `seconds` of the result.
-    The file's own start pose and heading are kept (it need not begin with a T-pose facing +z)."""
+    calibration_pose : as in the studio, the subject first holds the T-pose facing north for
+    TPOSE_HOLD_S, then blends (min-jerk, BVH_LEAD_IN_S) into the file's first frame; the file's
+    motion is turned about the vertical so that it starts facing north (+z) too.  False keeps
+    the file as it is (start pose and heading).
+    """
     if not 0.2 <= speed <= 3.0:
         raise InputError(f"speed factor must be within 0.2–3, got {speed}")
     from gtcapture.bvh import read_bvh
     from gtcapture.retarget import retarget_to_body
 
     res = retarget_to_body(read_bvh(path), dims=dims)
-    n = len(res.root_position_m)
-    t = np.arange(n) * res.frame_time_s / speed
+    dt = res.frame_time_s / speed
+    root, R = res.root_position_m, res.R_local
+    if calibration_pose:
+        root, R = _with_calibration_pose(root, R, res.dims, round(TPOSE_HOLD_S / dt), round(BVH_LEAD_IN_S / dt))
+    t = np.arange(len(root)) * dt
     if seconds is not None:
         keep = t <= seconds + 1e-9
-        t, root, R = t[keep], res.root_position_m[keep], res.R_local[keep]
-    else:
-        root, R = res.root_position_m, res.R_local
+        t, root, R = t[keep], root[keep], R[keep]
     return SplineMotion(Path(path).stem, res.dims, t, root, R)
+
+
+def _with_calibration_pose(root_m: np.ndarray, R_local: np.ndarray, dims: BodyDimensions, n_hold: int,
+                           n_blend: int) -> tuple[np.ndarray, np.ndarray]:
+    """Turn the motion (F frames) to face +z at its start and prepend n_hold T-pose frames and
+    n_blend min-jerk frames into its first frame.  Returns root (F', 3) m, R_local (F', J, 3, 3)."""
+    root_rot = Rotation.from_matrix(R_local[:, 0])
+    forward = root_rot[0].apply([0.0, 0.0, 1.0])
+    heading = Rotation.from_euler("y", -np.arctan2(forward[0], forward[2]))  # yaw that brings forward to +z
+    pivot = root_m[0] * [1.0, 0.0, 1.0]
+    root_m = heading.apply(root_m - pivot) + pivot
+    R_local = R_local.copy()
+    R_local[:, 0] = (heading * root_rot).as_matrix()
+    tpose_root = np.array([root_m[0, 0], tpose_offsets(dims)[0][0, 1], root_m[0, 2]])
+    s = min_jerk(np.arange(1, n_blend + 1) / (n_blend + 1))
+    rotvec0 = Rotation.from_matrix(R_local[0]).as_rotvec()  # (J, 3): geodesic from the T-pose
+    blend_R = Rotation.from_rotvec((s[:, None, None] * rotvec0[None]).reshape(-1, 3)).as_matrix()
+    blend_root = tpose_root + s[:, None] * (root_m[0] - tpose_root)
+    hold_R = np.broadcast_to(np.eye(3), (n_hold, _J, 3, 3))
+    return (np.concatenate([np.repeat(tpose_root[None], n_hold, axis=0), blend_root, root_m]),
+            np.concatenate([hold_R, blend_R.reshape(n_blend, _J, 3, 3), R_local]))
 
 
 def body_pose_world(dims: BodyDimensions, root_position_m: np.ndarray, R_local: np.ndarray

@@ -129,12 +129,23 @@ def test_bvh_motion_from_a_real_file():
     path = DATA / "bvh" / "cmu" / "131_01.bvh"
     if not path.is_file():
         pytest.skip(f"shared data absent: {path}")
-    from gtcapture.motion import bvh_motion
+    from gtcapture.motion import BVH_LEAD_IN_S, TPOSE_HOLD_S, bvh_motion
 
-    m = bvh_motion(path, dims=DIMS, seconds=4.0)
-    assert m.duration_s == pytest.approx(4.0, abs=0.02)
-    root, R = m.pose(np.linspace(0.0, m.duration_s, 200))
+    raw = bvh_motion(path, dims=DIMS, seconds=4.0, calibration_pose=False)
+    assert raw.duration_s == pytest.approx(4.0, abs=0.02)
+    root, R = raw.pose(np.linspace(0.0, raw.duration_s, 200))
     assert root.shape == (200, 3) and R.shape == (200, len(JOINT_NAMES), 3, 3)
     assert np.all(np.isfinite(root)) and 0.5 < root[:, 1].mean() < 1.3
-    fast = bvh_motion(path, dims=DIMS, seconds=2.0, speed=2.0)
-    assert np.allclose(fast.pose(np.array([1.0]))[1], m.pose(np.array([2.0]))[1], atol=1e-6)
+    fast = bvh_motion(path, dims=DIMS, seconds=2.0, speed=2.0, calibration_pose=False)
+    assert np.allclose(fast.pose(np.array([1.0]))[1], raw.pose(np.array([2.0]))[1], atol=1e-6)
+
+    m = bvh_motion(path, dims=DIMS)  # the studio's start: a held T-pose facing north, then the file
+    _, R_hold = m.pose(np.linspace(0.1, TPOSE_HOLD_S - 0.1, 20))
+    np.testing.assert_allclose(R_hold, np.broadcast_to(np.eye(3), R_hold.shape), atol=1e-6)
+    start = TPOSE_HOLD_S + BVH_LEAD_IN_S + 0.05
+    _, R_start = m.pose(np.array([start]))
+    forward = R_start[0, 0] @ [0.0, 0.0, 1.0]
+    assert np.degrees(np.arctan2(forward[0], forward[2])) == pytest.approx(0.0, abs=3.0)
+    # after the lead-in, the file's joints move as in the file (non-root joints are heading-free)
+    _, R_file = raw.pose(np.array([0.05]))
+    np.testing.assert_allclose(R_start[0, 1:], R_file[0, 1:], atol=2e-3)
