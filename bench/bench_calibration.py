@@ -4,7 +4,8 @@ For each seed: a new camera placement (place_cameras), a board recording of abou
 (15 poses, 1 s still, 1 s moving; the holder's hands and body in view), empty-room frames on
 even seeds only (odd seeds use the recording's own temporal median); then
 - accuracy of T_cam0_cam1 (rotation deg, translation mm) and of the floor (angle deg,
-  camera height mm) against truth/extrinsics.json;
+  camera height mm) against truth/extrinsics.json, and how far the calibrated world frame is
+  from the simulator's (the same convention: calibration.world);
 - runtime of `calibrate_session`, beside two references measured in the same run: the
   recording's duration and one open3d point-to-plane ICP of 20k against 20k points;
 - the camera-moved check on trials of empty-room frames: cam1 untouched, rotated 0.5°, moved
@@ -76,6 +77,9 @@ def run_seed(seed: int, n_poses: int, root: Path) -> dict:
     T = result.T_world_cam
     d = invert_transform(invert_transform(T_true["cam0"]) @ T_true["cam1"]) @ (invert_transform(T["cam0"]) @ T["cam1"])
     floors = [floor_errors(T[c], T_true[c]) for c in ("cam0", "cam1")]
+    # The world's heading and in-floor origin are conventions (calibration.world); place_cameras
+    # follows the same one, so the two worlds should coincide up to calibration error.
+    T_truth_world = T_true["cam0"] @ invert_transform(T["cam0"])
 
     drift = {}
     axis = rng.normal(size=3)
@@ -106,6 +110,8 @@ def run_seed(seed: int, n_poses: int, root: Path) -> dict:
             "translation_error_mm": 1000.0 * float(np.linalg.norm(d[:3, 3])),
             "floor_angle_error_deg": max(f[0] for f in floors),
             "floor_height_error_mm": max(abs(f[1]) for f in floors),
+            "world_vs_simulator_deg": float(np.degrees(rotation_angle_rad(T_truth_world))),
+            "world_vs_simulator_mm": 1000.0 * float(np.linalg.norm(T_truth_world[:3, 3])),
             "loo_max_offset_mm": result.qa["pairs"]["cam0-cam1"]["leave_one_out"]["max_offset_mm"],
             "runtime_s": runtime_s, "recording_s": truth["duration_s"],
             "frames_per_camera": result.qa["cameras"]["cam0"]["frames"],
@@ -127,6 +133,8 @@ def main() -> None:
         "max_translation_error_mm": max(r["translation_error_mm"] for r in runs),
         "max_floor_angle_error_deg": max(r["floor_angle_error_deg"] for r in runs),
         "max_floor_height_error_mm": max(r["floor_height_error_mm"] for r in runs),
+        "max_world_vs_simulator_deg": max(r["world_vs_simulator_deg"] for r in runs),
+        "max_world_vs_simulator_mm": max(r["world_vs_simulator_mm"] for r in runs),
         "max_runtime_s": max(r["runtime_s"] for r in runs),
         "runtime_over_recording": max(r["runtime_s"] / r["recording_s"] for r in runs),
         "runtime_over_icp_20k": max(r["runtime_s"] / r["icp_20k_reference_s"] for r in runs),

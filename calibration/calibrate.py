@@ -181,7 +181,8 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
           "coverage": cov,
           "thresholds": thresholds_dict(thresholds),
           "score_mm": max(p["leave_one_out"]["rms_offset_mm"] for p in pairs.values()),
-          "world_frame": "origin on the floor below the mean board centre, +y up, +z towards the cameras"}
+          "world_frame": "origin on the floor below the point the cameras look at, +y up, +z the horizontal "
+                         "bisector of the directions to the cameras"}
     return CalibrationResult(T_world_cam, qa, backgrounds)
 
 

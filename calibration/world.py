@@ -1,10 +1,13 @@
 """The floor seen by each camera, and the studio (world) frame built on it.
 
 World frame (docs/conventions.md): origin on the floor, +y up.  The floor fixes y and two
-rotation angles; the remaining heading and in-floor origin are a convention, chosen so that a
-user can find it in the room: the origin is the foot of the mean board centre (the middle of
-the volume the board swept) and +z points horizontally from there towards the cameras (the
-subject faces the cameras at the T-pose and faces +z in BVH).
+rotation angles; the heading and the in-floor origin are a convention, chosen so that a user can
+find them in the room (and so that they coincide with `gtcapture.kinect_sim.place_cameras`,
+whose cameras all look at one target above the origin from the +z side):
+- the origin is the foot of the point closest to every camera's optical axis (where the
+  cameras look), or of the mean board centre when the axes are nearly parallel;
+- +z is the horizontal bisector of the directions from there to the cameras (the subject faces
+  the cameras at the T-pose, and faces +z in BVH).
 """
 
 from __future__ import annotations
@@ -83,15 +86,35 @@ def world_from_floor(T_ref_cam: dict[str, np.ndarray], floors: dict[str, FloorOb
     pts = np.concatenate([apply_transform(T_ref_cam[cam], f.points_cam) for cam, f in floors.items()])
     plane, _ = robust_plane(pts, floors[reference].plane)
     up = -plane.normal
-    origin = board_centers_ref.mean(axis=0)
+    centres = np.stack([T[:3, 3] for T in T_ref_cam.values()])
+    look_at = _closest_to_axes(centres, np.stack([T[:3, 2] for T in T_ref_cam.values()]))
+    origin = board_centers_ref.mean(axis=0) if look_at is None else look_at
     origin = origin - plane.distance_m(origin[None])[0] * plane.normal
-    cams_mean = np.mean([T[:3, 3] for T in T_ref_cam.values()], axis=0)
-    towards = cams_mean - origin
-    towards -= (towards @ up) * up
-    if np.linalg.norm(towards) < 0.1:
-        raise InputError("the cameras stand above the board poses' centre; cannot choose the world heading")
-    z_axis = towards / np.linalg.norm(towards)
+    towards = centres - origin
+    towards -= np.outer(towards @ up, up)
+    norms = np.linalg.norm(towards, axis=1)
+    if np.any(norms < 0.1):
+        raise InputError("a camera stands right above the world origin; cannot choose the world heading")
+    z_axis = (towards / norms[:, None]).sum(axis=0)
+    if np.linalg.norm(z_axis) < 1e-3:
+        raise InputError("the cameras face each other from opposite sides; cannot choose the world heading")
+    z_axis /= np.linalg.norm(z_axis)
     x_axis = np.cross(up, z_axis)
     T_ref_world = make_transform(np.column_stack([x_axis, up, z_axis]), origin)
     T_world_ref = invert_transform(T_ref_world)
     return {cam: T_world_ref @ T for cam, T in T_ref_cam.items()}, plane
+
+
+def _closest_to_axes(centres: np.ndarray, axes: np.ndarray, *, min_angle_deg: float = 10.0) -> np.ndarray | None:
+    """Least-squares point (3,) closest to the lines centre_i + s·axis_i (unit axes, (N, 3)),
+    or None when the axes are within min_angle_deg of parallel (the point is ill-defined)."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c, z in zip(centres, axes):
+        P = np.eye(3) - np.outer(z, z)
+        A += P
+        b += P @ c
+    # With two axes at angle θ the smallest eigenvalue of A is 1 − cos θ.
+    if np.linalg.eigvalsh(A)[0] < 1.0 - np.cos(np.deg2rad(min_angle_deg)):
+        return None
+    return np.linalg.solve(A, b)
