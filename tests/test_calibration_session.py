@@ -61,6 +61,11 @@ def test_calibration_matches_truth_and_reports_quality(sim_session, result):
     for cam in ("cam0", "cam1"):
         assert np.degrees(np.arccos(np.clip(T[cam][1, :3] @ truth[cam][1, :3], -1, 1))) < 0.2
         assert abs(T[cam][1, 3] - truth[cam][1, 3]) < 0.003
+    # The world convention (origin below where the cameras look, +z bisecting them) is the one
+    # place_cameras uses: the calibrated world is the simulator's.
+    T_truth_world = truth["cam0"] @ invert_transform(T["cam0"])
+    assert np.degrees(rotation_angle_rad(T_truth_world)) < 0.1
+    assert np.linalg.norm(T_truth_world[:3, 3]) < 0.005
     assert result.passed, result.summary
     pair = result.qa["pairs"]["cam0-cam1"]
     assert pair["n_poses"] >= 6
