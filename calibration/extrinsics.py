@@ -84,6 +84,10 @@ def check_pose_set(normals_a: np.ndarray, gates: PoseSetGates = PoseSetGates(), 
 def closed_form(planes_a: list[Plane], planes_b: list[Plane], centers_a: np.ndarray, centers_b: np.ndarray, *,
                 offset_sigma_m: float = 0.001, center_sigma_m: float = 0.03) -> np.ndarray:
     """T_a_b (4, 4) from K ≥ 3 plane correspondences and outline centres (K, 3) in each frame."""
+    if len(planes_a) < 3 or len(planes_b) != len(planes_a) or len(centers_a) != len(planes_a) \
+            or len(centers_b) != len(planes_a):
+        raise InputError(f"need ≥ 3 matching plane and centre correspondences, got {len(planes_a)} planes in a, "
+                         f"{len(planes_b)} in b, {len(centers_a)} and {len(centers_b)} centres")
     normals_a = np.stack([p.normal for p in planes_a])
     normals_b = np.stack([p.normal for p in planes_b])
     rotation, _ = Rotation.align_vectors(normals_a, normals_b)

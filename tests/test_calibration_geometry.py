@@ -12,6 +12,7 @@ from calibration.extrinsics import DegenerateCalibration, check_pose_set, closed
 from calibration.planes import Plane, oriented, ransac_plane, robust_plane, weighted_pca_plane
 from calibration.poses import StreamDetections, pair_poses
 from calibration.quality import QualityThresholds, coverage_warnings, verdict
+from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform, make_transform, rotation_angle_rad
 
 
@@ -90,6 +91,8 @@ def test_closed_form_is_exact_on_noise_free_planes():
         T_est = closed_form(s["planes_a"], s["planes_b"], s["ca"], s["cb"])
         rot, trans = _errors(T_est, T)
         assert rot < 1e-5 and trans < 1e-9
+    with pytest.raises(InputError, match="≥ 3"):
+        closed_form(s["planes_a"][:2], s["planes_b"][:2], s["ca"][:2], s["cb"][:2])
 
 
 def test_refine_improves_a_perturbed_start_on_noisy_points():
