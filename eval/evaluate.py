@@ -14,6 +14,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from eval.alignment import estimate_lag_s, resample_rotations
+from fusion.displacement import displacement_summary, quantify_displacement
+from fusion.garment import Garment
 from eval.metrics import mean_joint_speed_dps
 from eval.report import TrialErrors
 from gtcapture.body import PAPER_JOINTS, paper_joint_rotations
@@ -82,3 +84,18 @@ def estimate_skeleton(gt: GroundTruth, q_est_on_gt: np.ndarray, unit_m: float = 
     positions = positions * unit_m
     positions[~ok] = np.nan
     return positions
+
+
+def sensor_displacement(gt: GroundTruth, lag_s: float, t_imu_s: np.ndarray, q_earth_imu: np.ndarray,
+                        q_seg_imu_calib: np.ndarray, garment: Garment, *, rate_hz: float = 30.0) -> dict:
+    """The paper's Fig. 11: every sensor's displacement from its T-pose mounting over the trial.
+
+    Ground-truth joint angles (shifted by the estimated lag) are plugged into Eqs. (3)–(4) with
+    the hat as anchor.  t_imu_s (N,), q_earth_imu (N, I, 4) xyzw filter output, q_seg_imu_calib
+    (I, 4) the T-pose calibration; evaluated at ≈ rate_hz.  Returns displacement_summary's dict.
+    """
+    step = max(1, int(round(1.0 / (np.median(np.diff(t_imu_s)) * rate_hz))))
+    t = t_imu_s[::step]
+    q_gt = resample_rotations(gt.t_s, gt.q_joints, t - lag_s)
+    q_seg_imu = quantify_displacement(q_earth_imu[::step], q_gt, q_seg_imu_calib, garment)
+    return displacement_summary(q_seg_imu, q_seg_imu_calib, garment)

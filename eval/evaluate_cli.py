@@ -2,7 +2,7 @@
 
 Reads TRIAL/wearable/joint_angles.csv (from `gtcapture fuse`) and the ground-truth motion, and
 writes TRIAL/eval/ (per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv,
-figures, report.md) and TRIAL/trial.rrd.  Given a session, it evaluates every trial that has
+displacement.csv from TRIAL/wearable/orientations.npz, figures, report.md) and TRIAL/trial.rrd.  Given a session, it evaluates every trial that has
 joint angles and writes SESSION/eval/table_iii.csv (mean error per motion type and joint).
 
 Ground truth: the skeleton fitter that turns the fused Kinect clouds into gt/skeleton.bvh is
@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.evaluate import GroundTruth, compare, estimate_skeleton
+from eval.evaluate import GroundTruth, compare, estimate_skeleton, sensor_displacement
 from eval.report import JOINT_LABELS, TrialErrors, write_motion_table, write_trial_report
 from eval.rerun_log import write_trial_recording
+from fusion.garment import load_garment
 from gtcapture import layout
 from gtcapture.body import PAPER_JOINTS
 from gtcapture.bvh import read_bvh
@@ -86,8 +87,14 @@ def evaluate_trial(trial: layout.Trial, *, rrd: bool = True) -> TrialErrors:
     gt, source = ground_truth(trial)
     t_est, q_est = read_joint_angles_csv(trial.wearable_dir / "joint_angles.csv")
     err = compare(gt, t_est, q_est, motion=str(trial.meta.get("motion", "")))
+    displacement = None
+    orientations = trial.wearable_dir / "orientations.npz"
+    if orientations.is_file():
+        with np.load(orientations) as z:
+            displacement = sensor_displacement(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"],
+                                               load_garment())
     write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
-                       notes=[source])
+                       notes=[source], displacement=displacement)
     if rrd:
         _write_recording(trial, gt, err)
     return err

@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 from eval.metrics import (EULER_ORDER, angle_norm_profile_deg, error_correlation, error_vs_speed,  # noqa: E402
                           joint_errors, joint_speed_dps, summary_by_joint)
 from gtcapture import atomic  # noqa: E402
-from gtcapture.body import PAPER_JOINTS  # noqa: E402
+from gtcapture.body import PAPER_JOINTS, SEGMENT_LABELS  # noqa: E402
 
 JOINT_LABELS = tuple(j.name for j in PAPER_JOINTS)
 
@@ -117,8 +117,10 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: list[str] = ()) -> Path:
-    """Write per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv, figures and report.md."""
+def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: list[str] = (),
+                       displacement: dict | None = None) -> Path:
+    """Write per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv, figures and report.md;
+    with `displacement` (eval.evaluate.sensor_displacement) also displacement.csv/png."""
     out_dir = Path(out_dir)
     rows = per_joint_rows(err)
     atomic.write_text(out_dir / "per_joint.csv", _csv(PER_JOINT_HEADER, rows))
@@ -133,6 +135,8 @@ def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: li
         ["t_s", "gt_mean_angle_deg", "est_mean_angle_deg"],
         zip(err.t_s, angle_norm_profile_deg(err.q_gt), angle_norm_profile_deg(err.q_est))))
     figures = _figures(err, out_dir)
+    if displacement is not None:
+        figures += write_displacement(displacement, out_dir)
     lines = [f"# {title}", "", *notes, "",
              f"Time alignment: the estimate lags the ground truth by {err.lag_s * 1000:.1f} ms "
              f"(speed-profile correlation {err.lag_corr:.3f}); errors are on {len(err.t_s)} ground-truth frames.", "",
@@ -142,6 +146,29 @@ def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: li
     lines += [f"| {r[0]} | {r[1]:.1f} | {r[2]:.1f} | {r[3]:.1f} | {r[4]:.1f} | {r[5]:.1f} | {r[6]:.1f} |" for r in rows]
     lines += ["", *[f"![{f}]({f})" for f in figures], ""]
     return atomic.write_text(out_dir / "report.md", "\n".join(lines))
+
+
+def write_displacement(summary: dict, out_dir: Path) -> list[str]:
+    """displacement.csv (per segment: Euler mean and std of the displacement, geodesic mean and max,
+    degrees) and displacement.png, as the paper's Fig. 11.  Returns the figure's file name."""
+    order = summary["euler_order"]
+    segs = summary["segments"]
+    header = ["segment", *[f"{a.lower()}_mean_deg({order})" for a in order], *[f"{a.lower()}_std_deg" for a in order],
+              "geodesic_mean_deg", "geodesic_max_deg", "imus"]
+    rows = [[SEGMENT_LABELS[name], *v["euler_mean_deg"], *v["euler_std_deg"], v["geodesic_mean_deg"],
+             v["geodesic_max_deg"], " ".join(map(str, v["imus"]))] for name, v in segs.items()]
+    atomic.write_text(Path(out_dir) / "displacement.csv", _csv(header, rows))
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    x = np.arange(len(segs))
+    for k, axis in enumerate(order):
+        ax.bar(x + (k - 1) * 0.27, [v["euler_mean_deg"][k] for v in segs.values()], 0.27,
+               yerr=[v["euler_std_deg"][k] for v in segs.values()], capsize=2, label=f"{axis} ({order})")
+    ax.set_xticks(x, [SEGMENT_LABELS[n] for n in segs], rotation=40, ha="right")
+    ax.set_ylabel("displacement (deg)")
+    ax.set_title("Sensor displacement from the T-pose mounting (cf. paper Fig. 11)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return [_save(fig, Path(out_dir) / "displacement.png")]
 
 
 def motion_table(trials: list[TrialErrors]) -> tuple[list[str], np.ndarray]:

@@ -38,5 +38,10 @@ def test_simulated_trial_end_to_end(tmp_path, capsys):
     assert max(mean[j] for j in ("Left shin", "Right shin", "Left thigh", "Right thigh")) < 15.0
     assert max(mean["Left forearm"], mean["Right forearm"]) > min(mean["Left shin"], mean["Right shin"])
     assert "lag" in (trial / "eval" / "report.md").read_text()
+    # Fig. 11: the forearm sleeves slip more than the jacket's torso
+    disp = {r.split(",")[0]: float(r.split(",")[7]) for r in
+            (trial / "eval" / "displacement.csv").read_text().splitlines()[1:]}
+    assert disp["Head"] == 0.0  # the anchor
+    assert min(disp["Left forearm"], disp["Right forearm"]) > disp["Torso"]
     assert main(["evaluate", str(out), "--no-rrd"]) == 0
     assert (out / "eval" / "table_iii.csv").read_text().startswith("motion,Middle spine")
