@@ -29,6 +29,8 @@ def estimate_lag_s(t_ref_s: np.ndarray, x_ref: np.ndarray, t_est_s: np.ndarray, 
 
     def interp(t, x):
         ok = np.isfinite(x)
+        if ok.sum() < 2:
+            raise InputError("a system has fewer than 2 valid samples in the overlap; nothing to align")
         return np.interp(grid, t[ok], x[ok])
 
     a, b = interp(t_ref_s, x_ref), interp(t_est_s, x_est)

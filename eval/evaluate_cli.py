@@ -55,9 +55,15 @@ def read_joint_angles_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
         q_cols = [[columns[f"{j.child}_q{c}"] for c in "xyzw"] for j in PAPER_JOINTS]
     except KeyError as e:
         raise FormatError(f"missing column {e.args[0]}", source=str(path), line=1) from None
-    table = np.genfromtxt(path, delimiter=",", skip_header=1, filling_values=np.nan)
+    try:
+        table = np.genfromtxt(path, delimiter=",", skip_header=1, filling_values=np.nan)
+    except ValueError as e:
+        raise FormatError(f"rows do not match the header ({e})", source=str(path)) from None
     table = table.reshape(-1, len(header))
-    return table[:, 0], table[:, np.array(q_cols)]
+    t_s = table[:, 0]
+    if len(t_s) < 2 or not np.all(np.isfinite(t_s)) or np.any(np.diff(t_s) <= 0):
+        raise FormatError("t_s must be ≥ 2 finite, strictly increasing times", source=str(path))
+    return t_s, table[:, np.array(q_cols)]
 
 
 def ground_truth(trial: layout.Trial) -> tuple[GroundTruth, str]:

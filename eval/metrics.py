@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from gtcapture.errors import InputError
+
 EULER_ORDER = "ZXY"  # intrinsic, as the body model's BVH channels
 # Fig. 9 bins in deg/s; the paper's first bin is 0–72 dps.
 SPEED_BINS_DPS = (0.0, 72.0, 144.0, 216.0, 288.0, 360.0, np.inf)
@@ -67,6 +69,8 @@ def joint_speed_dps(t_s: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     """(N, K) angular speed of each joint rotation, deg/s (central differences on the rotation
     group); NaN next to missing samples."""
     n, k, _ = q_xyzw.shape
+    if n < 2:
+        raise InputError(f"need at least 2 samples for a speed, got {n}")
     r0, ok0 = _rotations(q_xyzw[:-1])
     r1, ok1 = _rotations(q_xyzw[1:])
     step = np.where(ok0 & ok1, np.degrees((r0.inv() * r1).magnitude()), np.nan).reshape(n - 1, k)
@@ -98,6 +102,15 @@ def error_vs_speed(err_deg: np.ndarray, speed_dps: np.ndarray, bins_dps=SPEED_BI
 
 
 def error_correlation(err_deg: np.ndarray) -> np.ndarray:
-    """(N, K) error time series → (K, K) Pearson correlation over the samples valid for all joints."""
-    ok = np.all(np.isfinite(err_deg), axis=1)
-    return np.corrcoef(err_deg[ok].T)
+    """(N, K) error time series → (K, K) Pearson correlation, each pair over the samples where both
+    are valid (a joint that is never valid gets NaN, not the whole matrix)."""
+    k = err_deg.shape[1]
+    out = np.full((k, k), np.nan)
+    ok = np.isfinite(err_deg)
+    for a in range(k):
+        for b in range(a, k):
+            both = ok[:, a] & ok[:, b]
+            x, y = err_deg[both, a], err_deg[both, b]
+            if both.sum() > 2 and x.std() > 0 and y.std() > 0:
+                out[a, b] = out[b, a] = np.corrcoef(x, y)[0, 1]
+    return out

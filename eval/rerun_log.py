@@ -62,9 +62,12 @@ def write_trial_recording(path: Path, *, t_s: np.ndarray, parents: np.ndarray, p
             rec.set_time(TIMELINE, duration=float(t - t_s[0]))
             rec.log("world/ground_truth/skeleton",
                     rr.LineStrips3D(bone_strips(positions_gt_m[f], parents), colors=GT_COLOR, radii=0.012))
-            if positions_est_m is not None and np.all(np.isfinite(positions_est_m[f])):
-                rec.log("world/garment/skeleton",
-                        rr.LineStrips3D(bone_strips(positions_est_m[f], parents), colors=EST_COLOR, radii=0.012))
+            if positions_est_m is not None:
+                if np.all(np.isfinite(positions_est_m[f])):
+                    rec.log("world/garment/skeleton",
+                            rr.LineStrips3D(bone_strips(positions_est_m[f], parents), colors=EST_COLOR, radii=0.012))
+                else:  # no estimate here: clear it rather than leave the last one standing
+                    rec.log("world/garment/skeleton", rr.Clear(recursive=False))
             if clouds_at is not None and f % cloud_every == 0:
                 for cam, pts in clouds_at(f).items():
                     rec.log(f"world/{cam}/points", rr.Points3D(pts, radii=0.004))

@@ -26,7 +26,11 @@ def write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool = True)
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        if overwrite:
+            os.replace(tmp, path)
+        else:  # link fails if the name exists, even if another writer created it after our check
+            os.link(tmp, path)
+            os.unlink(tmp)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

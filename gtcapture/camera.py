@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import cv2
 import numpy as np
 
 from gtcapture.errors import InputError
@@ -38,8 +39,9 @@ class CameraIntrinsics:
     def __post_init__(self):
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"camera size must be positive, got {self.width}×{self.height}")
-        if not (self.fx > 0 and self.fy > 0):
-            raise InputError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        if not (np.isfinite([self.fx, self.fy, self.cx, self.cy]).all() and self.fx > 0 and self.fy > 0):
+            raise InputError(f"intrinsics must be finite with positive focal lengths, got fx={self.fx}, "
+                             f"fy={self.fy}, cx={self.cx}, cy={self.cy}")
         if not self.depth_scale_m > 0:
             raise InputError(f"depth_scale_m must be positive, got {self.depth_scale_m}")
 
@@ -58,6 +60,13 @@ class CameraIntrinsics:
         missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in d]
         if missing:
             raise InputError(f"missing intrinsics keys {missing}", source=source)
+        try:
+            return cls._from_checked_dict(d)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"bad intrinsics: {e}", source=source) from None
+
+    @classmethod
+    def _from_checked_dict(cls, d: dict) -> "CameraIntrinsics":
         return cls(
             width=int(d["width"]),
             height=int(d["height"]),
@@ -71,8 +80,13 @@ class CameraIntrinsics:
         )
 
     def pixel_rays(self) -> np.ndarray:
-        """(H, W, 3) float64 ray directions with z = 1 in the camera frame, one per pixel centre."""
+        """(H, W, 3) float64 ray directions with z = 1 in the camera frame, one per pixel centre;
+        with non-zero distortion the pixels are undistorted first (cv2.undistortPoints)."""
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
+        if any(self.distortion):
+            pixels = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
+            xy = cv2.undistortPoints(pixels, self.K, np.asarray(self.distortion, dtype=np.float64)).reshape(u.shape + (2,))
+            return np.concatenate([xy, np.ones(u.shape + (1,))], axis=-1)
         return np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], axis=-1)
 
 

@@ -106,9 +106,11 @@ def _pcl_intrinsics(path: Path) -> CameraIntrinsics:
         raise FormatError(f"bad intrinsics XML ({e})", source=str(xml_path)) from e
     if depth is None:
         raise FormatError("no <depth> element", source=str(xml_path))
-    get = lambda tag: float(depth.findtext(tag))  # noqa: E731
-    return CameraIntrinsics(640, 480, get("focal_length_x"), get("focal_length_y"),
-                            get("principal_point_x"), get("principal_point_y"))
+    tags = ("focal_length_x", "focal_length_y", "principal_point_x", "principal_point_y")
+    missing = [tag for tag in tags if depth.findtext(tag) is None]
+    if missing:
+        raise FormatError(f"<depth> lacks {missing}", source=str(xml_path))
+    return CameraIntrinsics(640, 480, *(float(depth.findtext(tag)) for tag in tags))
 
 
 def read_depth(path: str | Path, fmt: str | None = None, *, intrinsics: CameraIntrinsics | None = None) -> DepthImage:

@@ -45,16 +45,6 @@ def check_transform(T: np.ndarray, name: str = "T") -> np.ndarray:
     return T
 
 
-def check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
-    """Validate an (N, 3) array of finite points and return it as float64."""
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"{name} must have shape (N, 3), got {points.shape}")
-    if not np.all(np.isfinite(points)):
-        raise InputError(f"{name} contains NaN or infinite values")
-    return points
-
-
 def make_transform(R: np.ndarray | Rotation, t: np.ndarray) -> np.ndarray:
     """Build T (…, 4, 4) from a rotation (…, 3, 3) or `Rotation` and a translation (…, 3)."""
     if isinstance(R, Rotation):

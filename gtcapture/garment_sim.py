@@ -300,7 +300,9 @@ def garment_displacement(t_s: np.ndarray, R_world_joint: np.ndarray, garment: Ga
 
 
 def _quantise_saturate(x: np.ndarray, lsb: float, full_scale: float) -> np.ndarray:
-    return np.clip(np.round(x / lsb) * lsb, -full_scale, full_scale)
+    """Round to whole LSB counts and saturate at the last whole count inside ±full_scale."""
+    max_count = np.floor(full_scale / lsb)
+    return np.clip(np.round(x / lsb), -max_count, max_count) * lsb
 
 
 def simulate_garment(motion: Motion, garment: Garment, rng: np.random.Generator, *,
@@ -377,7 +379,7 @@ def simulate_garment(motion: Motion, garment: Garment, rng: np.random.Generator,
     mag_n = (mag_at_update + mag_bias + rng.normal(0.0, noise.mag_noise_uT, mag_at_update.shape))[held]
     acc_n = _quantise_saturate(acc_n, noise.acc_lsb_mg * 1e-3 * g0, noise.acc_range_g * g0)
     gyr_n = _quantise_saturate(gyr_n, noise.gyr_lsb_mdps * 1e-3 * _DEG, noise.gyr_range_dps * _DEG)
-    mag_n = _quantise_saturate(mag_n, noise.mag_lsb_mgauss * 1e-4 * 100.0, noise.mag_range_gauss * 100.0)
+    mag_n = _quantise_saturate(mag_n, noise.mag_lsb_mgauss * 0.1, noise.mag_range_gauss * 100.0)  # 1 mgauss = 0.1 µT
     ir_n = np.where(ir_valid, np.round(ir_mm), np.nan)
     samples = GarmentSamples(t, acc_n, gyr_n, mag_n, valid, t_ir, ir_n, ir_valid)
 

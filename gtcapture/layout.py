@@ -101,13 +101,14 @@ class DepthStream:
         self._rows.append((int(frame), float(t_device_s), float(t_host_s)))
 
     def close(self) -> None:
-        """Write frames.csv (atomically) for the frames written so far."""
+        """Write frames.csv (atomically) for the frames written through this object; refuses to
+        replace an existing frames.csv (a closed recording is never rewritten)."""
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(FRAMES_CSV_COLUMNS)
         for frame, t_dev, t_host in sorted(self._rows):
             w.writerow([frame, repr(t_dev), repr(t_host)])
-        atomic.write_text(self.path / "frames.csv", buf.getvalue())
+        atomic.write_text(self.path / "frames.csv", buf.getvalue(), overwrite=False)
 
     def frames(self) -> DepthFrames:
         """Read frames.csv; raises FormatError naming the file and line on bad rows."""
@@ -128,8 +129,13 @@ class DepthStream:
                 raise FormatError(f"bad row {row!r}: expected frame,t_device_s,t_host_s", source=str(path),
                                   line=line_no) from e
         out = DepthFrames(np.array(frame, dtype=np.int64), np.array(t_dev), np.array(t_host))
-        if len(out) > 1 and np.any(np.diff(out.frame) <= 0):
-            raise FormatError("frame indices must be strictly increasing", source=str(path))
+        if not (np.all(np.isfinite(out.t_device_s)) and np.all(np.isfinite(out.t_host_s))):
+            bad = int(np.flatnonzero(~(np.isfinite(out.t_device_s) & np.isfinite(out.t_host_s)))[0])
+            raise FormatError("timestamps must be finite seconds", source=str(path), line=bad + 2)
+        for name, values in (("frame indices", out.frame), ("t_device_s", out.t_device_s), ("t_host_s", out.t_host_s)):
+            if len(out) > 1 and np.any(np.diff(values) <= 0):
+                bad = int(np.flatnonzero(np.diff(values) <= 0)[0])
+                raise FormatError(f"{name} must be strictly increasing", source=str(path), line=bad + 3)
         return out
 
     def read_frame(self, frame: int) -> np.ndarray:
@@ -176,20 +182,14 @@ class Trial:
     @classmethod
     def open(cls, path: str | Path) -> "Trial":
         """The Trial of a trial directory SESSION/trials/<trial_id> (its session is opened and checked)."""
-        path = Path(path)
+        path = Path(path).resolve()
         if not (path / "trial.json").is_file():
             raise InputError("not a trial directory (no trial.json)", source=str(path))
-        return Session.open(path.resolve().parent.parent).trial(path.name)
+        return Session.open(path.parent.parent).trial(path.name)
 
     @property
     def meta(self) -> dict:
         return _read_json(self.path / "trial.json", "trial.json")
-
-    def update_meta(self, **fields) -> None:
-        """Merge fields into trial.json (atomic rewrite)."""
-        meta = self.meta
-        meta.update(fields)
-        atomic.write_json(self.path / "trial.json", meta)
 
     def kinect(self, camera: str) -> DepthStream:
         return DepthStream(self.path / "kinect" / camera, self.session.intrinsics(camera))

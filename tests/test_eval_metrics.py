@@ -79,3 +79,20 @@ def test_speed_bins_and_correlation(rng):
 def test_angle_norm_profile():
     q = Rotation.from_rotvec(np.array([[[0.0, 0.0, np.radians(30)], [np.radians(10), 0.0, 0.0]]])).as_quat()
     np.testing.assert_allclose(angle_norm_profile_deg(q), [20.0])
+
+
+def test_dead_joint_does_not_blank_the_correlation(rng):
+    base = rng.normal(size=500)
+    err = np.column_stack([base, 2 * base, np.full(500, np.nan)])
+    corr = error_correlation(err)
+    assert corr[0, 1] == pytest.approx(1.0)
+    assert np.isnan(corr[0, 2]) and np.isnan(corr[2, 2])
+
+
+def test_too_short_or_empty_inputs_are_input_errors():
+    from gtcapture.errors import InputError
+    with pytest.raises(InputError, match="2 samples"):
+        mean_joint_speed_dps(np.zeros(1), np.zeros((1, 2, 4)))
+    t = np.arange(0, 10, 0.01)
+    with pytest.raises(InputError, match="fewer than 2 valid"):
+        estimate_lag_s(t, np.sin(t), t, np.full(len(t), np.nan))

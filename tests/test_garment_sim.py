@@ -99,6 +99,18 @@ def test_noisy_samples_have_the_datasheet_ranges_and_noise(boxing):
     assert np.allclose(np.mean((s.gyr_radps - c.gyr_radps)[rest], axis=0), tr.bias["gyr_radps"], atol=2e-3)
 
 
+@pytest.mark.parametrize("field, lsb_si", [
+    ("acc_mps2", 0.061e-3 * 9.80665),  # LSM9DS0 at ±2 g: 0.061 mg/LSB
+    ("gyr_radps", np.radians(8.75e-3)),  # at ±245 dps: 8.75 mdps/LSB
+    ("mag_uT", 0.008),  # at ±2 gauss: 0.08 mgauss/LSB = 0.008 µT
+])
+def test_samples_are_quantised_to_one_datasheet_lsb(boxing, field, lsb_si):
+    counts = getattr(boxing[1].samples, field) / lsb_si
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-6)
+    steps = np.diff(np.unique(np.round(counts[:, 0, 0])))
+    assert steps.min() == 1  # neighbouring readings one LSB apart: the step is the LSB, not a multiple
+
+
 def test_without_displacement_and_a_perfect_tpose_the_baseline_is_exact():
     m = procedural_motion("upper-arms", dims=DIMS, seconds=8.0, tpose_error_deg=0.0)
     tr = simulate_garment(m, GARMENT, np.random.default_rng(0), displacement=None)

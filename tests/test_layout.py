@@ -103,3 +103,39 @@ def test_backprojection_round_trip(rng):
     np.testing.assert_allclose(uv[:, 0], idx % 40, atol=1e-9)
     np.testing.assert_allclose(uv[:, 1], idx // 40, atol=1e-9)
     np.testing.assert_allclose(pts[:, 2], depth_mm.reshape(-1)[idx] / 1000.0)
+
+
+def test_closed_stream_is_never_rewritten(tmp_path):
+    s, trial = make_session(tmp_path)
+    before = (trial.path / "kinect" / "cam0" / "frames.csv").read_text()
+    with pytest.raises(FileExistsError):
+        trial.kinect("cam0").close()  # a fresh object knows no frames: it must not wipe the index
+    assert (trial.path / "kinect" / "cam0" / "frames.csv").read_text() == before
+
+
+def test_host_time_must_increase(tmp_path):
+    s, trial = make_session(tmp_path)
+    csv_path = trial.path / "kinect" / "cam0" / "frames.csv"
+    csv_path.write_text("frame,t_device_s,t_host_s\n0,0.0,1.0\n1,0.1,0.9\n")
+    with pytest.raises(FormatError, match=r"frames.csv:3.*t_host_s"):
+        trial.kinect("cam0").frames()
+    csv_path.write_text("frame,t_device_s,t_host_s\n0,0.0,nan\n")
+    with pytest.raises(FormatError, match=r"frames.csv:2.*finite"):
+        trial.kinect("cam0").frames()
+
+
+def test_trial_open_from_inside(tmp_path, monkeypatch):
+    s, trial = make_session(tmp_path)
+    monkeypatch.chdir(trial.path)
+    from gtcapture.layout import Trial
+    assert Trial.open(".").trial_id == "t01"
+
+
+def test_distorted_rays_reproject_to_their_pixels():
+    cam = CameraIntrinsics(80, 60, 70.0, 71.0, 40.3, 29.8, distortion=(0.09, -0.27, 0.001, -0.002, 0.1))
+    rays = cam.pixel_rays().reshape(-1, 3)
+    uv, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cam.K, np.array(cam.distortion))
+    u, v = np.meshgrid(np.arange(80.0), np.arange(60.0))
+    np.testing.assert_allclose(uv.reshape(-1, 2), np.c_[u.ravel(), v.ravel()], atol=1e-3)
+    with pytest.raises(InputError, match="finite"):
+        CameraIntrinsics(80, 60, np.nan, 70.0, 40.0, 30.0)
