@@ -13,6 +13,7 @@ complete record (a torn tail is cut off first: those bytes were never a record).
 
 from __future__ import annotations
 
+import fcntl
 import mmap
 import os
 import struct
@@ -152,6 +153,10 @@ class CaptureLogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
+            try:  # one writer per log: a second receiver on the same file would interleave records
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise InputError("another process is writing this capture log", source=str(self.path)) from None
             size = os.fstat(fd).st_size
             if size == 0:
                 os.write(fd, file_header())
@@ -159,16 +164,28 @@ class CaptureLogWriter:
                 if size < FILE_HEADER.size:
                     _check_file_header(os.pread(fd, size, 0), str(self.path))
                 with mmap.mmap(fd, 0, access=mmap.ACCESS_READ) as buf:
-                    end = parse_capture_log(buf, str(self.path)).end_of_records
-                if end < size:  # a torn tail: never a record, cut before appending
+                    log = parse_capture_log(buf, str(self.path))
+                    end = log.end_of_records
+                    tail = bytes(buf[end:size])
+                if end < size:
+                    self._set_aside_tail(tail, end, log.torn_reason, size)
                     os.ftruncate(fd, end)
         except BaseException:
             os.close(fd)
             raise
-        os.close(fd)
+        self._lock_fd = fd
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
         self.records = 0
         self.bytes = 0
+
+    def _set_aside_tail(self, tail: bytes, end: int, reason: str | None, size: int) -> None:
+        """Before appending after a torn tail, keep its bytes beside the log: nothing recorded is
+        dropped silently.  A 'tail' longer than any record could be is damage inside the log,
+        not a torn last write: refuse to append to it."""
+        if len(tail) > RECORD_HEADER.size + MAX_DATAGRAM_BYTES:
+            raise FormatError(f"damaged at byte {end} ({reason}); {size - end} bytes follow — not appending to it, "
+                              "move it aside and record to a new file", source=str(self.path))
+        atomic.write_bytes(self.path.with_name(f"{self.path.name}.torn-at-{end}"), tail, overwrite=False)
 
     def append(self, t_host_s: float, datagram: bytes) -> None:
         if len(datagram) > MAX_DATAGRAM_BYTES:
@@ -200,6 +217,7 @@ class CaptureLogWriter:
         if self._fd >= 0:
             os.fsync(self._fd)
             os.close(self._fd)
+            os.close(self._lock_fd)
             self._fd = -1
 
     def __enter__(self) -> "CaptureLogWriter":

@@ -56,6 +56,29 @@ def test_writer_appends_and_cuts_a_torn_tail(tmp_path, rng):
     log = capture_log.read_capture_log(path)
     assert [log.datagram(i) for i in range(len(log))] == [b"first", b"second", b"third"]
     assert log.torn_tail_bytes == 0 and log.t_host_s.tolist() == [1.0, 2.0, 4.0]
+    kept = list(path.parent.glob("packets.bin.torn-at-*"))  # the cut bytes are kept beside the log
+    assert len(kept) == 1 and kept[0].read_bytes() == struct.pack("<Id", 100, 3.0) + b"x" * 10
+
+
+def test_damage_inside_the_log_is_never_cut(tmp_path, rng):
+    path = tmp_path / "packets.bin"
+    data = [bytes(rng.integers(0, 256, 30000, dtype=np.uint8)) for _ in range(6)]
+    capture_log.write_capture_log(path, np.arange(6.0), data)
+    raw = bytearray(path.read_bytes())
+    first = capture_log.FILE_HEADER.size + capture_log.RECORD_HEADER.size + len(data[0])
+    raw[first:first + 4] = struct.pack("<I", 10**6)  # record 2's length byte flipped
+    path.write_bytes(bytes(raw))
+    with pytest.raises(FormatError, match="damaged at byte"):
+        capture_log.CaptureLogWriter(path)
+    assert path.read_bytes() == bytes(raw)  # intact records after the damage are still there
+
+
+def test_one_writer_at_a_time(tmp_path):
+    path = tmp_path / "packets.bin"
+    with capture_log.CaptureLogWriter(path):
+        with pytest.raises(InputError, match="another process"):
+            capture_log.CaptureLogWriter(path)
+    capture_log.CaptureLogWriter(path).close()  # released on close
 
 
 def test_foreign_and_missing_files_are_refused(tmp_path):
