@@ -133,4 +133,13 @@ def load_garment(path: str | Path | None = None) -> Garment:
             raise FormatError(f"sensor {m.id} names unknown segment {m.segment!r}", source=source)
     if [m.id for m in imus] != list(range(len(imus))):
         raise FormatError("IMU ids must be 0..N-1 in order", source=source)
+    if [s.id for s in irs] != list(range(len(irs))):
+        raise FormatError("IR sensor ids must be 0..R-1 in order", source=source)
+    missing = {"gyr", "acc", "mag", "ir"} - set(rates)
+    if missing:
+        raise FormatError(f"rates_hz lacks {sorted(missing)}", source=source)
+    for m in imus:
+        n = np.linalg.norm(m.normal_seg)
+        if n == 0 or np.linalg.norm(np.cross(m.normal_seg / n, m.axis_seg)) < 1e-6 * np.linalg.norm(m.axis_seg) + 1e-12:
+            raise FormatError(f"IMU {m.id}: normal_seg must be non-zero and not parallel to axis_seg", source=source)
     return Garment(cpus, imus, irs, rates)

@@ -37,7 +37,8 @@ MMSG_SLOTS = 256
 DEFAULT_RCVBUF_BYTES = 64 * 1024 * 1024
 BATCH_BYTES = 1 << 20
 # Under load (a batch of ≥ COALESCE_MIN datagrams), pause before the next batch so that the
-# per-batch work (~100 µs) is shared by ~100 datagrams.  An 8 MB socket buffer holds ~3,500
+# per-batch work (~100 µs) is shared by ~100 datagrams.  Of the 64 MiB asked for, Linux grants
+# 2 × net.core.rmem_max (8 MiB here); an 8 MiB socket buffer holds ~3,500
 # garment packets, > 60 ms at 25× the paper's rate, so 2 ms of waiting never risks an overflow.
 # On a quiet link (the garment's ~750 packets/s) batches are single datagrams, never delayed,
 # so even the portable path's time.time() stamps stay close to arrival.

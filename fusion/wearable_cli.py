@@ -6,6 +6,7 @@ TRIAL is a trial directory (`SESSION/trials/<trial_id>`).
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import signal
 import sys
@@ -69,6 +70,11 @@ def _address_list(text: str) -> list[str]:
     items = [a.strip() for a in text.split(",") if a.strip()]
     if not items:
         raise argparse.ArgumentTypeError("expected ADDR[,ADDR...]")
+    for item in items:  # checked before any socket or log is opened
+        try:
+            ipaddress.IPv4Address(item)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{item!r} is not an IPv4 address (the garment CPUs' addresses)") from None
     return items
 
 
@@ -87,6 +93,8 @@ def run_emulate(args: argparse.Namespace) -> int:
                              args.reboot_cpu, args.reboot_at, args.reboot_downtime)
     events, truth = emulator.cpu_packets(samples, load_garment(), rng=np.random.default_rng(args.seed),
                                          faults=faults)
+    if not events:
+        raise InputError("no datagram left to send (every packet was dropped by the fault settings)", source=str(path))
     duration = (events[-1][0] - events[0][0]) / args.speed
     print(f"sending {len(events)} datagrams over {duration:.1f} s to {args.to}", file=sys.stderr)
     host_offset = emulator.stream_events(

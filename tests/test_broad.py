@@ -39,7 +39,8 @@ def test_madgwick_reproduces_published_rmse(trials, published, beta):
     for trial in trials:
         ours = run_filter(trial, "madgwick", beta, "madgwick_ahrs_c")
         for k in METRICS:
-            assert abs(ours[k] - per_trial[trial["name"]][k][g]) <= 0.01, (trial["name"], k, ours[k])
+            # the issue asks ≤ 0.01°; we measure ≤ 2.3e-4°, so guard that with margin
+            assert abs(ours[k] - per_trial[trial["name"]][k][g]) <= 5e-4, (trial["name"], k, ours[k])
 
 
 def test_paper_field_is_a_different_filter(trials, published):

@@ -55,9 +55,12 @@ def test_clean_stream_carries_every_sample_on_each_cpu_clock():
         seg = truth["cpus"][str(cpu)]
         assert len(seg) == 1 and seg[0]["samples_delivered"] == len(s.t_s)
         assert seg[0]["drift_ppm"] == clocks[cpu].drift_ppm
-    # packets leave after their last sample
-    t_send = np.array([t for t, _ in events])
-    assert np.all(t_send >= s.t_s[0])
+    # each packet leaves SEND_LATENCY_S after the true time of one of the samples (its last)
+    t_read = np.array([t for t, _ in events]) - emulator.SEND_LATENCY_S
+    nearest = np.abs(s.t_s[np.clip(np.searchsorted(s.t_s, t_read), 0, len(s.t_s) - 1)] - t_read)
+    nearest = np.minimum(nearest, np.abs(s.t_s[np.clip(np.searchsorted(s.t_s, t_read) - 1, 0, None)] - t_read))
+    assert nearest.max() < 1e-9
+    assert t_read.max() == pytest.approx(s.t_s[-1], abs=1e-9)  # the last packet carries the last sample
 
 
 def test_fresh_bits_mark_magnetometer_and_ir_updates():

@@ -34,3 +34,8 @@ def test_bad_layout_is_named(tmp_path):
     p.write_text(json.dumps(doc))
     with pytest.raises(FormatError, match="g.json.*unknown segment 'Tail'"):
         load_garment(p)
+    doc["imus"][3]["segment"] = "LForearm"
+    doc["imus"][5]["axis_seg"] = doc["imus"][5]["normal_seg"]
+    p.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match="IMU 5: normal_seg"):
+        load_garment(p)
