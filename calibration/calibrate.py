@@ -15,6 +15,7 @@ import json
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
@@ -187,9 +188,11 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
 
 
 def write_calibration(session: Session, result: CalibrationResult, *, force: bool = False) -> Path:
-    """Write calibration.json and the reference backgrounds (calibration/reference/<cam>.png).
+    """Write the reference backgrounds (calibration/reference/<utc>/<cam>.png), then calibration.json.
 
-    Refuses (CalibrationFailed) a failed calibration, and (FileExistsError) replacing a passed
+    Each calibration gets its own reference directory and the replaced calibration.json is kept
+    as calibration/previous/calibration-<utc>.json, so a crash between the two writes, or a
+    replacement, never leaves a calibration pointing at another one's references.  Refuses (CalibrationFailed) a failed calibration, and (FileExistsError) replacing a passed
     calibration whose leave-one-out score is clearly better (WORSE_FACTOR, WORSE_MARGIN_MM),
     unless force.
     """
@@ -207,14 +210,18 @@ def write_calibration(session: Session, result: CalibrationResult, *, force: boo
             raise FileExistsError(f"{path} holds a better calibration (leave-one-out {old_score:.3f} mm vs "
                                   f"{result.qa['score_mm']:.3f} mm now); use --force to replace it (e.g. after a "
                                   "camera was moved)")
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
     refs = {}
     for cam, bg in result.backgrounds.items():
-        rel = REFERENCE_DIR / f"{cam}.png"
+        rel = REFERENCE_DIR / stamp / f"{cam}.png"
         ok, png = cv2.imencode(".png", bg.median_mm())
         if not ok:
             raise OSError(f"could not encode the reference background of {cam}")
-        atomic.write_bytes(session.path / rel, png.tobytes())
+        atomic.write_bytes(session.path / rel, png.tobytes(), overwrite=False)
         refs[cam] = rel.as_posix()
     qa = dict(result.qa, reference_backgrounds=refs)
+    if path.is_file():
+        atomic.write_bytes(session.path / "calibration" / "previous" / f"calibration-{stamp}.json", path.read_bytes(),
+                           overwrite=False)
     atomic.write_json(path, {"cameras": extrinsics_to_json(result.T_world_cam), "qa": qa})
     return path
