@@ -52,7 +52,7 @@ from scipy.spatial.transform import Rotation, RotationSpline
 
 from fusion.garment import Garment, segment_bones_m
 from fusion.samples import GarmentSamples
-from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, SEGMENTS, BodyDimensions, tpose_positions
+from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, SEGMENTS, BodyDimensions, paper_joint_rotations, tpose_positions
 from gtcapture.errors import InputError
 from gtcapture.frames import R_EARTH_BODY_TPOSE
 from gtcapture.motion import Motion, body_pose_world
@@ -392,22 +392,13 @@ def simulate_garment(motion: Motion, garment: Garment, rng: np.random.Generator,
     p_si_tr = CubicSpline(t_knot, p_seg_imu.reshape(len(t_knot), -1), axis=0)(t_tr).reshape(len(t_tr), n_imu, 3)
     segs = np.array([_IDX[s] for s in SEGMENTS])
     R_ws = R_joint_tr[:, segs]
-    joints = joint_rotations(R_ws)
+    joints = paper_joint_rotations(R_ws, SEGMENTS)
 
     def q(R):
         return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(R.shape[:-2] + (4,))
 
     return GarmentTruth(samples, clean, t_tr, q(R_ws), q(R_wi_tr), q(R_si_tr), p_si_tr, q(joints),
                         R_earth_world, {"acc_mps2": acc_bias, "gyr_radps": gyr_bias, "mag_uT": mag_bias})
-
-
-def joint_rotations(R_world_seg: np.ndarray) -> np.ndarray:
-    """(N, 13, 3, 3) segment orientations in SEGMENTS order → (N, 12, 3, 3) paper joint angles
-    R_parentᵀ R_child in PAPER_JOINTS order."""
-    s = {name: i for i, name in enumerate(SEGMENTS)}
-    par = [s[j.parent] for j in PAPER_JOINTS]
-    chi = [s[j.child] for j in PAPER_JOINTS]
-    return np.swapaxes(R_world_seg[:, par], -1, -2) @ R_world_seg[:, chi]
 
 
 def baseline_joint_errors(truth: GarmentTruth, garment: Garment, *, calib_window_s: tuple[float, float] = (1.0, 2.5),
@@ -429,7 +420,7 @@ def baseline_joint_errors(truth: GarmentTruth, garment: Garment, *, calib_window
     win = (truth.t_s >= calib_window_s[0]) & (truth.t_s <= calib_window_s[1])
     R_cal = np.array([Rotation.from_matrix(R_wi[win, k]).mean().as_matrix() for k in range(len(ids))])
     R_ws_est = R_wi @ np.swapaxes(R_cal, -1, -2)[None]
-    est = joint_rotations(R_ws_est)
+    est = paper_joint_rotations(R_ws_est, SEGMENTS)
     true = Rotation.from_quat(truth.q_parent_child.reshape(-1, 4)).as_matrix().reshape(est.shape)
     after = truth.t_s > calib_window_s[1]
     err = Rotation.from_matrix((np.swapaxes(true, -1, -2) @ est)[after].reshape(-1, 3, 3))

@@ -58,18 +58,16 @@ def test_truth_bvh_reproduces_the_joint_angles(session):
     from scipy.spatial.transform import Rotation
 
     from gtcapture.bvh import forward_kinematics, read_bvh
-    from gtcapture.garment_sim import joint_rotations
+    from gtcapture.body import paper_joint_rotations
 
     tdir = session.truth_dir / "lower-arms-01"
     bvh = read_bvh(tdir / "motion.bvh")
     _, R_world = forward_kinematics(bvh)
-    names = list(bvh.skeleton.names)
-    R_seg = R_world[:, [names.index(s) for s in SEGMENTS]]
     with np.load(tdir / "joint_angles.npz") as z:
         q = z["q_parent_child"]
-    n = min(len(q), len(R_seg))
+    n = min(len(q), len(R_world))
     R_true = Rotation.from_quat(q[:n].reshape(-1, 4)).as_matrix().reshape(n, -1, 3, 3)
-    assert np.allclose(joint_rotations(R_seg[:n]), R_true, atol=1e-6)
+    assert np.allclose(paper_joint_rotations(R_world[:n], bvh.skeleton.names), R_true, atol=1e-6)
 
 
 def test_deterministic_for_a_seed(session, tmp_path):
