@@ -26,6 +26,7 @@ from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform, make_transform
 from gtcapture.kinect_sim import CameraClock, DepthCamera, record_stream
 from gtcapture.layout import Session, extrinsics_to_json, read_extrinsics
+from gtcapture.motion import min_jerk
 
 BOARD_THICKNESS_M = 0.02
 # Where the board is held, relative to the cameras' common view (see `_sample_pose`).
@@ -162,8 +163,7 @@ class BoardTrajectory:
         into = t_s - k * period - self.hold_s
         if into <= 0 or k == len(self.T) - 1:
             return self.T[k]
-        s = into / self.transition_s
-        s = s ** 3 * (10 - 15 * s + 6 * s ** 2)  # minimum jerk (Flash & Hogan 1985)
+        s = float(min_jerk(np.array(into / self.transition_s)))
         slerp = Slerp([0.0, 1.0], self.rotations[[k, k + 1]])
         p = (1 - s) * self.T[k, :3, 3] + s * self.T[k + 1, :3, 3]
         return make_transform(slerp(s), p)
