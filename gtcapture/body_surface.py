@@ -264,8 +264,9 @@ def _ray_round_cones(o: np.ndarray, d: np.ndarray, ends: np.ndarray, radii: np.n
                      max_m: float = 0.25) -> np.ndarray:
     """First hit distance (M, R, P) of rays o + t d (M, R, 3) on round cones (M, P, 2, 3) with radii (P, 2).
 
-    Sphere tracing of the round-cone distance (a closed form ray–round-cone intersection is a
-    quartic; marching the exact distance function is simpler and vectorises).  Only the
+    Sphere tracing of a round-cone distance (a closed-form ray–round-cone intersection is a
+    quartic; marching is simpler and vectorises).  The distance uses a radius interpolated
+    linearly along the axis, a close bound for the parts' gentle tapers, not the exact one.  Only the
     ray–cone pairs that can hit within max_m are marched, and marching stops when all are done."""
     m, r, p = o.shape[0], o.shape[1], ends.shape[1]
     hit = np.full((m, r, p), np.inf)

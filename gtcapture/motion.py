@@ -438,7 +438,8 @@ def procedural_motion(kind: str, *, dims: BodyDimensions = BodyDimensions(), rep
 
 
 def _cut(tl: _Timeline, seconds: float) -> None:
-    """Drop keys after `seconds` and end with a key at exactly `seconds` (interpolated, then held)."""
+    """Drop keys after `seconds`; a move still unfinished at `seconds` is dropped and the last
+    kept key is held up to `seconds` (oscillators are cut there by their own envelopes)."""
     t = np.array(tl.t)
     k = int(np.searchsorted(t, seconds, side="right"))
     tl.t, tl.rv, tl.root = tl.t[:k], tl.rv[:k], tl.root[:k]
