@@ -439,7 +439,7 @@ def procedural_motion(kind: str, *, dims: BodyDimensions = BodyDimensions(), rep
 
 def _cut(tl: _Timeline, seconds: float) -> None:
     """Drop keys after `seconds`; a move still unfinished at `seconds` is dropped and the last
-    kept key is held up to `seconds` (oscillators are cut there by their own envelopes)."""
+    kept key is held up to `seconds`; the motion ends at `seconds` (an oscillator still running stops there)."""
     t = np.array(tl.t)
     k = int(np.searchsorted(t, seconds, side="right"))
     tl.t, tl.rv, tl.root = tl.t[:k], tl.rv[:k], tl.root[:k]
