@@ -336,7 +336,9 @@ class _Boot:
 
     @property
     def lost(self) -> int:
-        return self.max - self.min + 1 - self.unique
+        # a stale packet (older than the window) is taken as new; had it been a duplicate,
+        # unique would exceed the span: a loss count never goes below zero
+        return max(0, self.max - self.min + 1 - self.unique)
 
 
 class SequenceTracker:
