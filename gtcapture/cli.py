@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "fusion.fuse_cli",
     "eval.evaluate_cli",
     "gtcapture.bvh_cli",
+    "gtcapture.import_cli",
 )
 
 

@@ -52,3 +52,18 @@ def test_truncated_pgm(tmp_path):
     p.write_bytes(b"P5 640 480 65535\n" + b"\x00" * 1000)
     with pytest.raises(FormatError, match="cut.pgm.*truncated"):
         read_depth(p)
+
+
+def test_import_depth_cli_creates_a_session_and_never_overwrites(shared_data, tmp_path):
+    from gtcapture.cli import main
+    tiffs = sorted((shared_data / "depth/pcl/grabber_sequences/tiff").glob("*_depth.tiff"))
+    out = tmp_path / "real"
+    args = ["import-depth", str(out), *map(str, tiffs), "--camera", "cam0", "--into", "trial:desk-01"]
+    assert main(args) == 0
+    session = Session.open(out)
+    assert session.intrinsics("cam0").fx == 525.0
+    stream = session.trial("desk-01").kinect("cam0")
+    assert len(stream.validate()) == len(tiffs)
+    np.testing.assert_array_equal(stream.read_frame(1), read_depth(tiffs[1]).depth_mm)
+    assert main(args) == 2  # the stream has frames: refused, nothing replaced
+    assert len(stream.frames()) == len(tiffs)
