@@ -80,9 +80,17 @@ def bench_table(seconds: float, seeds: int) -> dict:
                                          max(max(v[j] for j in upper) for v in all_ours.values())],
                "torso_head_legs_range_deg": [min(min(v[j] for j in lower) for v in all_ours.values()),
                                              max(max(v[j] for j in lower) for v in all_ours.values())],
-               "paper_upper_limbs_range_deg": [21.5, 55.5], "paper_torso_head_legs_range_deg": [3.9, 22.4],
+               "paper_upper_limbs_range_deg": _paper_range(names, upper),
+               "paper_torso_head_legs_range_deg": _paper_range(names, lower),
                "trial_seconds": seconds, "seeds": seeds}
     return {"per_motion": out, "summary": summary}
+
+
+def _paper_range(names: list[str], joints: list[str]) -> list[float]:
+    """[min, max] of the paper's Table III over all motions for the given joints."""
+    cols = [names.index(j) for j in joints]
+    values = np.array(list(PAPER_TABLE_III.values()))[:, cols]
+    return [float(values.min()), float(values.max())]
 
 
 def main() -> None:
