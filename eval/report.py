@@ -181,4 +181,25 @@ def motion_table(trials: list[TrialErrors]) -> tuple[list[str], np.ndarray]:
 
 def write_motion_table(trials: list[TrialErrors], path: Path) -> Path:
     motions, table = motion_table(trials)
+    return _write_table(path, motions, table)
+
+
+def _write_table(path: Path, motions: list[str], table: np.ndarray) -> Path:
     return atomic.write_text(path, _csv(["motion", *JOINT_LABELS], ([m, *row] for m, row in zip(motions, table))))
+
+
+def motion_table_from_reports(reports: list[tuple[str, Path]], path: Path) -> Path:
+    """Table III from trials already evaluated: (motion, TRIAL/eval/per_joint.csv) pairs; each
+    joint's mean is weighted by its sample count n, so it equals `motion_table` over the samples."""
+    sums: dict[str, np.ndarray] = {}
+    counts: dict[str, np.ndarray] = {}
+    for motion, csv_path in reports:
+        with Path(csv_path).open(newline="") as f:
+            rows = list(csv.reader(f))[1:]
+        mean = np.array([float(r[1]) if r[1] != "nan" else 0.0 for r in rows])
+        n = np.array([float(r[-1]) for r in rows])
+        sums[motion] = sums.get(motion, 0.0) + mean * n
+        counts[motion] = counts.get(motion, 0.0) + n
+    motions = sorted(sums)
+    table = np.array([np.where(counts[m] > 0, sums[m] / np.maximum(counts[m], 1), np.nan) for m in motions])
+    return _write_table(path, motions, table)
