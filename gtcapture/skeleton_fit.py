@@ -1,0 +1,258 @@
+"""Articulated fit of the body model (gtcapture.body) to a person's depth points, frame by frame.
+
+The paper took its ground truth from iPi Mocap Studio [25], which fits an articulated body to
+the fused depth of the two Kinects.  This is our own fitter of the same kind: the body is a set
+of tapered capsules, one or two per bone, with radii proportional to body height (our round
+figures from the girths of adults, not the simulator's surface mesh); a frame's pose minimises a
+robust (Huber) sum of signed point-to-capsule-surface distances over the root position, the
+root rotation and the rotations (rotation vectors) of the free joints, warm-started from the
+previous frame with a small pull towards it (which also holds the unobservable twist of a limb
+about its own axis).  The first frame is the trial's held T-pose facing +z: its height comes
+from the cloud's vertical extent and its root from the cloud's centroid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_offsets, tpose_positions
+from gtcapture.errors import InputError
+from gtcapture.motion import body_pose_world
+
+_IDX = {n: i for i, n in enumerate(JOINT_NAMES)}
+
+# Joints whose rotation is fitted (the root's is the body's heading); the others keep the
+# T-pose relation to their parent (the lower spine and chest move with the middle spine, the
+# clavicles and the neck with the chest, hands and toes with their parent bone).
+FREE_JOINTS: tuple[str, ...] = (
+    "Hip", "MiddleSpine", "Head",
+    "LShoulder", "LForearm", "RShoulder", "RForearm",
+    "LThigh", "LShin", "LFoot", "RThigh", "RShin", "RFoot",
+)
+_FREE = np.array([_IDX[j] for j in FREE_JOINTS])
+
+
+@dataclass(frozen=True)
+class Capsule:
+    """A tapered capsule following joint `bone`: axis from `start` to `end` (joint names, or
+    "<joint>:end" for an end site), each shifted by shift_h (fractions of H, T-pose world
+    axes); radius r0_h at the start and r1_h at the end (fractions of H)."""
+
+    bone: str
+    start: str
+    end: str
+    r0_h: float
+    r1_h: float
+    shift_start_h: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    shift_end_h: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def _sides(c: Capsule) -> tuple[Capsule, ...]:
+    """The left capsule and its mirror image (x → −x, L → R)."""
+    def flip(name: str) -> str:
+        return "R" + name[1:] if name.startswith("L") else name
+    mirror = Capsule(flip(c.bone), flip(c.start), flip(c.end), c.r0_h, c.r1_h,
+                     (-c.shift_start_h[0],) + c.shift_start_h[1:], (-c.shift_end_h[0],) + c.shift_end_h[1:])
+    return c, mirror
+
+
+# The trunk is a pair of side-by-side capsules (its cross-section is about twice as wide as
+# deep); limbs taper towards their distal end.
+CAPSULES: tuple[Capsule, ...] = (
+    *_sides(Capsule("Hip", "Hip", "MiddleSpine", 0.058, 0.056, (0.037, -0.02, 0.0), (0.037, 0.0, 0.0))),
+    *_sides(Capsule("MiddleSpine", "MiddleSpine", "Neck", 0.058, 0.06, (0.042, 0.0, 0.0), (0.042, -0.035, 0.0))),
+    Capsule("Neck", "Neck", "Head", 0.03, 0.03),
+    Capsule("Head", "Head", "Head:end", 0.052, 0.05, (0.0, 0.025, 0.0), (0.0, -0.05, 0.0)),
+    *_sides(Capsule("LShoulder", "LShoulder", "LForearm", 0.03, 0.025)),
+    *_sides(Capsule("LForearm", "LForearm", "LHand", 0.023, 0.018)),
+    *_sides(Capsule("LHand", "LHand", "LHand:end", 0.018, 0.016, (0.0, 0.0, 0.0), (-0.02, 0.0, 0.0))),
+    *_sides(Capsule("LThigh", "LThigh", "LShin", 0.05, 0.034)),
+    *_sides(Capsule("LShin", "LShin", "LFoot", 0.032, 0.023)),
+    *_sides(Capsule("LFoot", "LFoot", "LToe:end", 0.02, 0.018, (0.0, -0.01, -0.02), (0.0, 0.0, 0.0))),
+)
+
+
+class CapsuleBody:
+    """The fitter's body: CAPSULES placed on the T-pose of `dims`.
+
+    bone (P,) joint index of each capsule; a_rest, b_rest (P, 3) T-pose world end points;
+    r0, r1 (P,) radii, metres.
+    """
+
+    def __init__(self, dims: BodyDimensions):
+        H = dims.height_m
+        self.dims = dims
+        self.rest = tpose_positions(dims)
+        _, ends = tpose_offsets(dims)
+
+        def point(name: str) -> np.ndarray:
+            joint, _, end = name.partition(":")
+            return self.rest[_IDX[joint]] + (ends[joint] if end else 0.0)
+
+        self.bone = np.array([_IDX[c.bone] for c in CAPSULES])
+        self.a_rest = np.array([point(c.start) + H * np.array(c.shift_start_h) for c in CAPSULES])
+        self.b_rest = np.array([point(c.end) + H * np.array(c.shift_end_h) for c in CAPSULES])
+        self.r0 = H * np.array([c.r0_h for c in CAPSULES])
+        self.r1 = H * np.array([c.r1_h for c in CAPSULES])
+        self._a_local = self.a_rest - self.rest[self.bone]
+        self._b_local = self.b_rest - self.rest[self.bone]
+
+    def pose(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Parameters x (3 + 3·len(FREE_JOINTS),) → p_world_joint (J, 3) m, R_world_joint (J, 3, 3)."""
+        p, R = body_pose_world(self.dims, x[None, :3], local_rotations(x)[None])
+        return p[0], R[0]
+
+    def signed_distance(self, x: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(N,) signed distance, metres, of world points (N, 3) to the nearest capsule surface."""
+        p, R = self.pose(x)
+        Rb, pb = R[self.bone], p[self.bone]
+        a = np.einsum("pij,pj->pi", Rb, self._a_local) + pb
+        b = np.einsum("pij,pj->pi", Rb, self._b_local) + pb
+        ab = b - a
+        d = points[:, None, :] - a[None]  # (N, P, 3)
+        t = np.clip(np.einsum("npi,pi->np", d, ab) / np.einsum("pi,pi->p", ab, ab), 0.0, 1.0)
+        dist = np.linalg.norm(d - t[..., None] * ab[None], axis=-1) - (self.r0 + t * (self.r1 - self.r0))
+        return dist.min(axis=1)
+
+
+def local_rotations(x: np.ndarray) -> np.ndarray:
+    """(J, 3, 3) R_parent_joint from parameters x: identity except the FREE_JOINTS' rotation vectors."""
+    R = np.broadcast_to(np.eye(3), (len(JOINT_NAMES), 3, 3)).copy()
+    R[_FREE] = Rotation.from_rotvec(x[3:].reshape(-1, 3)).as_matrix()
+    return R
+
+
+def tpose_parameters(root_position_m: np.ndarray) -> np.ndarray:
+    """Parameters of the T-pose facing +z with the root at root_position_m (3,)."""
+    return np.concatenate([np.asarray(root_position_m, float), np.zeros(3 * len(FREE_JOINTS))])
+
+
+def estimate_height_m(points_world: np.ndarray) -> float:
+    """Standing height from a T-pose cloud: its top (99.5th percentile of y, against stray
+    points) above the floor (y = 0)."""
+    return float(np.percentile(points_world[:, 1], 99.5))
+
+
+@dataclass(frozen=True)
+class FrameFit:
+    """One frame's fit: x parameters, residual_m (N,) signed distances of its points."""
+
+    x: np.ndarray
+    residual_m: np.ndarray
+
+
+class SkeletonFitter:
+    """Frame-by-frame fit of a CapsuleBody.
+
+    huber_m : scale of the Huber loss; smooth_w : weight of the pull towards the previous
+    frame's parameters (per radian / per metre, against point residuals in metres);
+    max_points : points per frame (a random subset, seeded); max_nfev : optimiser evaluations.
+    """
+
+    def __init__(self, dims: BodyDimensions, *, huber_m: float = 0.015, smooth_w: float = 0.3,
+                 max_points: int = 1500, max_nfev: int = 30, seed: int = 0):
+        self.body = CapsuleBody(dims)
+        self.huber_m = huber_m
+        self.smooth_w = smooth_w
+        self.max_points = max_points
+        self.max_nfev = max_nfev
+        self._rng = np.random.default_rng(seed)
+
+    def subsample(self, points_world: np.ndarray) -> np.ndarray:
+        if len(points_world) <= self.max_points:
+            return points_world
+        return points_world[self._rng.choice(len(points_world), self.max_points, replace=False)]
+
+    def fit_frame(self, points_world: np.ndarray, x_prev: np.ndarray, *, max_nfev: int | None = None,
+                  smooth_w: float | None = None) -> FrameFit:
+        """Fit one frame's points (N, 3) world metres, starting from (and pulled towards) x_prev;
+        max_nfev / smooth_w override the fitter's for this frame."""
+        if points_world.ndim != 2 or points_world.shape[1] != 3:
+            raise InputError(f"points must be (N, 3) world metres, got {points_world.shape}")
+        pts = self.subsample(points_world)
+        w = (self.smooth_w if smooth_w is None else smooth_w) * np.sqrt(len(pts) / self.max_points)
+
+        def residuals(x):
+            return np.concatenate([self.body.signed_distance(x, pts), w * (x - x_prev)])
+
+        sol = least_squares(residuals, x_prev, loss="huber", f_scale=self.huber_m, method="trf",
+                            max_nfev=max_nfev or self.max_nfev, x_scale=0.1)
+        return FrameFit(sol.x, self.body.signed_distance(sol.x, points_world))
+
+    def initial_parameters(self, points_world: np.ndarray) -> np.ndarray:
+        """T-pose parameters with the root under the cloud's centroid (x, z) at hip height."""
+        centre = points_world.mean(axis=0)
+        return tpose_parameters(np.array([centre[0], self.body.rest[_IDX["Hip"], 1], centre[2]]))
+
+
+INLIER_M = 0.03  # a point within 3 cm of the fitted surface is explained by it
+MIN_POINTS = 100  # fewer person points than this: the frame keeps the previous pose
+
+
+@dataclass(frozen=True)
+class SequenceFit:
+    """Fits of consecutive frames.
+
+    dims : BodyDimensions (height from the first cloud); x (F, 3 + 3·len(FREE_JOINTS));
+    n_points (F,) person points; mean_residual_m (F,) mean |distance| of the inliers (NaN when
+    the frame had too few points); inlier_fraction (F,) share of points within INLIER_M.
+    """
+
+    dims: BodyDimensions
+    x: np.ndarray
+    n_points: np.ndarray
+    mean_residual_m: np.ndarray
+    inlier_fraction: np.ndarray
+
+    def root_position_m(self) -> np.ndarray:
+        """(F, 3) world position of the Hip joint, metres."""
+        return self.x[:, :3].copy()
+
+    def R_local(self) -> np.ndarray:
+        """(F, J, 3, 3) R_parent_joint in JOINT_NAMES order."""
+        return np.stack([local_rotations(x) for x in self.x])
+
+    def joint_positions_m(self) -> np.ndarray:
+        """(F, J, 3) world joint positions, metres."""
+        return body_pose_world(self.dims, self.root_position_m(), self.R_local())[0]
+
+
+def fit_sequence(clouds, *, height_m: float | None = None, progress=None, **fitter_kwargs) -> SequenceFit:
+    """Fit an iterable of per-frame person clouds (each (N, 3) world metres); the first is the
+    held T-pose facing +z.  height_m: the subject's height (default: from the first cloud).
+    progress: called once per frame.  fitter_kwargs go to SkeletonFitter."""
+    it = iter(clouds)
+    first = next(it, None)
+    if first is None or len(first) < MIN_POINTS:
+        raise InputError("the first frame has no person (need the held T-pose to start the fit)")
+    dims = BodyDimensions(height_m if height_m is not None else estimate_height_m(first))
+    fitter = SkeletonFitter(dims, **fitter_kwargs)
+    x_prev = fitter.initial_parameters(first)
+    xs, n_pts, res, inl = [], [], [], []
+    cloud, start = first, True
+    while cloud is not None:
+        if len(cloud) < MIN_POINTS:
+            xs.append(x_prev)
+            n_pts.append(len(cloud))
+            res.append(np.nan)
+            inl.append(0.0)
+        else:
+            # The first frame starts from the T-pose guess: more evaluations, no pull to the guess.
+            fit = fitter.fit_frame(cloud, x_prev, max_nfev=10 * fitter.max_nfev if start else None,
+                                   smooth_w=0.0 if start else None)
+            r = np.abs(fit.residual_m)
+            inlier = r < INLIER_M
+            xs.append(fit.x)
+            n_pts.append(len(cloud))
+            res.append(float(r[inlier].mean()) if inlier.any() else np.nan)
+            inl.append(float(inlier.mean()))
+            x_prev = fit.x
+        start = False
+        if progress is not None:
+            progress()
+        cloud = next(it, None)
+    return SequenceFit(dims, np.array(xs), np.array(n_pts), np.array(res), np.array(inl))

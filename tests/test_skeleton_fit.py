@@ -1,0 +1,94 @@
+"""Person segmentation and skeleton fit on a few rendered frames of the simulator's body surface
+(a different body shape from the fitter's capsules) seen by two virtual Kinects in the studio."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calibration.background import background_from_frames
+from gtcapture.body import JOINT_NAMES, BodyDimensions
+from gtcapture.body_surface import BodySurface
+from gtcapture.kinect_sim import DepthCamera, kinect_intrinsics, place_cameras
+from gtcapture.layout import DepthStream
+from gtcapture.motion import arm_rotvec, body_pose_world, mirror_rotvec
+from gtcapture.person import FLOOR_MARGIN_M, PersonSegmenter, pair_frames
+from gtcapture.skeleton_fit import fit_sequence
+
+IDX = {n: i for i, n in enumerate(JOINT_NAMES)}
+DIMS = BodyDimensions(1.72)
+ROOT_M = np.array([0.1, 0.0, -0.05])  # where the subject stands (the hip is above it)
+
+
+def poses(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n poses: the T-pose, then both upper arms lowering and the left elbow bending."""
+    R_local = np.broadcast_to(np.eye(3), (n, len(JOINT_NAMES), 3, 3)).copy()
+    root = np.tile(ROOT_M + [0.0, DIMS.length_m("hip_height"), 0.0], (n, 1))
+    for k in range(1, n):
+        s = k / (n - 1)
+        left = arm_rotvec(-35.0 * s, -20.0 * s)
+        R_local[k, IDX["LShoulder"]] = Rotation.from_rotvec(left).as_matrix()
+        R_local[k, IDX["RShoulder"]] = Rotation.from_rotvec(mirror_rotvec(left)).as_matrix()
+        R_local[k, IDX["LForearm"]] = Rotation.from_euler("y", -40.0 * s, degrees=True).as_matrix()
+    return root, R_local
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    intr = kinect_intrinsics("v2")
+    cameras = {c: DepthCamera(intr, T, "v2") for c, T in place_cameras(2).items()}
+    rng = np.random.default_rng(3)
+    empty = {c: np.stack([cam.render([], rng) for _ in range(3)]) for c, cam in cameras.items()}
+    surface = BodySurface.build(DIMS)
+    root, R_local = poses(6)
+    p, R = body_pose_world(DIMS, root, R_local)
+    depth = [{c: cam.render([surface.posed(p[k], R[k])], rng) for c, cam in cameras.items()} for k in range(len(p))]
+    return cameras, empty, depth, p
+
+
+def segmenter(cameras, empty) -> PersonSegmenter:
+    streams = {c: DepthStream(f"/nonexistent/{c}", cam.intrinsics) for c, cam in cameras.items()}
+    backgrounds = {c: background_from_frames(empty[c], cam.intrinsics, "empty-room") for c, cam in cameras.items()}
+    return PersonSegmenter(streams, backgrounds, {c: cam.T_world_cam for c, cam in cameras.items()})
+
+
+def test_segmentation_keeps_the_person_only(rendered):
+    cameras, empty, depth, p = rendered
+    pts = segmenter(cameras, empty).segment(depth[0])
+    assert len(pts) > 1000
+    assert pts[:, 1].min() > FLOOR_MARGIN_M
+    # everything lies within the T-pose's reach of the subject's vertical axis and below the head top
+    horizontal = np.linalg.norm(pts[:, [0, 2]] - ROOT_M[[0, 2]], axis=1)
+    reach_m = sum(DIMS.length_m(k) for k in ("shoulder_half_width", "arm", "forearm", "hand"))
+    assert horizontal.max() < reach_m + 0.05
+    assert pts[:, 1].max() < DIMS.height_m + 0.03
+    # both arms are there: points near each wrist
+    for wrist in ("LHand", "RHand"):
+        assert np.min(np.linalg.norm(pts - p[0, IDX[wrist]], axis=1)) < 0.06
+
+
+def test_fit_follows_the_pose(rendered):
+    cameras, empty, depth, p_true = rendered
+    seg = segmenter(cameras, empty)
+    fit = fit_sequence([seg.segment(d) for d in depth])
+    assert abs(fit.dims.height_m - DIMS.height_m) < 0.05
+    err_cm = 100 * np.linalg.norm(fit.joint_positions_m() - p_true, axis=-1)
+    body = [IDX[j] for j in ("Hip", "Chest", "Head", "LShoulder", "LForearm", "LHand", "RShoulder", "RForearm",
+                             "RHand", "LShin", "RShin", "LFoot", "RFoot")]
+    assert err_cm[:, body].mean() < 5.0, err_cm[:, body].mean(axis=0)
+    assert err_cm[:, body].max() < 12.0, err_cm[:, body].max(axis=0)
+    assert np.all(fit.inlier_fraction > 0.8)
+
+
+def test_pair_frames_picks_the_nearest(tmp_path):
+    intr = kinect_intrinsics("v2")
+    streams = {c: DepthStream(tmp_path / c, intr) for c in ("cam0", "cam1")}
+    blank = np.zeros((intr.height, intr.width), np.uint16)
+    for i, t in enumerate([10.0, 10.033, 10.067]):
+        streams["cam0"].write_frame(i, blank, t, t)
+    for i, t in enumerate([10.01, 10.05, 10.06, 10.2]):
+        streams["cam1"].write_frame(i, blank, t, t)
+    for s in streams.values():
+        s.close()
+    pairs = pair_frames(streams)
+    assert list(pairs.frames["cam1"]) == [0, 1, 2]
+    np.testing.assert_allclose(pairs.gap_s, [0.01, 0.017, 0.007], atol=1e-9)
