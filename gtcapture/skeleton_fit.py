@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_offsets, tpose_positions
+from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, tpose_offsets, tpose_positions
 from gtcapture.errors import InputError
 from gtcapture.motion import body_pose_world
 
@@ -100,6 +100,8 @@ class CapsuleBody:
         self.r1 = H * np.array([c.r1_h for c in CAPSULES])
         self._a_local = self.a_rest - self.rest[self.bone]
         self._b_local = self.b_rest - self.rest[self.bone]
+        # _moves[capsule, k]: the capsule's bone is FREE_JOINTS[k] or below it
+        self._moves = np.array([[_descends(int(b), int(k)) for k in _FREE] for b in self.bone], dtype=float)
 
     def pose(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Parameters x (3 + 3·len(FREE_JOINTS),) → p_world_joint (J, 3) m, R_world_joint (J, 3, 3)."""
@@ -108,6 +110,18 @@ class CapsuleBody:
 
     def signed_distance(self, x: np.ndarray, points: np.ndarray) -> np.ndarray:
         """(N,) signed distance, metres, of world points (N, 3) to the nearest capsule surface."""
+        return self.distance_and_jacobian(x, points, jacobian=False)[0]
+
+    def distance_and_jacobian(self, x: np.ndarray, points: np.ndarray, *, jacobian: bool = True
+                              ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Signed distances (N,) metres of points (N, 3) to the nearest capsule surface and, if
+        asked, their Jacobian (N, len(x)) with respect to the parameters.
+
+        The Jacobian is analytic (a finite-difference one costs a residual evaluation per
+        parameter, ~40× more): a joint's rotation vector θ, through the left Jacobian J_l(θ) of
+        SO(3), turns the subtree about the joint by ω = R_world_parent J_l(θ) δθ, which moves the
+        nearest axis point c by ω × (c − p_joint); the distance changes by −n · that, n the unit
+        direction from c to the point (the taper's change along the axis is neglected)."""
         p, R = self.pose(x)
         Rb, pb = R[self.bone], p[self.bone]
         a = np.einsum("pij,pj->pi", Rb, self._a_local) + pb
@@ -115,8 +129,48 @@ class CapsuleBody:
         ab = b - a
         d = points[:, None, :] - a[None]  # (N, P, 3)
         t = np.clip(np.einsum("npi,pi->np", d, ab) / np.einsum("pi,pi->p", ab, ab), 0.0, 1.0)
-        dist = np.linalg.norm(d - t[..., None] * ab[None], axis=-1) - (self.r0 + t * (self.r1 - self.r0))
-        return dist.min(axis=1)
+        offset = d - t[..., None] * ab[None]  # (N, P, 3) from the nearest axis point to the point
+        length = np.linalg.norm(offset, axis=-1)
+        dist = length - (self.r0 + t * (self.r1 - self.r0))
+        nearest = dist.argmin(axis=1)
+        rows = np.arange(len(points))
+        out = dist[rows, nearest]
+        if not jacobian:
+            return out, None
+        n = offset[rows, nearest] / np.maximum(length[rows, nearest], 1e-9)[:, None]  # (N, 3)
+        c = points - offset[rows, nearest]  # nearest axis points (N, 3)
+        J = np.zeros((len(points), len(x)))
+        J[:, :3] = -n
+        parent = PARENT_INDEX[_FREE]
+        R_parent = np.where((parent < 0)[:, None, None], np.eye(3), R[np.maximum(parent, 0)])
+        axes = np.einsum("kij,kjl->kil", R_parent, _left_jacobian(x[3:].reshape(-1, 3)))  # (K, 3, 3)
+        v = c[:, None, :] - p[_FREE][None]  # (N, K, 3)
+        g = -np.cross(v, n[:, None, :])  # (N, K, 3) gradient with respect to ω
+        g *= self._moves[nearest][:, :, None]
+        J[:, 3:] = np.einsum("nki,kij->nkj", g, axes).reshape(len(points), -1)
+        return out, J
+
+
+def _left_jacobian(theta: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) left Jacobians of SO(3) at rotation vectors theta (K, 3): exp(θ + δ) ≈ exp(J_l δ) exp(θ)
+    (Barfoot, *State Estimation for Robotics*, 2017, eq. 7.77a)."""
+    phi = np.linalg.norm(theta, axis=1)
+    K = np.zeros((len(theta), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -theta[:, 2], theta[:, 1], -theta[:, 0]
+    K -= np.swapaxes(K, 1, 2)
+    small = phi < 1e-6
+    ph = np.where(small, 1.0, phi)
+    c1 = np.where(small, 0.5, (1 - np.cos(ph)) / ph**2)
+    c2 = np.where(small, 1.0 / 6.0, (ph - np.sin(ph)) / ph**3)
+    return np.eye(3) + c1[:, None, None] * K + c2[:, None, None] * (K @ K)
+
+
+def _descends(joint: int, ancestor: int) -> bool:
+    while joint >= 0:
+        if joint == ancestor:
+            return True
+        joint = int(PARENT_INDEX[joint])
+    return False
 
 
 def local_rotations(x: np.ndarray) -> np.ndarray:
@@ -176,10 +230,15 @@ class SkeletonFitter:
         pts = self.subsample(points_world)
         w = (self.smooth_w if smooth_w is None else smooth_w) * np.sqrt(len(pts) / self.max_points)
 
+        prior_jac = w * np.eye(len(x_prev))
+
         def residuals(x):
             return np.concatenate([self.body.signed_distance(x, pts), w * (x - x_prev)])
 
-        sol = least_squares(residuals, x_prev, loss="huber", f_scale=self.huber_m, method="trf",
+        def jacobian(x):
+            return np.vstack([self.body.distance_and_jacobian(x, pts)[1], prior_jac])
+
+        sol = least_squares(residuals, x_prev, jac=jacobian, loss="huber", f_scale=self.huber_m, method="trf",
                             max_nfev=max_nfev or self.max_nfev, x_scale=0.1)
         return FrameFit(sol.x, self.body.signed_distance(sol.x, points_world))
 
