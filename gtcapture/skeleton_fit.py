@@ -34,6 +34,9 @@ FREE_JOINTS: tuple[str, ...] = (
     "LThigh", "LShin", "LFoot", "RThigh", "RShin", "RFoot",
 )
 _FREE = np.array([_IDX[j] for j in FREE_JOINTS])
+REST_HEAD = 6.0
+# per parameter of the non-root joints: the rest pull's multiplier
+_REST_SCALE = np.repeat([REST_HEAD if j == "Head" else 1.0 for j in FREE_JOINTS[1:]], 3)
 
 
 @dataclass(frozen=True)
@@ -151,6 +154,11 @@ class CapsuleBody:
         return out, J
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(3, 3) cross-product matrix: _skew(a) @ b = a × b."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
 def _left_jacobian(theta: np.ndarray) -> np.ndarray:
     """(K, 3, 3) left Jacobians of SO(3) at rotation vectors theta (K, 3): exp(θ + δ) ≈ exp(J_l δ) exp(θ)
     (Barfoot, *State Estimation for Robotics*, 2017, eq. 7.77a)."""
@@ -193,23 +201,34 @@ def estimate_height_m(points_world: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class FrameFit:
-    """One frame's fit: x parameters, residual_m (N,) signed distances of its points."""
+    """One frame's fit: x parameters, residual_m (N,) signed distances of its points, cost the
+    optimiser's final robust cost (of the subsample, prior terms included)."""
 
     x: np.ndarray
     residual_m: np.ndarray
+    cost: float
 
 
 class SkeletonFitter:
     """Frame-by-frame fit of a CapsuleBody.
 
     huber_m : scale of the Huber loss; smooth_w : weight of the pull towards the previous
-    frame's parameters (per radian / per metre, against point residuals in metres);
+    frame's parameters (per radian / per metre, against point residuals in metres); rest_w :
+    weight of the pull of every joint rotation towards the T-pose — it picks, of the rotations
+    that fit the points equally, the one without twist about the bone (round capsules cannot
+    see it) and holds the feet, which few points constrain, and the head ×REST_HEAD (a
+    near-sphere shows little of its rotation); upright_w : weight of the pull of the root
+    upright (its tilt, not its heading): the pelvis, nearly a cylinder whose lower part the
+    thighs hide, shows its tilt poorly (measured: 10° of tilt, taken back by the spine and the
+    thighs, without it);
     max_points : points per frame (a random subset, seeded); max_nfev : optimiser evaluations.
     """
 
     def __init__(self, dims: BodyDimensions, *, huber_m: float = 0.015, smooth_w: float = 0.3,
-                 max_points: int = 1500, max_nfev: int = 30, seed: int = 0):
+                 rest_w: float = 0.05, upright_w: float = 3.0, max_points: int = 1500, max_nfev: int = 30, seed: int = 0):
         self.body = CapsuleBody(dims)
+        self.rest_w = rest_w
+        self.upright_w = upright_w
         self.huber_m = huber_m
         self.smooth_w = smooth_w
         self.max_points = max_points
@@ -230,17 +249,45 @@ class SkeletonFitter:
         pts = self.subsample(points_world)
         w = (self.smooth_w if smooth_w is None else smooth_w) * np.sqrt(len(pts) / self.max_points)
 
-        prior_jac = w * np.eye(len(x_prev))
+        w_rest = self.rest_w * np.sqrt(len(pts) / self.max_points) * _REST_SCALE
+        prior_jac = np.vstack([w * np.eye(len(x_prev)), w_rest[:, None] * np.eye(len(x_prev))[6:]])
+        w_up = self.upright_w * np.sqrt(len(pts) / self.max_points)
+
+        # The Huber loss applies to the point distances only (scipy's `loss` would also make the
+        # priors robust, i.e. nearly powerless): each distance r becomes the pseudo-residual
+        # s = sign(r) √(2 ρ(r)), ρ the Huber function, whose square is the loss.
+        delta = self.huber_m
+
+        def robust(r):
+            a = np.abs(r)
+            s = np.where(a <= delta, r, np.sign(r) * np.sqrt(np.maximum(2 * delta * a - delta**2, 0.0)))
+            ds = np.where(a <= delta, 1.0, delta / np.maximum(np.abs(s), 1e-12))
+            return s, ds
+
+        def priors(x):
+            up = Rotation.from_rotvec(x[3:6]).apply([0.0, 1.0, 0.0])
+            return np.concatenate([w * (x - x_prev), w_rest * x[6:], w_up * up[[0, 2]]]), up
 
         def residuals(x):
-            return np.concatenate([self.body.signed_distance(x, pts), w * (x - x_prev)])
+            return np.concatenate([robust(self.body.signed_distance(x, pts))[0], priors(x)[0]])
 
         def jacobian(x):
-            return np.vstack([self.body.distance_and_jacobian(x, pts)[1], prior_jac])
+            r, J = self.body.distance_and_jacobian(x, pts)
+            # d(R e_y) = ω × (R e_y) with ω = J_l(θ) δθ for the root's rotation vector θ
+            up = priors(x)[1]
+            J_up = np.zeros((2, len(x)))
+            J_up[:, 3:6] = (-w_up * _skew(up) @ _left_jacobian(x[None, 3:6])[0])[[0, 2]]
+            return np.vstack([robust(r)[1][:, None] * J, prior_jac, J_up])
 
-        sol = least_squares(residuals, x_prev, jac=jacobian, loss="huber", f_scale=self.huber_m, method="trf",
-                            max_nfev=max_nfev or self.max_nfev, x_scale=0.1)
-        return FrameFit(sol.x, self.body.signed_distance(sol.x, points_world))
+        sol = least_squares(residuals, x_prev, jac=jacobian, method="trf", max_nfev=max_nfev or self.max_nfev,
+                            x_scale=0.1)
+        return FrameFit(sol.x, self.body.signed_distance(sol.x, points_world), float(sol.cost))
+
+    def fit_first(self, points_world: np.ndarray) -> FrameFit:
+        """Fit the held T-pose of a trial's first frame from `initial_parameters` (ten times the
+        evaluations, no pull towards the guess)."""
+        return self.fit_frame(points_world, self.initial_parameters(points_world), max_nfev=10 * self.max_nfev,
+                              smooth_w=0.0)
 
     def initial_parameters(self, points_world: np.ndarray) -> np.ndarray:
         """T-pose parameters with the root under the cloud's centroid (x, z) at hip height."""
@@ -250,6 +297,9 @@ class SkeletonFitter:
 
 INLIER_M = 0.03  # a point within 3 cm of the fitted surface is explained by it
 MIN_POINTS = 100  # fewer person points than this: the frame keeps the previous pose
+# Candidate heights over the cloud's top: the cameras look at the crown from below and at a
+# grazing angle, so the cloud's top is at or under it (measured: 3 % under on the simulator).
+HEIGHT_STEPS = np.linspace(0.0, 0.06, 5)
 
 
 @dataclass(frozen=True)
@@ -282,36 +332,44 @@ class SequenceFit:
 
 def fit_sequence(clouds, *, height_m: float | None = None, progress=None, **fitter_kwargs) -> SequenceFit:
     """Fit an iterable of per-frame person clouds (each (N, 3) world metres); the first is the
-    held T-pose facing +z.  height_m: the subject's height (default: from the first cloud).
-    progress: called once per frame.  fitter_kwargs go to SkeletonFitter."""
+    held T-pose facing +z.  height_m: the subject's height (default: the candidate height of
+    HEIGHT_STEPS whose first-frame fit has the lowest cost).  progress: called once per frame.
+    fitter_kwargs go to SkeletonFitter."""
     it = iter(clouds)
     first = next(it, None)
     if first is None or len(first) < MIN_POINTS:
         raise InputError("the first frame has no person (need the held T-pose to start the fit)")
-    dims = BodyDimensions(height_m if height_m is not None else estimate_height_m(first))
-    fitter = SkeletonFitter(dims, **fitter_kwargs)
-    x_prev = fitter.initial_parameters(first)
+    heights = [height_m] if height_m is not None else estimate_height_m(first) * (1.0 + HEIGHT_STEPS)
+    starts = []
+    for h in heights:
+        fitter = SkeletonFitter(BodyDimensions(float(h)), **fitter_kwargs)
+        starts.append((fitter.fit_first(first), fitter))
+    fit, fitter = min(starts, key=lambda s: s[0].cost)
     xs, n_pts, res, inl = [], [], [], []
-    cloud, start = first, True
-    while cloud is not None:
-        if len(cloud) < MIN_POINTS:
-            xs.append(x_prev)
-            n_pts.append(len(cloud))
+
+    def record(fit: FrameFit | None, n: int):
+        xs.append(x_prev)
+        n_pts.append(n)
+        if fit is None:
             res.append(np.nan)
             inl.append(0.0)
+            return
+        r = np.abs(fit.residual_m)
+        inlier = r < INLIER_M
+        res.append(float(r[inlier].mean()) if inlier.any() else np.nan)
+        inl.append(float(inlier.mean()))
+
+    x_prev = fit.x
+    record(fit, len(first))
+    if progress is not None:
+        progress()
+    for cloud in it:
+        if len(cloud) < MIN_POINTS:
+            record(None, len(cloud))
         else:
-            # The first frame starts from the T-pose guess: more evaluations, no pull to the guess.
-            fit = fitter.fit_frame(cloud, x_prev, max_nfev=10 * fitter.max_nfev if start else None,
-                                   smooth_w=0.0 if start else None)
-            r = np.abs(fit.residual_m)
-            inlier = r < INLIER_M
-            xs.append(fit.x)
-            n_pts.append(len(cloud))
-            res.append(float(r[inlier].mean()) if inlier.any() else np.nan)
-            inl.append(float(inlier.mean()))
+            fit = fitter.fit_frame(cloud, x_prev)
             x_prev = fit.x
-        start = False
+            record(fit, len(cloud))
         if progress is not None:
             progress()
-        cloud = next(it, None)
-    return SequenceFit(dims, np.array(xs), np.array(n_pts), np.array(res), np.array(inl))
+    return SequenceFit(fitter.body.dims, np.array(xs), np.array(n_pts), np.array(res), np.array(inl))
