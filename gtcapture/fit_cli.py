@@ -61,7 +61,7 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, *, 
     buf = io.StringIO()
     buf.write(",".join(CONFIDENCE_COLUMNS) + "\n")
     for i, t in enumerate(t_host_s):
-        buf.write(f"{i},{t!r},{1000 * fit.mean_residual_m[i]:.2f},{fit.inlier_fraction[i]:.4f},{fit.n_points[i]}\n")
+        buf.write(f"{i},{float(t)!r},{1000 * fit.mean_residual_m[i]:.2f},{fit.inlier_fraction[i]:.4f},{fit.n_points[i]}\n")
     atomic.write_text(trial.gt_dir / "confidence.csv", buf.getvalue(), overwrite=overwrite)
     return atomic.write_text(trial.gt_dir / "skeleton.bvh", format_bvh(bvh), overwrite=overwrite)
 

@@ -34,9 +34,12 @@ FREE_JOINTS: tuple[str, ...] = (
     "LThigh", "LShin", "LFoot", "RThigh", "RShin", "RFoot",
 )
 _FREE = np.array([_IDX[j] for j in FREE_JOINTS])
-REST_HEAD = 6.0
+# The head (a near-sphere) and the feet (short, their soles lost with the floor) show little of
+# their rotation: their rest pull is REST_WEAK times the others'.
+REST_WEAK = 6.0
+_WEAKLY_SEEN = ("Head", "LFoot", "RFoot")
 # per parameter of the non-root joints: the rest pull's multiplier
-_REST_SCALE = np.repeat([REST_HEAD if j == "Head" else 1.0 for j in FREE_JOINTS[1:]], 3)
+_REST_SCALE = np.repeat([REST_WEAK if j in _WEAKLY_SEEN else 1.0 for j in FREE_JOINTS[1:]], 3)
 
 
 @dataclass(frozen=True)
@@ -216,8 +219,8 @@ class SkeletonFitter:
     frame's parameters (per radian / per metre, against point residuals in metres); rest_w :
     weight of the pull of every joint rotation towards the T-pose — it picks, of the rotations
     that fit the points equally, the one without twist about the bone (round capsules cannot
-    see it) and holds the feet, which few points constrain, and the head ×REST_HEAD (a
-    near-sphere shows little of its rotation); upright_w : weight of the pull of the root
+    see it), REST_WEAK times stronger for the head and feet, which show little of their
+    rotation; upright_w : weight of the pull of the root
     upright (its tilt, not its heading): the pelvis, nearly a cylinder whose lower part the
     thighs hide, shows its tilt poorly (measured: 10° of tilt, taken back by the spine and the
     thighs, without it);
