@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "eval.evaluate_cli",
     "gtcapture.bvh_cli",
     "gtcapture.import_cli",
+    "gtcapture.fit_cli",
     "gtcapture.batch_cli",
 )
 
