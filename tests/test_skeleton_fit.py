@@ -92,3 +92,26 @@ def test_pair_frames_picks_the_nearest(tmp_path):
     pairs = pair_frames(streams)
     assert list(pairs.frames["cam1"]) == [0, 1, 2]
     np.testing.assert_allclose(pairs.gap_s, [0.01, 0.017, 0.007], atol=1e-9)
+
+
+def test_ground_truth_files_round_trip(tmp_path, rendered):
+    from gtcapture.bvh import read_bvh
+    from gtcapture.fit_cli import CONFIDENCE_COLUMNS, write_ground_truth
+    from gtcapture.layout import Session
+    from gtcapture.skeleton_fit import SequenceFit, tpose_parameters
+
+    cameras, _, _, _ = rendered
+    trial = Session.create(tmp_path / "s", {c: cam.intrinsics for c, cam in cameras.items()}).create_trial("t1")
+    x = np.stack([tpose_parameters([0.0, 0.9 + 0.01 * k, 0.0]) for k in range(3)])
+    fit = SequenceFit(DIMS, x, np.array([500, 40, 600]), np.array([0.008, np.nan, 0.009]), np.array([0.9, 0.0, 0.95]))
+    t_host_s = np.float64(30434.1) + np.array([0.0, 0.0334, 0.0667])
+    write_ground_truth(trial, fit, t_host_s)
+    table = np.genfromtxt(trial.gt_dir / "confidence.csv", delimiter=",", names=True)
+    assert table.dtype.names == CONFIDENCE_COLUMNS
+    np.testing.assert_array_equal(table["t_host_s"], t_host_s)
+    assert np.isnan(table["mean_residual_mm"][1]) and table["inlier_fraction"][1] == 0.0
+    bvh = read_bvh(trial.gt_dir / "skeleton.bvh")
+    assert bvh.n_frames == 3
+    np.testing.assert_allclose(bvh.motion[:, 1], x[:, 1], atol=1e-6)
+    with pytest.raises(FileExistsError):
+        write_ground_truth(trial, fit, t_host_s)
