@@ -83,7 +83,7 @@ class PersonSegmenter:
         self.cluster_eps_m = cluster_eps_m
 
     @classmethod
-    def for_trial(cls, trial: Trial, **kwargs) -> "PersonSegmenter":
+    def for_trial(cls, trial: Trial, **kwargs) -> PersonSegmenter:
         """Streams, calibration and background models of a trial's session (empty-room
         recording if the session has one, else the trial's farthest readings)."""
         session = trial.session
