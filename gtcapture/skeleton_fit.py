@@ -6,9 +6,10 @@ of tapered capsules, one or two per bone, with radii proportional to body height
 figures from the girths of adults, not the simulator's surface mesh); a frame's pose minimises a
 robust (Huber) sum of signed point-to-capsule-surface distances over the root position, the
 root rotation and the rotations (rotation vectors) of the free joints, warm-started from the
-previous frame with a small pull towards it (which also holds the unobservable twist of a limb
-about its own axis).  The first frame is the trial's held T-pose facing +z: its height comes
-from the cloud's vertical extent and its root from the cloud's centroid.
+previous frame, plus least-squares pulls towards the previous frame, towards the T-pose (which
+picks the twist of a limb about its own axis, unobservable with round capsules) and of the
+pelvis upright.  The first frame is the trial's held T-pose facing +z: its height comes from
+the cloud's vertical extent and its root from the cloud's centroid.
 """
 
 from __future__ import annotations
