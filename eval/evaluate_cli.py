@@ -5,16 +5,18 @@ writes TRIAL/eval/ (per_joint.csv, error_vs_speed.csv, error_correlation.csv, pr
 displacement.csv from TRIAL/wearable/orientations.npz, figures, report.md) and TRIAL/trial.rrd.  Given a session, it evaluates every trial that has
 joint angles and writes SESSION/eval/table_iii.csv (mean error per motion type and joint).
 
-Ground truth: the skeleton fitter that turns the fused Kinect clouds into gt/skeleton.bvh is
-not part of this release, so the ground truth of a simulated session is the simulator's true
-motion (truth/<trial>/motion.bvh, frame 0 at trial.json's t_start_host_s on the trial clock);
-the report says so.  A session without either is refused with a clear error.
+Ground truth: gt/skeleton.bvh fitted to both Kinects by `gtcapture fit` (frame times in
+gt/confidence.csv), or for a simulated session the simulator's true motion
+(truth/<trial>/motion.bvh, frame 0 at trial.json's t_start_host_s); `--ground-truth` chooses,
+and the report says which it used and, for a fit of a simulated session, how far the fit is
+from the truth.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -39,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="garment joint angles against ground truth: tables, figures, trial.rrd")
     p.add_argument("path", type=Path, help="a trial directory, or a session directory (all trials)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
+    p.add_argument("--ground-truth", choices=GT_SOURCES, default="auto",
+                   help="gt/skeleton.bvh from `gtcapture fit`, the simulator's truth, or auto (the fit if present)")
     p.set_defaults(func=run)
 
 
@@ -66,19 +70,61 @@ def read_joint_angles_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return t_s, table[:, np.array(q_cols)]
 
 
-def ground_truth(trial: layout.Trial) -> tuple[GroundTruth, str]:
-    """The trial's ground truth and a sentence saying where it comes from."""
+GT_SOURCES = ("auto", "fit", "truth")
+
+
+def fitted_ground_truth(trial: layout.Trial) -> GroundTruth:
+    """gt/skeleton.bvh from `gtcapture fit`; frame i is at gt/confidence.csv's t_host_s[i]."""
+    bvh_path, conf_path = trial.gt_dir / "skeleton.bvh", trial.gt_dir / "confidence.csv"
+    if not bvh_path.is_file():
+        raise InputError("no fitted skeleton (run `gtcapture fit` first)", source=str(bvh_path))
+    try:
+        conf = np.genfromtxt(conf_path, delimiter=",", names=True)
+    except (OSError, ValueError) as e:
+        raise FormatError(f"unreadable per-frame confidence ({e})", source=str(conf_path)) from None
+    bvh = read_bvh(bvh_path)
+    t_s = np.atleast_1d(conf["t_host_s"])
+    if len(t_s) != bvh.n_frames:
+        raise FormatError(f"{len(t_s)} rows for the {bvh.n_frames} frames of skeleton.bvh", source=str(conf_path))
+    if not np.all(np.isfinite(t_s)) or np.any(np.diff(t_s) <= 0):
+        raise FormatError("t_host_s must be finite and strictly increasing", source=str(conf_path))
+    return dataclasses.replace(GroundTruth.from_bvh(bvh, float(t_s[0])), t_s=t_s)
+
+
+def simulated_ground_truth(trial: layout.Trial) -> GroundTruth:
+    """truth/<trial>/motion.bvh of a simulated session; frame 0 at trial.json's t_start_host_s."""
     truth_bvh = trial.session.truth_dir / trial.trial_id / "motion.bvh"
     if not truth_bvh.is_file():
-        raise InputError("no ground truth: skeleton fitting of the Kinect clouds is not implemented yet, and this "
-                         f"is not a simulated session (no {truth_bvh.relative_to(trial.session.path)})",
-                         source=str(trial.path))
+        raise InputError("not a simulated session: no true motion", source=str(truth_bvh))
     meta = trial.meta
     if "t_start_host_s" not in meta:
         raise FormatError("trial.json lacks t_start_host_s (the trial-clock time of the motion's frame 0)",
                           source=str(trial.path / "trial.json"))
-    gt = GroundTruth.from_bvh(read_bvh(truth_bvh), float(meta["t_start_host_s"]))
-    return gt, "Ground truth: the simulator's true motion (truth/…/motion.bvh); no skeleton fit in this release."
+    return GroundTruth.from_bvh(read_bvh(truth_bvh), float(meta["t_start_host_s"]))
+
+
+def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth, list[str]]:
+    """The trial's ground truth and sentences saying where it comes from (and, for a fit of a
+    simulated session, how far the fit is from the simulator's truth).
+
+    source : "fit" (gt/skeleton.bvh), "truth" (the simulator's motion), or "auto": the fit when
+    there is one, else the simulator's truth.
+    """
+    if source not in GT_SOURCES:
+        raise InputError(f"ground-truth source must be one of {GT_SOURCES}, got {source!r}")
+    has_fit = (trial.gt_dir / "skeleton.bvh").is_file()
+    if source == "truth" or (source == "auto" and not has_fit):
+        if source == "auto" and not (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
+            raise InputError("no ground truth: run `gtcapture fit` on the trial first", source=str(trial.path))
+        return simulated_ground_truth(trial), ["Ground truth: the simulator's true motion (truth/…/motion.bvh)."]
+    gt = fitted_ground_truth(trial)
+    notes = ["Ground truth: the skeleton fitted to both Kinects (gt/skeleton.bvh, `gtcapture fit`)."]
+    if (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
+        fit_err = compare(simulated_ground_truth(trial), gt.t_s, gt.q_joints)
+        notes.append(f"Against the simulator's true motion the fit's joint angles are off by "
+                     f"{np.nanmean(fit_err.geodesic_deg):.1f}° on average (geodesic; max joint mean "
+                     f"{np.nanmax(np.nanmean(fit_err.geodesic_deg, axis=0)):.1f}°).")
+    return gt, notes
 
 
 def _nearest_frames(stream: layout.DepthStream, t_s: np.ndarray) -> np.ndarray:
@@ -88,9 +134,9 @@ def _nearest_frames(stream: layout.DepthStream, t_s: np.ndarray) -> np.ndarray:
     return table.frame[np.where(left_closer, i - 1, i)]
 
 
-def evaluate_trial(trial: layout.Trial, *, rrd: bool = True) -> TrialErrors:
+def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "auto") -> TrialErrors:
     """Evaluate one trial; writes TRIAL/eval/ and (unless rrd=False) TRIAL/trial.rrd."""
-    gt, source = ground_truth(trial)
+    gt, notes = ground_truth(trial, gt_source)
     t_est, q_est = read_joint_angles_csv(trial.wearable_dir / "joint_angles.csv")
     err = compare(gt, t_est, q_est, motion=str(trial.meta.get("motion", "")))
     displacement = None
@@ -100,7 +146,7 @@ def evaluate_trial(trial: layout.Trial, *, rrd: bool = True) -> TrialErrors:
             displacement = sensor_displacement(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"],
                                                load_garment())
     write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
-                       notes=[source], displacement=displacement)
+                       notes=notes, displacement=displacement)
     if rrd:
         _write_recording(trial, gt, err)
     return err
@@ -148,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.path)
     if (path / "trial.json").is_file():
         trial = layout.Trial.open(path)
-        err = evaluate_trial(trial, rrd=not args.no_rrd)
+        err = evaluate_trial(trial, rrd=not args.no_rrd, gt_source=args.ground_truth)
         print_summary(trial.trial_id, err)
         print(f"report: {trial.eval_dir / 'report.md'}" + ("" if args.no_rrd else f"; recording: {trial.rrd_path}"))
         return 0
@@ -159,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
         if not (trial.wearable_dir / "joint_angles.csv").is_file():
             print(f"{tid}: no joint angles, skipped (run `gtcapture fuse`)", file=sys.stderr)
             continue
-        results.append(evaluate_trial(trial, rrd=not args.no_rrd))
+        results.append(evaluate_trial(trial, rrd=not args.no_rrd, gt_source=args.ground_truth))
         print_summary(tid, results[-1])
     if not results:
         raise InputError("no trial has joint angles to evaluate", source=str(path))

@@ -1,8 +1,9 @@
 """`gtcapture batch SESSION...`: regenerate the wearable and evaluation outputs of whole datasets.
 
 For every trial of every session it runs the stages in order — ingest (packets.bin →
-imu.npz), fuse (→ orientations.npz, joint_angles.csv), evaluate (→ eval/, trial.rrd) — and
-then each session's Table III.  It is resumable: a stage whose outputs are all newer than its
+imu.npz), fuse (→ orientations.npz, joint_angles.csv), fit (both Kinects → gt/skeleton.bvh;
+skipped for a trial without depth streams), evaluate (→ eval/) — and then each session's
+Table III.  It is resumable: a stage whose outputs are all newer than its
 inputs is skipped, so an interrupted batch picks up where it stopped (`--force` redoes
 everything).  A trial that fails is reported and the batch goes on with the next one; the exit
 code is 1 if any trial failed.
@@ -29,6 +30,7 @@ class Stage:
     inputs: Callable[[Trial], list[Path]]
     outputs: Callable[[Trial], list[Path]]
     argv: Callable[[Trial], list[str]]
+    applies: Callable[[Trial], bool] = lambda trial: True
 
 
 STAGES = (
@@ -37,7 +39,12 @@ STAGES = (
     Stage("fuse", lambda t: [t.imu_path],
           lambda t: [t.wearable_dir / "orientations.npz", t.wearable_dir / "joint_angles.csv"],
           lambda t: ["fuse", str(t.path)]),
-    Stage("evaluate", lambda t: [t.wearable_dir / "joint_angles.csv", t.wearable_dir / "orientations.npz"],
+    Stage("fit", lambda t: [t.kinect(cam).path / "frames.csv" for cam in t.session.camera_names],
+          lambda t: [t.gt_dir / "skeleton.bvh", t.gt_dir / "confidence.csv"],
+          lambda t: ["fit", str(t.path), "--quiet", "--force"],
+          lambda t: all((t.kinect(cam).path / "frames.csv").is_file() for cam in t.session.camera_names)),
+    Stage("evaluate", lambda t: [t.wearable_dir / "joint_angles.csv", t.wearable_dir / "orientations.npz",
+                                 t.gt_dir / "skeleton.bvh"],
           lambda t: [t.eval_dir / "report.md"], lambda t: ["evaluate", str(t.path), "--no-rrd"]),
 )
 
@@ -53,7 +60,8 @@ def is_current(stage: Stage, trial: Trial) -> bool:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("batch", help="ingest, fuse and evaluate every trial of whole sessions, resumably")
     p.add_argument("sessions", nargs="+", type=Path, help="session directories")
-    p.add_argument("--stages", default="ingest,fuse,evaluate", help="comma-separated subset, in pipeline order")
+    p.add_argument("--stages", default="ingest,fuse,fit,evaluate",
+                   help="comma-separated subset (default all: ingest, fuse, fit, evaluate)")
     p.add_argument("--force", action="store_true", help="redo stages whose outputs are up to date")
     p.set_defaults(func=run)
 
@@ -68,9 +76,12 @@ def run(args: argparse.Namespace) -> int:
     stages = [s for s in STAGES if s.name in wanted]
     sessions = [Session.open(p) for p in args.sessions]
     work = [(session, session.trial(tid)) for session in sessions for tid in session.trial_ids()]
-    failed, ran, skipped = [], 0, 0
+    failed, ran, skipped, not_applicable = [], 0, 0, 0
     for session, trial in tqdm(work, desc="trials", unit="trial", file=sys.stderr):
         for stage in stages:
+            if not stage.applies(trial):
+                not_applicable += 1
+                continue
             if not args.force and is_current(stage, trial):
                 skipped += 1
                 continue
@@ -86,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
                        if (t.eval_dir / "per_joint.csv").is_file()]
             if reports:
                 motion_table_from_reports(reports, session.path / "eval" / "table_iii.csv")
-    print(f"batch: {len(work)} trials, {ran} stage runs, {skipped} up to date, {len(failed)} failed", file=sys.stderr)
+    print(f"batch: {len(work)} trials, {ran} stage runs, {skipped} up to date, {not_applicable} not applicable, "
+          f"{len(failed)} failed", file=sys.stderr)
     for line in failed:
         print(f"  failed: {line}", file=sys.stderr)
     return 1 if failed else 0

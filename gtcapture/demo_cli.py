@@ -4,7 +4,8 @@ Runs the stages a studio day would, each through its own subcommand so the demo 
 CLI a user runs: simulate (board recording, background, a trial with both Kinects and the
 garment's packet capture) → calibrate (whiteboard extrinsics, checked against the simulator's
 true extrinsics) → ingest (decode, clock sync, resample) → fuse (Madgwick, T-pose calibration,
-Eq. 2) → evaluate (alignment, the paper's error analyses, trial.rrd).
+Eq. 2) → fit (the ground-truth skeleton from both Kinects) → evaluate (alignment, the paper's
+error analyses against the fitted ground truth, trial.rrd).
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     trial_dir = session.trial(session.trial_ids()[0]).path
     stage("ingest", ["ingest", str(trial_dir)])
     stage("fuse", ["fuse", str(trial_dir)])
+    stage("fit", ["fit", str(trial_dir), "--quiet"])
     stage("evaluate", ["evaluate", str(trial_dir)])
     print(f"\nDemo finished in {time.perf_counter() - started:.0f} s.", file=sys.stdout)
     print(f"Calibration against the simulator's truth: T_cam0_cam1 off by {rot_deg:.3f}° and {trans_mm:.2f} mm.")

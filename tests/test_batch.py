@@ -8,7 +8,8 @@ def test_batch_runs_every_stage_then_resumes_without_redoing(tmp_path, capsys):
     assert main(["simulate", str(out), "--motion", "arm-swing", "--seconds", "10", "--trials", "2",
                  "--no-depth", "--quiet", "--seed", "5"]) == 0
     assert main(["batch", str(out)]) == 0
-    assert "6 stage runs, 0 up to date, 0 failed" in capsys.readouterr().err
+    # no depth was simulated, so the skeleton fit does not apply
+    assert "6 stage runs, 0 up to date, 2 not applicable, 0 failed" in capsys.readouterr().err
     table = (out / "eval" / "table_iii.csv").read_text().splitlines()
     assert table[0].startswith("motion,Middle spine") and table[1].startswith("arm-swing,")
     # the table from the trials' reports equals the one evaluate computes over all samples

@@ -1,9 +1,12 @@
+import json
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from eval.evaluate_cli import read_joint_angles_csv
 from fusion.fuse_cli import joint_angles_csv
+from gtcapture.bvh import Bvh, read_bvh, write_bvh
 from gtcapture.cli import main
 from gtcapture.errors import FormatError
 
@@ -45,3 +48,20 @@ def test_simulated_trial_end_to_end(tmp_path, capsys):
     assert min(disp["Left forearm"], disp["Right forearm"]) > disp["Torso"]
     assert main(["evaluate", str(out), "--no-rrd"]) == 0
     assert (out / "eval" / "table_iii.csv").read_text().startswith("motion,Middle spine")
+
+    # a fitted skeleton, when present, is the ground truth: here a 30 Hz copy of the true motion
+    truth = read_bvh(out / "truth" / trial.name / "motion.bvh")
+    every = 3  # 100 Hz → 33 Hz, irregular host times as a Kinect's
+    sub = Bvh(truth.skeleton, truth.frame_time_s * every, truth.motion[::every])
+    write_bvh(trial / "gt" / "skeleton.bvh", sub)
+    t0 = json.loads((trial / "trial.json").read_text())["t_start_host_s"]
+    t_host = t0 + np.arange(sub.n_frames) * sub.frame_time_s
+    rows = "\n".join(f"{i},{t:.9f},9.0,0.97,1500" for i, t in enumerate(t_host))
+    (trial / "gt" / "confidence.csv").write_text("frame,t_host_s,mean_residual_mm,inlier_fraction,n_points\n" + rows + "\n")
+    assert main(["evaluate", str(trial), "--no-rrd"]) == 0
+    report = (trial / "eval" / "report.md").read_text()
+    assert "skeleton fitted to both Kinects" in report
+    assert "off by 0.0° on average" in report  # the "fit" is the truth itself
+    fitted = {r.split(",")[0]: float(r.split(",")[1]) for r in (trial / "eval" / "per_joint.csv").read_text().splitlines()[1:]}
+    for joint in mean:  # same errors as against the truth, up to the coarser sampling
+        assert abs(fitted[joint] - mean[joint]) < 1.5, joint
