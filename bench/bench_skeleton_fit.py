@@ -8,13 +8,17 @@ in place (the fit that does nothing), so the figures show how much of the motion
     .venv/bin/gtcapture simulate /tmp/fitsess --motion upper-arms --seconds 12 --seed 1 --quiet
     .venv/bin/gtcapture calibrate /tmp/fitsess
     .venv/bin/python bench/bench_skeleton_fit.py /tmp/fitsess/trials/upper-arms-01 [--write]
+
+Without a trial it simulates and calibrates that session itself in a temporary directory.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -22,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from eval.metrics import joint_errors
 from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, paper_joint_rotations
 from gtcapture.bvh import forward_kinematics, read_bvh
+from gtcapture.cli import main as gtcapture_main
 from gtcapture.fit_cli import fit_trial, write_ground_truth
 from gtcapture.layout import Trial
 from gtcapture.motion import body_pose_world
@@ -47,14 +52,26 @@ def _angle_errors(R_true, R_fit) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("trial")
+    ap.add_argument("trial", nargs="?", help="a simulated, calibrated trial (default: simulate a 12 s upper-arms "
+                                              "trial and calibrate it in a temporary directory)")
     ap.add_argument("--write", action="store_true", help="also write gt/skeleton.bvh and gt/confidence.csv")
     args = ap.parse_args()
-    trial = Trial.open(args.trial)
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.trial is None:
+            session = Path(tmp) / "session"
+            for argv in (["simulate", str(session), "--motion", "upper-arms", "--seconds", "12", "--seed", "1",
+                          "--quiet"], ["calibrate", str(session)]):
+                if gtcapture_main(argv):
+                    raise SystemExit(f"bench: gtcapture {argv[0]} failed")
+            args.trial = str(next((session / "trials").iterdir()))
+        run(Trial.open(args.trial), args.write)
+
+
+def run(trial: Trial, write: bool) -> None:
     t = time.perf_counter()
     fit, t_host_s = fit_trial(trial)
     runtime_s = time.perf_counter() - t
-    if args.write:
+    if write:
         write_ground_truth(trial, fit, t_host_s, overwrite=True)
     truth = read_bvh(trial.session.truth_dir / trial.trial_id / "motion.bvh")
     p_true, R_true = _interp_truth(truth, float(trial.meta["t_start_host_s"]), t_host_s)
