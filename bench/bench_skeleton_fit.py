@@ -15,7 +15,9 @@ Without a trial it simulates and calibrates that session itself in a temporary d
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -61,7 +63,9 @@ def main() -> None:
             session = Path(tmp) / "session"
             for argv in (["simulate", str(session), "--motion", "upper-arms", "--seconds", "12", "--seed", "1",
                           "--quiet"], ["calibrate", str(session)]):
-                if gtcapture_main(argv):
+                with contextlib.redirect_stdout(sys.stderr):  # stdout carries only the JSON
+                    code = gtcapture_main(argv)
+                if code:
                     raise SystemExit(f"bench: gtcapture {argv[0]} failed")
             args.trial = str(next((session / "trials").iterdir()))
         run(Trial.open(args.trial), args.write)
