@@ -147,8 +147,11 @@ def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "a
                                                load_garment())
     write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
                        notes=notes, displacement=displacement)
+    outputs = [trial.eval_dir / "report.md", trial.eval_dir / "per_joint.csv"]
     if rrd:
         _write_recording(trial, gt, err)
+        outputs.append(trial.rrd_path)
+    trial.record_outputs("evaluate", outputs, ground_truth=notes[0], lag_s=round(err.lag_s, 4))
     return err
 
 

@@ -91,6 +91,9 @@ def run_fuse(args: argparse.Namespace) -> int:
                      facing_heading_rad=np.array(heading), filter=np.array(args.filter),
                      beta=np.array(args.beta), imu_choice=np.array(args.imu_choice))
     atomic.write_text(trial.wearable_dir / JOINT_ANGLES_NAME, joint_angles_csv(samples.t_s, q_pc))
+    trial.record_outputs("fuse", [trial.wearable_dir / ORIENTATIONS_NAME, trial.wearable_dir / JOINT_ANGLES_NAME],
+                         filter=args.filter, beta=args.beta, zeta=args.zeta, imu_only=args.imu_only,
+                         imu_choice=args.imu_choice, facing=args.facing)
     print(f"{args.filter}: {len(samples.t_s)} samples × {samples.n_imus} IMUs at {rate_hz:.1f} Hz; T-pose "
           f"{window.t_start_s:.2f}–{window.t_stop_s:.2f} s, facing {np.degrees(heading):+.1f}° → "
           f"{trial.wearable_dir / ORIENTATIONS_NAME}, {trial.wearable_dir / JOINT_ANGLES_NAME}", file=sys.stderr)

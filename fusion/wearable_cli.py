@@ -124,6 +124,8 @@ def run_ingest(args: argparse.Namespace) -> int:
     result = ingest.ingest(log, load_garment(), rate_hz=args.rate, max_gap_s=args.max_gap_s, method=args.method)
     result.samples.save(trial.imu_path)
     atomic.write_json(trial.wearable_dir / REPORT_NAME, result.report)
+    trial.record_outputs("ingest", [trial.imu_path, trial.wearable_dir / REPORT_NAME], rate_hz=args.rate,
+                         max_gap_s=args.max_gap_s, method=args.method)
     rep = result.report
     lost = {c: v["lost"] for c, v in rep["cpus"].items()}
     print(f"{rep['capture']['records']} records ({rep['capture']['torn_tail_bytes']} torn bytes), "

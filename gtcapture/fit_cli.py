@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         raise FileExistsError(f"{out} exists (use --force to replace it)")
     fit, t_host_s = fit_trial(trial, height_m=args.height, progress=not args.quiet)
     write_ground_truth(trial, fit, t_host_s, overwrite=args.force)
+    trial.record_outputs("fit", [out, trial.gt_dir / "confidence.csv"], height_m=fit.dims.height_m)
     print(f"wrote {out}: {len(t_host_s)} frames, height {fit.dims.height_m:.3f} m, "
           f"mean residual {np.nanmean(fit.mean_residual_m) * 1000:.1f} mm, "
           f"inliers {np.mean(fit.inlier_fraction):.1%}", file=sys.stdout)

@@ -191,6 +191,18 @@ class Trial:
     def meta(self) -> dict:
         return _read_json(self.path / "trial.json", "trial.json")
 
+    def record_outputs(self, stage: str, outputs: list[Path], **settings) -> None:
+        """Note in trial.json's "provenance" which stage wrote `outputs` (paths inside the trial),
+        with what settings, software version and when — so a dataset regenerated in batches
+        says how each file was made.  trial.json is rewritten atomically."""
+        meta = self.meta
+        entry = {"stage": stage, "software_version": gtcapture.__version__,
+                 "utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "settings": settings}
+        provenance = meta.setdefault("provenance", {})
+        for path in outputs:
+            provenance[Path(path).resolve().relative_to(self.path.resolve()).as_posix()] = entry
+        atomic.write_json(self.path / "trial.json", meta)
+
     def kinect(self, camera: str) -> DepthStream:
         return DepthStream(self.path / "kinect" / camera, self.session.intrinsics(camera))
 

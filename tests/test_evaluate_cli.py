@@ -41,6 +41,11 @@ def test_simulated_trial_end_to_end(tmp_path, capsys):
     assert max(mean[j] for j in ("Left shin", "Right shin", "Left thigh", "Right thigh")) < 15.0
     assert max(mean["Left forearm"], mean["Right forearm"]) > min(mean["Left shin"], mean["Right shin"])
     assert "lag" in (trial / "eval" / "report.md").read_text()
+    provenance = json.loads((trial / "trial.json").read_text())["provenance"]
+    assert provenance["wearable/imu.npz"]["stage"] == "ingest"
+    assert provenance["wearable/joint_angles.csv"]["settings"]["filter"] == "madgwick"
+    assert provenance["eval/report.md"]["stage"] == "evaluate"
+    assert json.loads((trial / "trial.json").read_text())["motion"] == "lower-arms"  # the rest is kept
     # Fig. 11: the forearm sleeves slip more than the jacket's torso
     disp = {r.split(",")[0]: float(r.split(",")[7]) for r in
             (trial / "eval" / "displacement.csv").read_text().splitlines()[1:]}
