@@ -20,6 +20,7 @@ demo: $(STAMP)
 	$(BIN)/gtcapture demo
 
 test: $(STAMP)
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

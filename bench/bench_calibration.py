@@ -28,10 +28,10 @@ from scipy.spatial.transform import Rotation
 
 from calibration.calibrate import calibrate_session, write_calibration
 from calibration.drift import check_session
-from gtcapture.board_sim import simulate_background, simulate_board_recording
 from gtcapture.frames import invert_transform, make_transform, rotation_angle_rad
-from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics, place_cameras, record_stream
 from gtcapture.layout import Session, read_extrinsics
+from gtcapture.sim.board import simulate_background, simulate_board_recording
+from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras, record_stream
 
 
 def icp_reference_s(rng: np.random.Generator) -> float:

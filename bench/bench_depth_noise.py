@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from gtcapture.depth_formats import read_depth
-from gtcapture.kinect_sim import plane_realism, simulated_plane_noise
+from gtcapture.sim.kinect import plane_realism, simulated_plane_noise
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "depth"
 PCL = "pcl/grabber_sequences/tiff/frame_20121214T1422{}_depth.tiff"

@@ -38,7 +38,7 @@ from fusion.garment import load_garment
 REPO = Path(__file__).resolve().parents[1]
 PAPER_PACKETS_PER_S = 27e6 / (1600 * 8)  # the paper's 27 Mbps in 1600-byte payloads ≈ 2,109/s
 RECEIVER = [sys.executable, "-c",
-            "import sys, argparse; from fusion import wearable_cli as w; p = argparse.ArgumentParser(); "
+            "import sys, argparse; from gtcapture.cli import wearable as w; p = argparse.ArgumentParser(); "
             "w.register(p.add_subparsers(dest='command', required=True)); a = p.parse_args(); sys.exit(a.func(a))"]
 
 

@@ -1,6 +1,6 @@
 """Rendering speed of the virtual Kinects: two v2 cameras, a body-sized mesh, the studio.
 
-The project's own body surface (gtcapture.body_surface, ≈ 12k triangles) walks and turns
+The project's own body surface (gtcapture.sim.body_surface, ≈ 12k triangles) walks and turns
 through the capture volume in the default studio; both cameras of `place_cameras()` render it.
 Measured in the same run, per camera frame (median):
 - `DepthCamera.render` — ray casting (cached studio + the body's image rectangle) and the
@@ -28,10 +28,10 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from gtcapture.body_surface import BodySurface
 from gtcapture.frames import invert_transform, make_transform
-from gtcapture.kinect_sim import KINECT_RATE_HZ, DepthCamera, kinect_intrinsics, place_cameras
-from gtcapture.studio_scene import studio_scene
+from gtcapture.sim.body_surface import BodySurface
+from gtcapture.sim.kinect import KINECT_RATE_HZ, DepthCamera, kinect_intrinsics, place_cameras
+from gtcapture.sim.studio import studio_scene
 
 
 def body_at(body: BodySurface, k: int, n: int) -> trimesh.Trimesh:

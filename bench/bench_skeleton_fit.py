@@ -26,12 +26,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from eval.metrics import joint_errors
-from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, paper_joint_rotations
+from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, body_pose_world, paper_joint_rotations
 from gtcapture.bvh import forward_kinematics, read_bvh
 from gtcapture.cli import main as gtcapture_main
-from gtcapture.fit_cli import fit_trial, write_ground_truth
+from gtcapture.cli.fit import fit_trial, write_ground_truth
 from gtcapture.layout import Trial
-from gtcapture.motion import body_pose_world
 
 
 def _interp_truth(truth_bvh, t0_host_s: float, t_host_s: np.ndarray):

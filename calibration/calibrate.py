@@ -26,8 +26,18 @@ from calibration.background import BackgroundModel, stream_background
 from calibration.board import BoardNotFound, detect_board
 from calibration.extrinsics import PoseSetGates, check_pose_set
 from calibration.poses import StreamDetections, pair_poses
-from calibration.quality import (QualityThresholds, coverage, coverage_warnings, estimate, floor_agreement,
-                                 leave_one_out, pose_error, summary_text, thresholds_dict, verdict)
+from calibration.quality import (
+    QualityThresholds,
+    coverage,
+    coverage_warnings,
+    estimate,
+    floor_agreement,
+    leave_one_out,
+    pose_error,
+    summary_text,
+    thresholds_dict,
+    verdict,
+)
 from calibration.world import detect_floor, world_from_floor
 from gtcapture import atomic
 from gtcapture.errors import InputError

@@ -9,9 +9,8 @@ same surface then has normals that map onto each other by the cameras' relative 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d

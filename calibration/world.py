@@ -2,7 +2,7 @@
 
 World frame (docs/conventions.md): origin on the floor, +y up.  The floor fixes y and two
 rotation angles; the heading and the in-floor origin are a convention, chosen so that a user can
-find them in the room (and so that they coincide with `gtcapture.kinect_sim.place_cameras`,
+find them in the room (and so that they coincide with `gtcapture.sim.kinect.place_cameras`,
 whose cameras all look at one target above the origin from the +z side):
 - the origin is the foot of the point closest to every camera's optical axis (where the
   cameras look), or of the mean board centre when the axes are nearly parallel;

@@ -14,10 +14,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from eval.alignment import estimate_lag_s, resample_rotations
-from fusion.displacement import displacement_summary, quantify_displacement
-from fusion.garment import Garment
 from eval.metrics import mean_joint_speed_dps
 from eval.report import TrialErrors
+from fusion.displacement import displacement_summary, quantify_displacement
+from fusion.garment import Garment
 from gtcapture.body import PAPER_JOINTS, paper_joint_rotations
 from gtcapture.bvh import Bvh, forward_kinematics
 from gtcapture.errors import InputError

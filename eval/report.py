@@ -17,8 +17,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from eval.metrics import (EULER_ORDER, angle_norm_profile_deg, error_correlation, error_vs_speed,  # noqa: E402
-                          joint_errors, joint_speed_dps, summary_by_joint)
+from eval.metrics import (  # noqa: E402
+    EULER_ORDER,
+    angle_norm_profile_deg,
+    error_correlation,
+    error_vs_speed,
+    joint_errors,
+    joint_speed_dps,
+    summary_by_joint,
+)
 from gtcapture import atomic  # noqa: E402
 from gtcapture.body import PAPER_JOINTS, SEGMENT_LABELS  # noqa: E402
 

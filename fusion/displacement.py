@@ -25,9 +25,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusion.garment import Garment
-from fusion.kinematics import EULER_ORDER, quat_conjugate, quat_multiply, segment_imus, segment_orientations
+from fusion.kinematics import EULER_ORDER, segment_imus, segment_orientations
 from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import InputError
+from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
 
 ANCHOR_SEGMENT = "Head"  # the hat (paper Eq. 4)
 
@@ -70,7 +71,7 @@ def segment_orientations_from_truth(q_earth_imu: np.ndarray, q_parent_child: np.
     out = np.full(head.shape, np.nan)
     out[:, a] = head[:, a]
     for j, src, dst, forward in _chain_from(anchor):
-        out[:, dst] = quat_multiply(out[:, src], q_pc[:, j] if forward else quat_conjugate(q_pc[:, j]))
+        out[:, dst] = quat_multiply_xyzw(out[:, src], q_pc[:, j] if forward else quat_conjugate_xyzw(q_pc[:, j]))
     return out
 
 
@@ -89,7 +90,7 @@ def quantify_displacement(q_earth_imu: np.ndarray, q_parent_child: np.ndarray, q
     on_model = [m.id for m in garment.imus if m.segment in SEGMENTS]
     seg_of = [SEGMENTS.index(garment.imus[i].segment) for i in on_model]
     out = np.full(q_earth_imu.shape, np.nan)
-    out[:, on_model] = quat_multiply(quat_conjugate(q_es[:, seg_of]), q_earth_imu[:, on_model])
+    out[:, on_model] = quat_multiply_xyzw(quat_conjugate_xyzw(q_es[:, seg_of]), q_earth_imu[:, on_model])
     return out
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, tpose_offsets
+from gtcapture.body import JOINT_NAMES, BodyDimensions, segment_bones_m
 from gtcapture.errors import FormatError
 
 GARMENT_FORMAT = "gtcapture-garment"
@@ -84,16 +84,6 @@ class Garment:
         """(N_imu, 3) nominal IMU positions, metres, each in its own segment's frame."""
         bones = segment_bones_m(dims)
         return np.array([m.along * bones[m.segment] + m.offset_m * m.normal_seg for m in self.imus])
-
-
-def segment_bones_m(dims: BodyDimensions = BodyDimensions()) -> dict[str, np.ndarray]:
-    """T-pose bone vector (3,) metres of every body-model segment: its first child's offset, or its end site."""
-    offsets, ends = tpose_offsets(dims)
-    bones = {}
-    for j, name in enumerate(JOINT_NAMES):
-        children = np.flatnonzero(PARENT_INDEX == j)
-        bones[name] = ends[name] if name in ends else offsets[children[0]]
-    return bones
 
 
 def load_garment(path: str | Path | None = None) -> Garment:

@@ -30,34 +30,12 @@ from scipy.spatial.transform import Rotation
 from fusion.garment import Garment
 from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import InputError
+from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
 
 EULER_ORDER = "ZXY"  # intrinsic rotations about z, then x, then y (BVH "Zrotation Xrotation Yrotation")
 _SEG_INDEX = {name: i for i, name in enumerate(SEGMENTS)}
 _PARENT = np.array([_SEG_INDEX[j.parent] for j in PAPER_JOINTS])
 _CHILD = np.array([_SEG_INDEX[j.child] for j in PAPER_JOINTS])
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a ⊗ b of x,y,z,w quaternions (…, 4), broadcasting; NaN propagates.
-
-    Hand-written because scipy 1.17's ``Rotation.__mul__`` measured ≈ 1.4 µs per composition
-    here (80 ms for 57 000), which made a 75 s trial's 13 segments × 2 compositions take seconds;
-    this is a few arithmetic passes over the arrays.
-    """
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ], axis=-1)
-
-
-def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    """Inverse of unit x,y,z,w quaternions (…, 4)."""
-    q = np.asarray(q, dtype=np.float64)
-    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
 
 
 def segment_imus(garment: Garment, imu_choice: str | dict[str, int] = "first") -> dict[str, list[int]]:
@@ -130,11 +108,11 @@ def segment_orientations(q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment
     if q_seg_imu.shape != (n_imus, 4):
         raise InputError(f"q_seg_imu must be ({n_imus}, 4), got {q_seg_imu.shape}")
     chosen = segment_imus(garment, imu_choice)
-    q_imu_seg = quat_conjugate(q_seg_imu)
+    q_imu_seg = quat_conjugate_xyzw(q_seg_imu)
     out = np.empty((len(q_earth_imu), len(SEGMENTS), 4))
     for s, seg in enumerate(SEGMENTS):
         ids = chosen[seg]
-        estimates = quat_multiply(q_earth_imu[:, ids], q_imu_seg[ids])  # (N, K, 4), NaN stays NaN
+        estimates = quat_multiply_xyzw(q_earth_imu[:, ids], q_imu_seg[ids])  # (N, K, 4), NaN stays NaN
         out[:, s] = estimates[:, 0] if len(ids) == 1 else chordal_l1_mean(estimates)
     return out
 
@@ -148,7 +126,7 @@ def joint_rotations(q_earth_seg: np.ndarray) -> np.ndarray:
     q = np.asarray(q_earth_seg, dtype=np.float64)
     if q.ndim != 3 or q.shape[1:] != (len(SEGMENTS), 4):
         raise InputError(f"q_earth_seg must be (N, {len(SEGMENTS)}, 4), got {q.shape}")
-    return quat_multiply(quat_conjugate(q[:, _PARENT]), q[:, _CHILD])
+    return quat_multiply_xyzw(quat_conjugate_xyzw(q[:, _PARENT]), q[:, _CHILD])
 
 
 def joint_angles(q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment: Garment, *,

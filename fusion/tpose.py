@@ -30,13 +30,12 @@ from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation
 
 from fusion.garment import Garment
-from fusion.kinematics import quat_multiply
 from gtcapture.errors import InputError
-from gtcapture.frames import R_EARTH_BODY_TPOSE
+from gtcapture.frames import R_EARTH_BODY_TPOSE, quat_multiply_xyzw
 
 # Stillness thresholds for a held pose.  A standing person's sway during a T-pose moves limbs
 # by ≲ 2–3 °/s; the LSM9DS0 gyro noise at 760 Hz is ≈ 0.6 °/s RMS and its accelerometer noise
-# ≈ 0.03 m/s² RMS (datasheet / gtcapture.garment_sim).  0.1 rad/s (5.7 °/s) and 0.4 m/s² leave
+# ≈ 0.03 m/s² RMS (datasheet / gtcapture.sim.garment).  0.1 rad/s (5.7 °/s) and 0.4 m/s² leave
 # margin over both and are far below any deliberate movement.
 STILL_GYR_STD_RADPS = 0.1
 STILL_ACC_STD_MPS2 = 0.4
@@ -190,4 +189,4 @@ def calibrate_segments(q_earth_imu: np.ndarray, window: TposeWindow, *, facing: 
     else:
         psi = float(facing)
     R_earth_seg_tpose = Rotation.from_euler("z", psi) * Rotation.from_matrix(R_EARTH_BODY_TPOSE)
-    return TposeCalibration(quat_multiply(R_earth_seg_tpose.inv().as_quat(), mean), psi, window)
+    return TposeCalibration(quat_multiply_xyzw(R_earth_seg_tpose.inv().as_quat(), mean), psi, window)

@@ -207,3 +207,34 @@ def paper_joint_rotations(R_world_joint: np.ndarray, joint_names: tuple[str, ...
     parent = R_world_joint[:, [index[j.parent] for j in PAPER_JOINTS]]
     child = R_world_joint[:, [index[j.child] for j in PAPER_JOINTS]]
     return np.swapaxes(parent, -1, -2) @ child
+
+
+def segment_bones_m(dims: BodyDimensions = BodyDimensions()) -> dict[str, np.ndarray]:
+    """T-pose bone vector (3,) metres of every body-model segment: its first child's offset, or its end site."""
+    offsets, ends = tpose_offsets(dims)
+    bones = {}
+    for j, name in enumerate(JOINT_NAMES):
+        children = np.flatnonzero(PARENT_INDEX == j)
+        bones[name] = ends[name] if name in ends else offsets[children[0]]
+    return bones
+
+
+def body_pose_world(dims: BodyDimensions, root_position_m: np.ndarray, R_local: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Forward kinematics of the body model, vectorised over frames.
+
+    root_position_m : (N, 3) world metres; R_local : (N, J, 3, 3).
+    Returns p_world_joint (N, J, 3) metres and R_world_joint (N, J, 3, 3).
+    """
+    offsets, _ = tpose_offsets(dims)
+    n = len(root_position_m)
+    p = np.empty((n, len(JOINT_NAMES), 3))
+    R = np.empty((n, len(JOINT_NAMES), 3, 3))
+    for j, par in enumerate(PARENT_INDEX):
+        if par < 0:
+            p[:, j] = root_position_m
+            R[:, j] = R_local[:, j]
+        else:
+            p[:, j] = p[:, par] + R[:, par] @ offsets[j]
+            R[:, j] = R[:, par] @ R_local[:, j]
+    return p, R

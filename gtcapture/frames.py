@@ -109,3 +109,26 @@ R_EARTH_BODY_TPOSE = np.array(
 )
 # Classic Madgwick reports orientation in north-west-up; NWU → ENU is +90° about z.
 R_ENU_NWU = Rotation.from_euler("z", 90.0, degrees=True).as_matrix()
+
+
+def quat_multiply_xyzw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a ⊗ b of x,y,z,w quaternions (…, 4), broadcasting; NaN propagates.
+
+    Hand-written because scipy 1.17's ``Rotation.__mul__`` measured ≈ 1.4 µs per composition
+    here (80 ms for 57 000), which made a 75 s trial's 13 segments × 2 compositions take seconds;
+    this is a few arithmetic passes over the arrays.
+    """
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], axis=-1)
+
+
+def quat_conjugate_xyzw(q: np.ndarray) -> np.ndarray:
+    """Inverse of unit x,y,z,w quaternions (…, 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)

@@ -1,4 +1,4 @@
-"""Simulated whiteboard and background recordings (gtcapture.board_sim)."""
+"""Simulated whiteboard and background recordings (gtcapture.sim.board)."""
 
 import json
 
@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gtcapture.board_sim import BoardTrajectory, holder_meshes, simulate_background, simulate_board_recording
 from gtcapture.camera import depth_to_points
-from gtcapture.depth_noise import measure_plane_noise
 from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform, make_transform
-from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
 from gtcapture.layout import Session, read_extrinsics
+from gtcapture.sim.board import BoardTrajectory, holder_meshes, simulate_background, simulate_board_recording
+from gtcapture.sim.depth_noise import measure_plane_noise
+from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
 
 N_POSES = 20
 HOLD_S, MOVE_S = 0.4, 0.2

@@ -1,8 +1,16 @@
 import numpy as np
 import pytest
 
-from gtcapture.body import (JOINT_NAMES, PAPER_JOINTS, PARENT_INDEX, SEGMENTS, BodyDimensions, segment_index,
-                            tpose_offsets, tpose_positions)
+from gtcapture.body import (
+    JOINT_NAMES,
+    PAPER_JOINTS,
+    PARENT_INDEX,
+    SEGMENTS,
+    BodyDimensions,
+    segment_index,
+    tpose_offsets,
+    tpose_positions,
+)
 from gtcapture.errors import InputError
 
 

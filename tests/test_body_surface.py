@@ -1,14 +1,14 @@
-"""The skinned body surface and IR ray casting (gtcapture.body_surface)."""
+"""The skinned body surface and IR ray casting (gtcapture.sim.body_surface)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fusion.garment import load_garment, segment_bones_m
-from gtcapture.body import JOINT_NAMES, BodyDimensions
-from gtcapture.body_surface import BodySurface, IrRayCaster
+from fusion.garment import load_garment
+from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world, segment_bones_m
 from gtcapture.errors import InputError
-from gtcapture.motion import body_pose_world, procedural_motion
+from gtcapture.sim.body_surface import BodySurface, IrRayCaster
+from gtcapture.sim.motion import procedural_motion
 
 DIMS = BodyDimensions(1.75)
 

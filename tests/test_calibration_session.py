@@ -1,4 +1,4 @@
-"""End to end on small simulated sessions (gtcapture.board_sim, Kinect v2 noise): calibration
+"""End to end on small simulated sessions (gtcapture.sim.board, Kinect v2 noise): calibration
 accuracy against truth, the write rules, the CLI, the camera-moved check, and broken inputs."""
 
 from __future__ import annotations
@@ -8,7 +8,6 @@ import json
 import shutil
 
 import cv2
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -16,12 +15,12 @@ from scipy.spatial.transform import Rotation
 from calibration.calibrate import CalibrationFailed, calibrate_session, write_calibration
 from calibration.drift import check_session
 from calibration.extrinsics import DegenerateCalibration, PoseSetGates
-from gtcapture.board_sim import BoardTrajectory, board_mesh, simulate_background, simulate_board_recording
 from gtcapture.cli import main
 from gtcapture.errors import FormatError
 from gtcapture.frames import invert_transform, make_transform, rotation_angle_rad
-from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics, place_cameras, record_stream
 from gtcapture.layout import Session, read_extrinsics
+from gtcapture.sim.board import BoardTrajectory, board_mesh, simulate_background, simulate_board_recording
+from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras, record_stream
 
 HOLD_S, MOVE_S = 0.5, 0.25  # short holds keep the rendering cheap; frame_step=1 keeps 10+ frames a pose
 

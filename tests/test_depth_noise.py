@@ -1,13 +1,25 @@
-"""The Kinect noise model (gtcapture.depth_noise): published formulas, noise statistics, dropouts."""
+"""The Kinect noise model (gtcapture.sim.depth_noise): published formulas, noise statistics, dropouts."""
 
 import numpy as np
 import pytest
 
-from gtcapture.depth_noise import (NOISE_MODELS, apply_depth_noise, axial_sigma_m, depth_edges,
-                                   dropout_probability, fankhauser_axial_sigma_m, gaussian_sigma_m,
-                                   lateral_sigma_px, measure_plane_noise, nguyen_axial_sigma_m, noise_model,
-                                   quantisation_step_m, v1_depth_from_disparity, v1_disparity_from_depth)
 from gtcapture.errors import InputError
+from gtcapture.sim.depth_noise import (
+    NOISE_MODELS,
+    apply_depth_noise,
+    axial_sigma_m,
+    depth_edges,
+    dropout_probability,
+    fankhauser_axial_sigma_m,
+    gaussian_sigma_m,
+    lateral_sigma_px,
+    measure_plane_noise,
+    nguyen_axial_sigma_m,
+    noise_model,
+    quantisation_step_m,
+    v1_depth_from_disparity,
+    v1_disparity_from_depth,
+)
 
 
 def test_nguyen_axial_sigma_published_values():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from test_kinematics import geodesic_deg, true_q_earth_imu, window_on
 
 from fusion.displacement import _chain_from, displacement_summary, quantify_displacement
 from fusion.filters import estimate_orientations
@@ -12,9 +13,8 @@ from fusion.garment import load_garment
 from fusion.kinematics import resample_rotations
 from fusion.tpose import calibrate_segments, detect_tpose_window
 from gtcapture.body import SEGMENTS
-from gtcapture.garment_sim import simulate_garment
-from gtcapture.motion import procedural_motion
-from test_kinematics import geodesic_deg, true_q_earth_imu, window_on
+from gtcapture.sim.garment import simulate_garment
+from gtcapture.sim.motion import procedural_motion
 
 GLOVE_SEGMENTS = ("LHand", "RHand")
 

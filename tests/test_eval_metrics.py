@@ -3,8 +3,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from eval.alignment import estimate_lag_s, resample_rotations
-from eval.metrics import (angle_norm_profile_deg, error_correlation, error_vs_speed, joint_errors, mean_joint_speed_dps,
-                          summary_by_joint)
+from eval.metrics import (
+    angle_norm_profile_deg,
+    error_correlation,
+    error_vs_speed,
+    joint_errors,
+    mean_joint_speed_dps,
+    summary_by_joint,
+)
 
 
 def smooth_rotations(t, k, seed=0):

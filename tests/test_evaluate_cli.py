@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from eval.evaluate_cli import read_joint_angles_csv
-from fusion.fuse_cli import joint_angles_csv
 from gtcapture.bvh import Bvh, read_bvh, write_bvh
 from gtcapture.cli import main
+from gtcapture.cli.evaluate import read_joint_angles_csv
+from gtcapture.cli.fuse import joint_angles_csv
 from gtcapture.errors import FormatError
 
 

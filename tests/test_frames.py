@@ -3,8 +3,18 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gtcapture.errors import InputError
-from gtcapture.frames import (R_EARTH_BODY_TPOSE, R_ENU_NWU, apply_transform, canonical_quaternion, check_transform,
-                              invert_transform, make_transform, rotation_angle_rad, wxyz_to_xyzw, xyzw_to_wxyz)
+from gtcapture.frames import (
+    R_EARTH_BODY_TPOSE,
+    R_ENU_NWU,
+    apply_transform,
+    canonical_quaternion,
+    check_transform,
+    invert_transform,
+    make_transform,
+    rotation_angle_rad,
+    wxyz_to_xyzw,
+    xyzw_to_wxyz,
+)
 
 
 def random_transforms(rng, n):

@@ -1,4 +1,4 @@
-"""IMU and IR synthesis and garment displacement (gtcapture.garment_sim)."""
+"""IMU and IR synthesis and garment displacement (gtcapture.sim.garment)."""
 
 import numpy as np
 import pytest
@@ -6,10 +6,18 @@ from scipy.spatial.transform import Rotation
 
 from fusion.garment import load_garment
 from gtcapture.body import JOINT_NAMES, BodyDimensions
-from gtcapture.body_surface import BodySurface, IrRayCaster
-from gtcapture.garment_sim import (DisplacementModel, ImuNoiseModel, MagneticDipole, Site, baseline_joint_errors,
-                                   garment_displacement, normal_gravity_mps2, simulate_garment)
-from gtcapture.motion import procedural_motion
+from gtcapture.sim.body_surface import BodySurface, IrRayCaster
+from gtcapture.sim.garment import (
+    DisplacementModel,
+    ImuNoiseModel,
+    MagneticDipole,
+    Site,
+    baseline_joint_errors,
+    garment_displacement,
+    normal_gravity_mps2,
+    simulate_garment,
+)
+from gtcapture.sim.motion import procedural_motion
 
 DIMS = BodyDimensions(1.75)
 GARMENT = load_garment()

@@ -1,4 +1,4 @@
-"""Virtual Kinects (gtcapture.kinect_sim): intrinsics, placement, clocks, ray casting, realism."""
+"""Virtual Kinects (gtcapture.sim.kinect): intrinsics, placement, clocks, ray casting, realism."""
 
 from dataclasses import replace
 from pathlib import Path
@@ -9,13 +9,21 @@ import pytest
 import trimesh
 
 from gtcapture.depth_formats import read_depth
-from gtcapture.depth_noise import axial_sigma_m, noise_model
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
-from gtcapture.kinect_sim import (CameraClock, DepthCamera, kinect_intrinsics, place_cameras, plane_mesh,
-                                  plane_realism, record_stream, simulated_plane_noise)
 from gtcapture.layout import Session
-from gtcapture.studio_scene import studio_scene
+from gtcapture.sim.depth_noise import axial_sigma_m, noise_model
+from gtcapture.sim.kinect import (
+    CameraClock,
+    DepthCamera,
+    kinect_intrinsics,
+    place_cameras,
+    plane_mesh,
+    plane_realism,
+    record_stream,
+    simulated_plane_noise,
+)
+from gtcapture.sim.studio import studio_scene
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

@@ -1,4 +1,4 @@
-"""Procedural and BVH motion on the body model (gtcapture.motion)."""
+"""Procedural and BVH motion on the body model (gtcapture.sim.motion)."""
 
 from pathlib import Path
 
@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_positions
+from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world, tpose_positions
 from gtcapture.errors import InputError
-from gtcapture.motion import (MOTION_TYPES, TPOSE_HOLD_S, SplineMotion, aim_rotvec, body_pose_world, min_jerk,
-                              procedural_motion)
+from gtcapture.sim.motion import MOTION_TYPES, TPOSE_HOLD_S, SplineMotion, aim_rotvec, min_jerk, procedural_motion
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DIMS = BodyDimensions(1.72)
@@ -129,7 +128,7 @@ def test_bvh_motion_from_a_real_file():
     path = DATA / "bvh" / "cmu" / "131_01.bvh"
     if not path.is_file():
         pytest.skip(f"shared data absent: {path}")
-    from gtcapture.motion import BVH_LEAD_IN_S, TPOSE_HOLD_S, bvh_motion
+    from gtcapture.sim.motion import BVH_LEAD_IN_S, TPOSE_HOLD_S, bvh_motion
 
     raw = bvh_motion(path, dims=DIMS, seconds=4.0, calibration_pose=False)
     assert raw.duration_s == pytest.approx(4.0, abs=0.02)

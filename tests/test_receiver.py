@@ -27,7 +27,7 @@ LAYOUTS = wire.cpu_layouts(GARMENT)
 REPO = Path(__file__).resolve().parents[1]
 # the wearable commands alone (gtcapture's full CLI imports every stage, slow to start)
 RUN_WEARABLE = [sys.executable, "-c",
-                "import sys, argparse; from fusion import wearable_cli as w; p = argparse.ArgumentParser(); "
+                "import sys, argparse; from gtcapture.cli import wearable as w; p = argparse.ArgumentParser(); "
                 "w.register(p.add_subparsers(dest='command', required=True)); a = p.parse_args(); sys.exit(a.func(a))"]
 
 

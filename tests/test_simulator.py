@@ -11,7 +11,7 @@ from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.cli import main
 from gtcapture.errors import InputError
 from gtcapture.layout import Session, read_extrinsics
-from gtcapture.simulator import SimulationConfig, simulate_session
+from gtcapture.sim.session import SimulationConfig, simulate_session
 
 N_IMU = len(load_garment().imus)
 
@@ -57,8 +57,8 @@ def test_session_layout_and_truth_files(session):
 def test_truth_bvh_reproduces_the_joint_angles(session):
     from scipy.spatial.transform import Rotation
 
-    from gtcapture.bvh import forward_kinematics, read_bvh
     from gtcapture.body import paper_joint_rotations
+    from gtcapture.bvh import forward_kinematics, read_bvh
 
     tdir = session.truth_dir / "lower-arms-01"
     bvh = read_bvh(tdir / "motion.bvh")
@@ -101,10 +101,10 @@ def test_bad_config_is_refused(tmp_path):
 
 
 def test_the_posed_body_is_in_view_of_both_cameras(session):
-    from gtcapture.body import BodyDimensions
-    from gtcapture.body_surface import BodySurface
-    from gtcapture.kinect_sim import DepthCamera
-    from gtcapture.motion import body_pose_world, procedural_motion
+    from gtcapture.body import BodyDimensions, body_pose_world
+    from gtcapture.sim.body_surface import BodySurface
+    from gtcapture.sim.kinect import DepthCamera
+    from gtcapture.sim.motion import procedural_motion
 
     sub = json.loads((session.truth_dir / "session.json").read_text())["subject"]
     dims = BodyDimensions(sub["height_m"], sub["scale"])
@@ -125,11 +125,11 @@ def test_trial_depth_renders_the_same_in_parallel_and_inline(session, tmp_path):
     from tqdm import tqdm
 
     from gtcapture.body import BodyDimensions
-    from gtcapture.body_surface import BodySurface
     from gtcapture.camera import CameraIntrinsics
-    from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics
-    from gtcapture.motion import procedural_motion
-    from gtcapture.simulator import _render_trial
+    from gtcapture.sim.body_surface import BodySurface
+    from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics
+    from gtcapture.sim.motion import procedural_motion
+    from gtcapture.sim.session import _render_trial
 
     dims = BodyDimensions(1.7)
     motion = procedural_motion("boxing", dims=dims, seconds=4.0)

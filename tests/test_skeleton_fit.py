@@ -6,13 +6,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calibration.background import background_from_frames
-from gtcapture.body import JOINT_NAMES, BodyDimensions
-from gtcapture.body_surface import BodySurface
-from gtcapture.kinect_sim import DepthCamera, kinect_intrinsics, place_cameras
+from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world
+from gtcapture.fit.person import FLOOR_MARGIN_M, PersonSegmenter, pair_frames
+from gtcapture.fit.skeleton import fit_sequence
 from gtcapture.layout import DepthStream
-from gtcapture.motion import arm_rotvec, body_pose_world, mirror_rotvec
-from gtcapture.person import FLOOR_MARGIN_M, PersonSegmenter, pair_frames
-from gtcapture.skeleton_fit import fit_sequence
+from gtcapture.sim.body_surface import BodySurface
+from gtcapture.sim.kinect import DepthCamera, kinect_intrinsics, place_cameras
+from gtcapture.sim.motion import arm_rotvec, mirror_rotvec
 
 IDX = {n: i for i, n in enumerate(JOINT_NAMES)}
 DIMS = BodyDimensions(1.72)
@@ -96,9 +96,9 @@ def test_pair_frames_picks_the_nearest(tmp_path):
 
 def test_ground_truth_files_round_trip(tmp_path, rendered):
     from gtcapture.bvh import read_bvh
-    from gtcapture.fit_cli import CONFIDENCE_COLUMNS, write_ground_truth
+    from gtcapture.cli.fit import CONFIDENCE_COLUMNS, write_ground_truth
+    from gtcapture.fit.skeleton import SequenceFit, tpose_parameters
     from gtcapture.layout import Session
-    from gtcapture.skeleton_fit import SequenceFit, tpose_parameters
 
     cameras, _, _, _ = rendered
     trial = Session.create(tmp_path / "s", {c: cam.intrinsics for c, cam in cameras.items()}).create_trial("t1")

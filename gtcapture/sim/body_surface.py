@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import trimesh
 
-from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_offsets, tpose_positions
+from gtcapture.body import JOINT_NAMES, BodyDimensions, segment_bones_m, tpose_offsets, tpose_positions
 from gtcapture.errors import InputError
 
 _IDX = {name: i for i, name in enumerate(JOINT_NAMES)}
@@ -232,8 +232,6 @@ class IrRayCaster:
     """
 
     def __init__(self, surface: BodySurface, garment, dims: BodyDimensions, range_mm: tuple[float, float] = (1.0, 200.0)):
-        from fusion.garment import segment_bones_m
-
         self.surface = surface
         self.range_mm = range_mm
         bones = segment_bones_m(dims)

@@ -2,10 +2,10 @@
 plus the truth behind it (truth/, docs/simulator.md).
 
 One session = one subject and one camera setup: the whiteboard recording and empty-room
-frames (gtcapture.board_sim), then N trials of one motion.  Per trial: the body surface posed
+frames (gtcapture.sim.board), then N trials of one motion.  Per trial: the body surface posed
 by the motion and rendered by both virtual Kinects on their own free-running clocks
-(gtcapture.kinect_sim.record_stream), the garment's sensors synthesised with garment
-displacement (gtcapture.garment_sim) and sent through the garment emulator into
+(gtcapture.sim.kinect.record_stream), the garment's sensors synthesised with garment
+displacement (gtcapture.sim.garment) and sent through the garment emulator into
 wearable/packets.bin (fusion.emulator.write_capture), and truth/<trial_id>/:
 motion.bvh, imu_samples.npz, imu_clean.npz, mountings.npz, joint_angles.npz, segments.npz,
 clocks.json.
@@ -35,12 +35,12 @@ from tqdm import tqdm
 from fusion.emulator import write_capture
 from fusion.garment import load_garment
 from gtcapture import atomic
-from gtcapture.body import PAPER_JOINTS, SEGMENTS, BodyDimensions
-from gtcapture.body_surface import BodySurface, IrRayCaster
+from gtcapture.body import PAPER_JOINTS, SEGMENTS, BodyDimensions, body_pose_world
 from gtcapture.errors import InputError
-from gtcapture.garment_sim import DisplacementModel, GarmentTruth, simulate_garment
 from gtcapture.layout import Session, extrinsics_to_json
-from gtcapture.motion import MOTION_TYPES, Motion, body_pose_world, bvh_motion, procedural_motion
+from gtcapture.sim.body_surface import BodySurface, IrRayCaster
+from gtcapture.sim.garment import DisplacementModel, GarmentTruth, simulate_garment
+from gtcapture.sim.motion import MOTION_TYPES, Motion, bvh_motion, procedural_motion
 
 TRUTH_RATE_HZ = 100.0
 PAUSE_BETWEEN_RECORDINGS_S = 20.0
@@ -148,7 +148,7 @@ def write_truth(trial_truth_dir: Path, motion: Motion, truth: GarmentTruth) -> N
 def _render_camera(stream, intrinsics, T_world_cam, model, clock, motion: Motion, surface: BodySurface,
                    rng: np.random.Generator, host_offset_s: float, progress=None) -> dict:
     """Render one camera's depth stream of a trial (runs in a worker process or inline)."""
-    from gtcapture.kinect_sim import DepthCamera, record_stream
+    from gtcapture.sim.kinect import DepthCamera, record_stream
 
     def scene_at(t_s: float):
         root, R_local = motion.pose(np.array([t_s]))
@@ -181,8 +181,8 @@ def _render_trial(trial, cameras: dict, model: str, clocks: dict, motion: Motion
 
 def simulate_session(out: str | Path, config: SimulationConfig, *, progress: bool = True) -> Session:
     """Write a whole simulated session to `out` (a new directory); returns the Session."""
-    from gtcapture.board_sim import simulate_background, simulate_board_recording
-    from gtcapture.kinect_sim import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
+    from gtcapture.sim.board import simulate_background, simulate_board_recording
+    from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
 
     config.validate()
     seeds = np.random.SeedSequence(config.seed)

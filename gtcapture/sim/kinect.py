@@ -6,7 +6,7 @@
 - `CameraClock` — each Kinect free-runs on its own oscillator (offset, drift, host-arrival
   jitter, dropped frames): the two streams are not hardware-synchronised, as in the paper.
 - `DepthCamera.render` — depth by ray casting with open3d's `RaycastingScene` (Embree), then
-  the noise model of gtcapture.depth_noise.  The static studio is ray-cast once per camera
+  the noise model of gtcapture.sim.depth_noise.  The static studio is ray-cast once per camera
   and cached; per frame only the dynamic meshes (the body, a board) are cast, and only over
   their bounding rectangle in the image.
 - `record_stream` — renders a scene over time on a camera's clock into a layout DepthStream.
@@ -25,12 +25,20 @@ import trimesh
 
 from gtcapture.camera import CameraIntrinsics, depth_to_points
 from gtcapture.depth_formats import metres_to_mm
-from gtcapture.depth_noise import (DepthNoiseModel, PlaneNoise, apply_depth_noise, axial_sigma_m, depth_edges,
-                                   lateral_sigma_px, measure_plane_noise, noise_model)
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.layout import DepthStream
-from gtcapture.studio_scene import studio_scene
+from gtcapture.sim.depth_noise import (
+    DepthNoiseModel,
+    PlaneNoise,
+    apply_depth_noise,
+    axial_sigma_m,
+    depth_edges,
+    lateral_sigma_px,
+    measure_plane_noise,
+    noise_model,
+)
+from gtcapture.sim.studio import studio_scene
 
 # Kinect v2 depth: 512×424.  Factory IR focal lengths cluster at ≈ 365 px: libfreenect2's
 # default 365.456 px; iai_kinect2's per-device calibrations 364.8–366.9 px (../shared/data/
@@ -228,7 +236,7 @@ class DepthCamera:
 
     intrinsics : CameraIntrinsics without distortion (see `kinect_intrinsics`).
     T_world_cam : (4, 4) OpenCV optical frame in the world, metres.
-    model : "v2" or "v1", selects the noise model (gtcapture.depth_noise).
+    model : "v2" or "v1", selects the noise model (gtcapture.sim.depth_noise).
     static_world : meshes that never move, ray-cast once and cached; default the studio
         (`studio_scene()`); pass [] for an empty world.  `render(meshes_world)` then adds the
         moving meshes of the frame (the body, a board): do not pass the studio again there.

@@ -11,16 +11,16 @@ from gtcapture.errors import InputError
 
 # Modules that provide `register(subparsers)`; each adds one or more subcommands.
 COMMAND_MODULES = (
-    "gtcapture.demo_cli",
-    "gtcapture.simulate_cli",
-    "calibration.calibrate_cli",
-    "fusion.wearable_cli",
-    "fusion.fuse_cli",
-    "eval.evaluate_cli",
-    "gtcapture.bvh_cli",
-    "gtcapture.import_cli",
-    "gtcapture.fit_cli",
-    "gtcapture.batch_cli",
+    "gtcapture.cli.demo",
+    "gtcapture.cli.simulate",
+    "gtcapture.cli.calibrate",
+    "gtcapture.cli.wearable",
+    "gtcapture.cli.fuse",
+    "gtcapture.cli.evaluate",
+    "gtcapture.cli.bvh",
+    "gtcapture.cli.import_depth",
+    "gtcapture.cli.fit",
+    "gtcapture.cli.batch",
 )
 
 

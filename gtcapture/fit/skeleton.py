@@ -20,15 +20,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from gtcapture.body import (
-    JOINT_NAMES,
-    PARENT_INDEX,
-    BodyDimensions,
-    tpose_offsets,
-    tpose_positions,
-)
+from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, body_pose_world, tpose_offsets, tpose_positions
 from gtcapture.errors import InputError
-from gtcapture.motion import body_pose_world
 
 _IDX = {n: i for i, n in enumerate(JOINT_NAMES)}
 

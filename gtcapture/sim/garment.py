@@ -50,12 +50,21 @@ from scipy.interpolate import CubicSpline
 from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation, RotationSpline
 
-from fusion.garment import Garment, segment_bones_m
+from fusion.garment import Garment
 from fusion.samples import GarmentSamples
-from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, SEGMENTS, BodyDimensions, paper_joint_rotations, tpose_positions
+from gtcapture.body import (
+    JOINT_NAMES,
+    PAPER_JOINTS,
+    SEGMENTS,
+    BodyDimensions,
+    body_pose_world,
+    paper_joint_rotations,
+    segment_bones_m,
+    tpose_positions,
+)
 from gtcapture.errors import InputError
 from gtcapture.frames import R_EARTH_BODY_TPOSE
-from gtcapture.motion import Motion, body_pose_world
+from gtcapture.sim.motion import Motion
 
 _DEG = np.pi / 180.0
 _IDX = {name: i for i, name in enumerate(JOINT_NAMES)}

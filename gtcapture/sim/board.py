@@ -24,9 +24,9 @@ from scipy.spatial.transform import Rotation, Slerp
 from gtcapture import atomic
 from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform, make_transform
-from gtcapture.kinect_sim import CameraClock, DepthCamera, record_stream
 from gtcapture.layout import Session, extrinsics_to_json, read_extrinsics
-from gtcapture.motion import min_jerk
+from gtcapture.sim.kinect import CameraClock, DepthCamera, record_stream
+from gtcapture.sim.motion import min_jerk
 
 BOARD_THICKNESS_M = 0.02
 # Where the board is held, relative to the cameras' common view (see `_sample_pose`).

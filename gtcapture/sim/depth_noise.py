@@ -2,7 +2,7 @@
 
 Pure functions over arrays: no rendering, no I/O.
 
-The simulator (gtcapture.kinect_sim) ray-casts a clean depth image and hands each pixel's
+The simulator (gtcapture.sim.kinect) ray-casts a clean depth image and hands each pixel's
 depth z (metres, along the optical axis), incidence angle θ (between the surface normal and
 the viewing ray) and, at depth edges, the depth behind the edge to `apply_depth_noise`.
 

@@ -1,10 +1,10 @@
-"""`gtcapture simulate OUT`: write a whole synthetic studio session (gtcapture.simulator)."""
+"""`gtcapture simulate OUT`: write a whole synthetic studio session (gtcapture.sim.session)."""
 
 from __future__ import annotations
 
 import argparse
 
-from gtcapture.motion import MOTION_TYPES
+from gtcapture.sim.motion import MOTION_TYPES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gtcapture.simulator import SimulationConfig, simulate_session
+    from gtcapture.sim.session import SimulationConfig, simulate_session
 
     config = SimulationConfig(motion=args.motion, seconds=args.seconds, speed=args.speed, trials=args.trials,
                               kinect=args.kinect, seed=args.seed, depth=not args.no_depth,

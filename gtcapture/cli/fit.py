@@ -20,10 +20,10 @@ from tqdm import tqdm
 from gtcapture import atomic
 from gtcapture.bvh import format_bvh
 from gtcapture.errors import InputError
+from gtcapture.fit.person import PersonSegmenter, pair_frames
+from gtcapture.fit.skeleton import SequenceFit, fit_sequence
 from gtcapture.layout import Trial
-from gtcapture.person import PersonSegmenter, pair_frames
 from gtcapture.retarget import body_bvh
-from gtcapture.skeleton_fit import SequenceFit, fit_sequence
 
 CONFIDENCE_COLUMNS = ("frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points")
 

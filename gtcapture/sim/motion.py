@@ -28,7 +28,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
-from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_offsets
+from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world, tpose_offsets
 from gtcapture.errors import InputError
 
 MOTION_TYPES: tuple[str, ...] = ("upper-arms", "lower-arms", "arm-swing", "boxing", "walking")
@@ -496,26 +496,3 @@ def _with_calibration_pose(root_m: np.ndarray, R_local: np.ndarray, dims: BodyDi
     hold_R = np.broadcast_to(np.eye(3), (n_hold, _J, 3, 3))
     return (np.concatenate([np.repeat(tpose_root[None], n_hold, axis=0), blend_root, root_m]),
             np.concatenate([hold_R, blend_R.reshape(n_blend, _J, 3, 3), R_local]))
-
-
-def body_pose_world(dims: BodyDimensions, root_position_m: np.ndarray, R_local: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Forward kinematics of the body model, vectorised over frames.
-
-    root_position_m : (N, 3) world metres; R_local : (N, J, 3, 3).
-    Returns p_world_joint (N, J, 3) metres and R_world_joint (N, J, 3, 3).
-    """
-    from gtcapture.body import PARENT_INDEX
-
-    offsets, _ = tpose_offsets(dims)
-    n = len(root_position_m)
-    p = np.empty((n, _J, 3))
-    R = np.empty((n, _J, 3, 3))
-    for j, par in enumerate(PARENT_INDEX):
-        if par < 0:
-            p[:, j] = root_position_m
-            R[:, j] = R_local[:, j]
-        else:
-            p[:, j] = p[:, par] + R[:, par] @ offsets[j]
-            R[:, j] = R[:, par] @ R_local[:, j]
-    return p, R
