@@ -77,7 +77,7 @@ class CalibrationResult:
 def session_background(session: Session, cam: str, recording: DepthStream) -> BackgroundModel:
     """Empty-room frames when the session has them, else the recording's farthest readings."""
     bg = session.background(cam)
-    if (bg.path / "frames.csv").is_file() and len(bg.frames()):
+    if bg.frames_path.is_file() and len(bg.frames()):
         return stream_background(bg, "empty-room")
     return stream_background(recording, "temporal-far")
 
@@ -135,7 +135,7 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
     backgrounds, detections, floors, cam_qa = {}, {}, {}, {}
     for cam in cams:
         stream = session.board(cam)
-        if not (stream.path / "frames.csv").is_file():
+        if not stream.frames_path.is_file():
             raise CalibrationFailed(f"no board recording for {cam}", source=str(stream.path))
         table = stream.validate()
         if len(table) < MIN_FRAMES:

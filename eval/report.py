@@ -6,7 +6,6 @@ the I/O edge.  Figures are drawn with matplotlib's Agg backend (no screen needed
 
 from __future__ import annotations
 
-import csv
 import io
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from eval.metrics import (  # noqa: E402
 )
 from gtcapture import atomic  # noqa: E402
 from gtcapture.body import PAPER_JOINTS, SEGMENT_LABELS  # noqa: E402
+from gtcapture.tables import parse_number, read_csv_rows, write_csv  # noqa: E402
 
 JOINT_LABELS = tuple(j.name for j in PAPER_JOINTS)
 
@@ -52,15 +52,6 @@ class TrialErrors:
         self.euler_norm_deg = e["euler_norm_deg"]
         self.geodesic_deg = e["geodesic_deg"]
         self.speed_dps = joint_speed_dps(self.t_s, self.q_gt)
-
-
-def _csv(header: list[str], rows) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    for row in rows:
-        w.writerow([f"{v:.4f}" if isinstance(v, (float, np.floating)) else v for v in row])
-    return buf.getvalue()
 
 
 def per_joint_rows(err: TrialErrors) -> list[list]:
@@ -130,17 +121,17 @@ def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: li
     with `displacement` (eval.evaluate.sensor_displacement) also displacement.csv/png."""
     out_dir = Path(out_dir)
     rows = per_joint_rows(err)
-    atomic.write_text(out_dir / "per_joint.csv", _csv(PER_JOINT_HEADER, rows))
+    write_csv(out_dir / "per_joint.csv", PER_JOINT_HEADER, rows)
     speed = error_vs_speed(err.euler_norm_deg, err.speed_dps)
-    atomic.write_text(out_dir / "error_vs_speed.csv", _csv(
+    write_csv(out_dir / "error_vs_speed.csv", 
         ["speed_lo_dps", "speed_hi_dps", "error_mean_deg", "error_std_deg", "n"],
-        zip(speed["lo"], speed["hi"], speed["mean"], speed["std"], speed["n"])))
+        zip(speed["lo"], speed["hi"], speed["mean"], speed["std"], speed["n"]))
     corr = error_correlation(err.euler_norm_deg)
-    atomic.write_text(out_dir / "error_correlation.csv",
-                      _csv(["joint", *JOINT_LABELS], ([JOINT_LABELS[i], *corr[i]] for i in range(12))))
-    atomic.write_text(out_dir / "profile.csv", _csv(
+    write_csv(out_dir / "error_correlation.csv", ["joint", *JOINT_LABELS],
+              ([JOINT_LABELS[i], *corr[i]] for i in range(12)))
+    write_csv(out_dir / "profile.csv", 
         ["t_s", "gt_mean_angle_deg", "est_mean_angle_deg"],
-        zip(err.t_s, angle_norm_profile_deg(err.q_gt), angle_norm_profile_deg(err.q_est))))
+        zip(err.t_s, angle_norm_profile_deg(err.q_gt), angle_norm_profile_deg(err.q_est)))
     figures = _figures(err, out_dir)
     if displacement is not None:
         figures += write_displacement(displacement, out_dir)
@@ -164,7 +155,7 @@ def write_displacement(summary: dict, out_dir: Path) -> list[str]:
               "geodesic_mean_deg", "geodesic_max_deg", "imus"]
     rows = [[SEGMENT_LABELS[name], *v["euler_mean_deg"], *v["euler_std_deg"], v["geodesic_mean_deg"],
              v["geodesic_max_deg"], " ".join(map(str, v["imus"]))] for name, v in segs.items()]
-    atomic.write_text(Path(out_dir) / "displacement.csv", _csv(header, rows))
+    write_csv(Path(out_dir) / "displacement.csv", header, rows)
     fig, ax = plt.subplots(figsize=(9, 3.5))
     x = np.arange(len(segs))
     for k, axis in enumerate(order):
@@ -192,7 +183,7 @@ def write_motion_table(trials: list[TrialErrors], path: Path) -> Path:
 
 
 def _write_table(path: Path, motions: list[str], table: np.ndarray) -> Path:
-    return atomic.write_text(path, _csv(["motion", *JOINT_LABELS], ([m, *row] for m, row in zip(motions, table))))
+    return write_csv(path, ["motion", *JOINT_LABELS], ([m, *row] for m, row in zip(motions, table)))
 
 
 def motion_table_from_reports(reports: list[tuple[str, Path]], path: Path) -> Path:
@@ -201,10 +192,9 @@ def motion_table_from_reports(reports: list[tuple[str, Path]], path: Path) -> Pa
     sums: dict[str, np.ndarray] = {}
     counts: dict[str, np.ndarray] = {}
     for motion, csv_path in reports:
-        with Path(csv_path).open(newline="") as f:
-            rows = list(csv.reader(f))[1:]
-        mean = np.array([float(r[1]) if r[1] != "nan" else 0.0 for r in rows])
-        n = np.array([float(r[-1]) for r in rows])
+        _, rows = read_csv_rows(csv_path, required=PER_JOINT_HEADER, what="per-joint errors (run `gtcapture evaluate`)")
+        mean = np.nan_to_num(np.array([parse_number(r[1]) for r in rows]))
+        n = np.array([parse_number(r[-1]) for r in rows])
         sums[motion] = sums.get(motion, 0.0) + mean * n
         counts[motion] = counts.get(motion, 0.0) + n
     motions = sorted(sums)

@@ -24,7 +24,6 @@ trial raises instead of overwriting.
 from __future__ import annotations
 
 import csv
-import io
 import json
 import re
 from dataclasses import dataclass
@@ -39,6 +38,7 @@ from gtcapture import atomic
 from gtcapture.camera import CameraIntrinsics
 from gtcapture.errors import FormatError, InputError
 from gtcapture.frames import check_transform
+from gtcapture.tables import write_csv
 
 SESSION_FORMAT = "gtcapture-session"
 SESSION_VERSION = 1
@@ -67,6 +67,19 @@ class DepthFrames:
     def __len__(self) -> int:
         return len(self.frame)
 
+    def nearest_to_host_time(self, t_host_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The frame nearest in host time to each of t_host_s (M,) s (ties go to the earlier frame).
+
+        Returns frame (M,) int64 indices of this stream and gap_s (M,) |t_host(frame) − t_host_s|.
+        """
+        if len(self) == 0:
+            raise InputError("the stream has no frames")
+        t_host_s = np.asarray(t_host_s, dtype=np.float64)
+        right = np.clip(np.searchsorted(self.t_host_s, t_host_s), 0, len(self) - 1)
+        left = np.clip(right - 1, 0, len(self) - 1)
+        pick = np.where(np.abs(self.t_host_s[left] - t_host_s) <= np.abs(self.t_host_s[right] - t_host_s), left, right)
+        return self.frame[pick], np.abs(self.t_host_s[pick] - t_host_s)
+
 
 class DepthStream:
     """One camera's depth recording: ``<dir>/depth/NNNNNN.png`` plus ``<dir>/frames.csv``.
@@ -79,6 +92,10 @@ class DepthStream:
         self.path = Path(path)
         self.intrinsics = intrinsics
         self._rows: list[tuple[int, float, float]] = []
+
+    @property
+    def frames_path(self) -> Path:
+        return self.path / "frames.csv"
 
     @property
     def depth_dir(self) -> Path:
@@ -103,16 +120,12 @@ class DepthStream:
     def close(self) -> None:
         """Write frames.csv (atomically) for the frames written through this object; refuses to
         replace an existing frames.csv (a closed recording is never rewritten)."""
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(FRAMES_CSV_COLUMNS)
-        for frame, t_dev, t_host in sorted(self._rows):
-            w.writerow([frame, repr(t_dev), repr(t_host)])
-        atomic.write_text(self.path / "frames.csv", buf.getvalue(), overwrite=False)
+        write_csv(self.frames_path, FRAMES_CSV_COLUMNS, sorted(self._rows), float_format=["{}", "{!r}", "{!r}"],
+                  overwrite=False)
 
     def frames(self) -> DepthFrames:
         """Read frames.csv; raises FormatError naming the file and line on bad rows."""
-        path = self.path / "frames.csv"
+        path = self.frames_path
         if not path.is_file():
             raise InputError("missing frames.csv (stream not closed or not recorded)", source=str(path))
         with path.open(newline="", encoding="utf-8") as f:
@@ -219,12 +232,36 @@ class Trial:
         return self.wearable_dir / "imu.npz"
 
     @property
+    def ingest_report_path(self) -> Path:
+        return self.wearable_dir / "ingest_report.json"
+
+    @property
+    def orientations_path(self) -> Path:
+        return self.wearable_dir / "orientations.npz"
+
+    @property
+    def joint_angles_path(self) -> Path:
+        return self.wearable_dir / "joint_angles.csv"
+
+    @property
     def gt_dir(self) -> Path:
         return self.path / "gt"
 
     @property
+    def skeleton_path(self) -> Path:
+        return self.gt_dir / "skeleton.bvh"
+
+    @property
+    def confidence_path(self) -> Path:
+        return self.gt_dir / "confidence.csv"
+
+    @property
     def eval_dir(self) -> Path:
         return self.path / "eval"
+
+    @property
+    def report_path(self) -> Path:
+        return self.eval_dir / "report.md"
 
     @property
     def rrd_path(self) -> Path:

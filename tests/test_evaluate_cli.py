@@ -6,9 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from gtcapture.bvh import Bvh, read_bvh, write_bvh
 from gtcapture.cli import main
-from gtcapture.cli.evaluate import read_joint_angles_csv
-from gtcapture.cli.fuse import joint_angles_csv
 from gtcapture.errors import FormatError
+from gtcapture.stage_files import read_joint_angles_csv, write_joint_angles_csv
 
 
 def test_joint_angles_csv_round_trip(tmp_path):
@@ -16,7 +15,7 @@ def test_joint_angles_csv_round_trip(tmp_path):
     q = Rotation.random(50 * 12, random_state=2).as_quat().reshape(50, 12, 4)
     q[10, 3] = np.nan
     path = tmp_path / "joint_angles.csv"
-    path.write_text(joint_angles_csv(t, q))
+    write_joint_angles_csv(path, t, q)
     t2, q2 = read_joint_angles_csv(path)
     np.testing.assert_allclose(t2, t, atol=1e-9)
     np.testing.assert_allclose(q2, q, atol=1e-8)

@@ -96,9 +96,10 @@ def test_pair_frames_picks_the_nearest(tmp_path):
 
 def test_ground_truth_files_round_trip(tmp_path, rendered):
     from gtcapture.bvh import read_bvh
-    from gtcapture.cli.fit import CONFIDENCE_COLUMNS, write_ground_truth
+    from gtcapture.cli.fit import write_ground_truth
     from gtcapture.fit.skeleton import SequenceFit, tpose_parameters
     from gtcapture.layout import Session
+    from gtcapture.stage_files import read_confidence_csv
 
     cameras, _, _, _ = rendered
     trial = Session.create(tmp_path / "s", {c: cam.intrinsics for c, cam in cameras.items()}).create_trial("t1")
@@ -106,8 +107,9 @@ def test_ground_truth_files_round_trip(tmp_path, rendered):
     fit = SequenceFit(DIMS, x, np.array([500, 40, 600]), np.array([0.008, np.nan, 0.009]), np.array([0.9, 0.0, 0.95]))
     t_host_s = np.float64(30434.1) + np.array([0.0, 0.0334, 0.0667])
     write_ground_truth(trial, fit, t_host_s)
-    table = np.genfromtxt(trial.gt_dir / "confidence.csv", delimiter=",", names=True)
-    assert table.dtype.names == CONFIDENCE_COLUMNS
+    table = read_confidence_csv(trial.confidence_path)
+    assert list(table) == ["frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points"]
+    np.testing.assert_array_equal(table["frame"], [0, 1, 2])
     np.testing.assert_array_equal(table["t_host_s"], t_host_s)
     assert np.isnan(table["mean_residual_mm"][1]) and table["inlier_fraction"][1] == 0.0
     bvh = read_bvh(trial.gt_dir / "skeleton.bvh")

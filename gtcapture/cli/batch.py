@@ -34,18 +34,17 @@ class Stage:
 
 
 STAGES = (
-    Stage("ingest", lambda t: [t.packets_path], lambda t: [t.imu_path, t.wearable_dir / "ingest_report.json"],
+    Stage("ingest", lambda t: [t.packets_path], lambda t: [t.imu_path, t.ingest_report_path],
           lambda t: ["ingest", str(t.path)]),
     Stage("fuse", lambda t: [t.imu_path],
-          lambda t: [t.wearable_dir / "orientations.npz", t.wearable_dir / "joint_angles.csv"],
+          lambda t: [t.orientations_path, t.joint_angles_path],
           lambda t: ["fuse", str(t.path)]),
-    Stage("fit", lambda t: [t.kinect(cam).path / "frames.csv" for cam in t.session.camera_names],
-          lambda t: [t.gt_dir / "skeleton.bvh", t.gt_dir / "confidence.csv"],
+    Stage("fit", lambda t: [t.kinect(cam).frames_path for cam in t.session.camera_names],
+          lambda t: [t.skeleton_path, t.confidence_path],
           lambda t: ["fit", str(t.path), "--quiet", "--force"],
-          lambda t: all((t.kinect(cam).path / "frames.csv").is_file() for cam in t.session.camera_names)),
-    Stage("evaluate", lambda t: [t.wearable_dir / "joint_angles.csv", t.wearable_dir / "orientations.npz",
-                                 t.gt_dir / "skeleton.bvh"],
-          lambda t: [t.eval_dir / "report.md"], lambda t: ["evaluate", str(t.path), "--no-rrd"]),
+          lambda t: all(t.kinect(cam).frames_path.is_file() for cam in t.session.camera_names)),
+    Stage("evaluate", lambda t: [t.joint_angles_path, t.orientations_path, t.skeleton_path],
+          lambda t: [t.report_path], lambda t: ["evaluate", str(t.path), "--no-rrd"]),
 )
 
 

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 
 from gtcapture import atomic
 from gtcapture.bvh import UNITS_M, Bvh, forward_kinematics, guess_unit, read_bvh, vertical_extent
 from gtcapture.errors import InputError
 from gtcapture.retarget import fit_source
+from gtcapture.tables import format_csv
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -62,12 +61,8 @@ def summary(bvh: Bvh) -> str:
 def positions_csv(bvh: Bvh) -> str:
     """World joint positions as CSV text: header <joint>_x,<joint>_y,<joint>_z…, one row per frame."""
     pos, _ = forward_kinematics(bvh)
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow([f"{n}_{a}" for n in bvh.skeleton.names for a in "xyz"])
-    for row in pos.reshape(bvh.n_frames, -1).tolist():
-        w.writerow([repr(v) for v in row])
-    return buf.getvalue()
+    return format_csv([f"{n}_{a}" for n in bvh.skeleton.names for a in "xyz"], pos.reshape(bvh.n_frames, -1),
+                      float_format="{!r}")
 
 
 def run(args: argparse.Namespace) -> int:

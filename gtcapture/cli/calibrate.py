@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if args.stride < 1 or args.frame_step < 1:
         raise InputError("--stride and --frame-step must be ≥ 1")
     n_frames = sum(-(-len(session.board(c).frames()) // args.frame_step) for c in session.camera_names
-                   if (session.board(c).path / "frames.csv").is_file())
+                   if session.board(c).frames_path.is_file())
     with tqdm(total=n_frames, desc="detecting the board", unit="frame", disable=args.json) as bar:
         result = calibrate_session(session, board_size_m=args.board_size, stride=args.stride,
                                    frame_step=args.frame_step, progress=bar.update)

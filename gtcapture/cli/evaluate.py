@@ -15,7 +15,6 @@ from the truth.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import sys
 from pathlib import Path
@@ -27,10 +26,10 @@ from eval.report import JOINT_LABELS, TrialErrors, write_motion_table, write_tri
 from eval.rerun_log import write_trial_recording
 from fusion.garment import load_garment
 from gtcapture import layout
-from gtcapture.body import PAPER_JOINTS
 from gtcapture.bvh import read_bvh
 from gtcapture.camera import depth_to_points
 from gtcapture.errors import FormatError, InputError
+from gtcapture.stage_files import read_confidence_csv, read_joint_angles_csv
 
 RECORDING_RATE_HZ = 30.0  # skeleton frames in trial.rrd (the Kinect rate)
 CLOUD_RATE_HZ = 10.0
@@ -46,48 +45,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def read_joint_angles_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """wearable/joint_angles.csv → t_s (N,) s and q_parent_child (N, 12, 4) xyzw (NaN where empty)."""
-    if not path.is_file():
-        raise InputError("missing joint angles (run `gtcapture fuse` first)", source=str(path))
-    with path.open(newline="") as f:
-        header = next(csv.reader(f), None)
-    if not header or header[0] != "t_s":
-        raise FormatError("first column must be t_s", source=str(path), line=1)
-    columns = {name: i for i, name in enumerate(header)}
-    try:
-        q_cols = [[columns[f"{j.child}_q{c}"] for c in "xyzw"] for j in PAPER_JOINTS]
-    except KeyError as e:
-        raise FormatError(f"missing column {e.args[0]}", source=str(path), line=1) from None
-    try:
-        table = np.genfromtxt(path, delimiter=",", skip_header=1, filling_values=np.nan)
-    except ValueError as e:
-        raise FormatError(f"rows do not match the header ({e})", source=str(path)) from None
-    table = table.reshape(-1, len(header))
-    t_s = table[:, 0]
-    if len(t_s) < 2 or not np.all(np.isfinite(t_s)) or np.any(np.diff(t_s) <= 0):
-        raise FormatError("t_s must be ≥ 2 finite, strictly increasing times", source=str(path))
-    return t_s, table[:, np.array(q_cols)]
-
-
 GT_SOURCES = ("auto", "fit", "truth")
 
 
 def fitted_ground_truth(trial: layout.Trial) -> GroundTruth:
     """gt/skeleton.bvh from `gtcapture fit`; frame i is at gt/confidence.csv's t_host_s[i]."""
-    bvh_path, conf_path = trial.gt_dir / "skeleton.bvh", trial.gt_dir / "confidence.csv"
-    if not bvh_path.is_file():
-        raise InputError("no fitted skeleton (run `gtcapture fit` first)", source=str(bvh_path))
-    try:
-        conf = np.genfromtxt(conf_path, delimiter=",", names=True)
-    except (OSError, ValueError) as e:
-        raise FormatError(f"unreadable per-frame confidence ({e})", source=str(conf_path)) from None
-    bvh = read_bvh(bvh_path)
-    t_s = np.atleast_1d(conf["t_host_s"])
+    if not trial.skeleton_path.is_file():
+        raise InputError("no fitted skeleton (run `gtcapture fit` first)", source=str(trial.skeleton_path))
+    t_s = read_confidence_csv(trial.confidence_path)["t_host_s"]
+    bvh = read_bvh(trial.skeleton_path)
     if len(t_s) != bvh.n_frames:
-        raise FormatError(f"{len(t_s)} rows for the {bvh.n_frames} frames of skeleton.bvh", source=str(conf_path))
-    if not np.all(np.isfinite(t_s)) or np.any(np.diff(t_s) <= 0):
-        raise FormatError("t_host_s must be finite and strictly increasing", source=str(conf_path))
+        raise FormatError(f"{len(t_s)} rows for the {bvh.n_frames} frames of skeleton.bvh",
+                          source=str(trial.confidence_path))
     return dataclasses.replace(GroundTruth.from_bvh(bvh, float(t_s[0])), t_s=t_s)
 
 
@@ -112,7 +81,7 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
     """
     if source not in GT_SOURCES:
         raise InputError(f"ground-truth source must be one of {GT_SOURCES}, got {source!r}")
-    has_fit = (trial.gt_dir / "skeleton.bvh").is_file()
+    has_fit = trial.skeleton_path.is_file()
     if source == "truth" or (source == "auto" and not has_fit):
         if source == "auto" and not (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
             raise InputError("no ground truth: run `gtcapture fit` on the trial first", source=str(trial.path))
@@ -127,27 +96,19 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
     return gt, notes
 
 
-def _nearest_frames(stream: layout.DepthStream, t_s: np.ndarray) -> np.ndarray:
-    table = stream.frames()
-    i = np.clip(np.searchsorted(table.t_host_s, t_s), 1, len(table) - 1)
-    left_closer = (t_s - table.t_host_s[i - 1]) < (table.t_host_s[i] - t_s)
-    return table.frame[np.where(left_closer, i - 1, i)]
-
-
 def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "auto") -> TrialErrors:
     """Evaluate one trial; writes TRIAL/eval/ and (unless rrd=False) TRIAL/trial.rrd."""
     gt, notes = ground_truth(trial, gt_source)
-    t_est, q_est = read_joint_angles_csv(trial.wearable_dir / "joint_angles.csv")
+    t_est, q_est = read_joint_angles_csv(trial.joint_angles_path)
     err = compare(gt, t_est, q_est, motion=str(trial.meta.get("motion", "")))
     displacement = None
-    orientations = trial.wearable_dir / "orientations.npz"
-    if orientations.is_file():
-        with np.load(orientations) as z:
+    if trial.orientations_path.is_file():
+        with np.load(trial.orientations_path) as z:
             displacement = sensor_displacement(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"],
                                                load_garment())
     write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
                        notes=notes, displacement=displacement)
-    outputs = [trial.eval_dir / "report.md", trial.eval_dir / "per_joint.csv"]
+    outputs = [trial.report_path, trial.eval_dir / "per_joint.csv"]
     if rrd:
         _write_recording(trial, gt, err)
         outputs.append(trial.rrd_path)
@@ -167,10 +128,10 @@ def _write_recording(trial: layout.Trial, gt: GroundTruth, err: TrialErrors) -> 
         T_world = layout.read_extrinsics(extrinsics_path, session.camera_names)
         for cam in session.camera_names:
             stream = trial.kinect(cam)
-            if (stream.path / "frames.csv").is_file():
+            if stream.frames_path.is_file():
                 cameras[cam] = (session.intrinsics(cam), T_world[cam])
                 streams[cam] = stream
-                nearest[cam] = _nearest_frames(stream, gt.t_s[frames])
+                nearest[cam], _ = stream.frames().nearest_to_host_time(gt.t_s[frames])
 
     def clouds_at(k: int) -> dict[str, np.ndarray]:
         out = {}
@@ -199,13 +160,13 @@ def run(args: argparse.Namespace) -> int:
         trial = layout.Trial.open(path)
         err = evaluate_trial(trial, rrd=not args.no_rrd, gt_source=args.ground_truth)
         print_summary(trial.trial_id, err)
-        print(f"report: {trial.eval_dir / 'report.md'}" + ("" if args.no_rrd else f"; recording: {trial.rrd_path}"))
+        print(f"report: {trial.report_path}" + ("" if args.no_rrd else f"; recording: {trial.rrd_path}"))
         return 0
     session = layout.Session.open(path)
     results = []
     for tid in session.trial_ids():
         trial = session.trial(tid)
-        if not (trial.wearable_dir / "joint_angles.csv").is_file():
+        if not trial.joint_angles_path.is_file():
             print(f"{tid}: no joint angles, skipped (run `gtcapture fuse`)", file=sys.stderr)
             continue
         results.append(evaluate_trial(trial, rrd=not args.no_rrd, gt_source=args.ground_truth))

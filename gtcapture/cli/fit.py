@@ -9,7 +9,6 @@ Frame Time is the median spacing of those times.
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -24,8 +23,7 @@ from gtcapture.fit.person import PersonSegmenter, pair_frames
 from gtcapture.fit.skeleton import SequenceFit, fit_sequence
 from gtcapture.layout import Trial
 from gtcapture.retarget import body_bvh
-
-CONFIDENCE_COLUMNS = ("frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points")
+from gtcapture.stage_files import write_confidence_csv
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,22 +56,20 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, *, 
         raise InputError(f"{len(fit.x)} fitted frames but {len(t_host_s)} frame times")
     frame_time_s = float(np.median(np.diff(t_host_s))) if len(t_host_s) > 1 else 1.0 / 30.0
     bvh = body_bvh(fit.dims, fit.root_position_m(), fit.R_local(), frame_time_s)
-    buf = io.StringIO()
-    buf.write(",".join(CONFIDENCE_COLUMNS) + "\n")
-    for i, t in enumerate(t_host_s):
-        buf.write(f"{i},{float(t)!r},{1000 * fit.mean_residual_m[i]:.2f},{fit.inlier_fraction[i]:.4f},{fit.n_points[i]}\n")
-    atomic.write_text(trial.gt_dir / "confidence.csv", buf.getvalue(), overwrite=overwrite)
-    return atomic.write_text(trial.gt_dir / "skeleton.bvh", format_bvh(bvh), overwrite=overwrite)
+    write_confidence_csv(trial.confidence_path, t_host_s, {
+        "mean_residual_mm": 1000 * np.asarray(fit.mean_residual_m), "inlier_fraction": np.asarray(fit.inlier_fraction),
+        "n_points": np.asarray(fit.n_points)}, overwrite=overwrite)
+    return atomic.write_text(trial.skeleton_path, format_bvh(bvh), overwrite=overwrite)
 
 
 def run(args: argparse.Namespace) -> int:
     trial = Trial.open(args.trial)
-    out = trial.gt_dir / "skeleton.bvh"
+    out = trial.skeleton_path
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists (use --force to replace it)")
     fit, t_host_s = fit_trial(trial, height_m=args.height, progress=not args.quiet)
     write_ground_truth(trial, fit, t_host_s, overwrite=args.force)
-    trial.record_outputs("fit", [out, trial.gt_dir / "confidence.csv"], height_m=fit.dims.height_m)
+    trial.record_outputs("fit", [out, trial.confidence_path], height_m=fit.dims.height_m)
     print(f"wrote {out}: {len(t_host_s)} frames, height {fit.dims.height_m:.3f} m, "
           f"mean residual {np.nanmean(fit.mean_residual_m) * 1000:.1f} mm, "
           f"inliers {np.mean(fit.inlier_fraction):.1%}", file=sys.stdout)

@@ -14,7 +14,6 @@ and applies Eq. (2).  Writes
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 from pathlib import Path
 
@@ -22,16 +21,13 @@ import numpy as np
 
 from fusion.filters import DEFAULT_BETA, FILTERS, estimate_orientations
 from fusion.garment import load_garment
-from fusion.kinematics import EULER_ORDER, euler_angles_deg, joint_angles
+from fusion.kinematics import joint_angles
 from fusion.samples import GarmentSamples
 from fusion.tpose import calibrate_segments, detect_tpose_window
 from gtcapture import atomic
-from gtcapture.body import PAPER_JOINTS
 from gtcapture.errors import InputError
 from gtcapture.layout import Trial
-
-ORIENTATIONS_NAME = "orientations.npz"
-JOINT_ANGLES_NAME = "joint_angles.csv"
+from gtcapture.stage_files import write_joint_angles_csv
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -86,29 +82,15 @@ def run_fuse(args: argparse.Namespace) -> int:
               f"uncalibrated and the joints they carry are NaN", file=sys.stderr)
     q_pc = joint_angles(q, calib.q_seg_imu, garment, imu_choice=args.imu_choice)
 
-    atomic.write_npz(trial.wearable_dir / ORIENTATIONS_NAME, t_s=samples.t_s, q_earth_imu=q, q_seg_imu=calib.q_seg_imu,
+    atomic.write_npz(trial.orientations_path, t_s=samples.t_s, q_earth_imu=q, q_seg_imu=calib.q_seg_imu,
                      tpose_window_s=np.array([window.t_start_s, window.t_stop_s]),
                      facing_heading_rad=np.array(heading), filter=np.array(args.filter),
                      beta=np.array(args.beta), imu_choice=np.array(args.imu_choice))
-    atomic.write_text(trial.wearable_dir / JOINT_ANGLES_NAME, joint_angles_csv(samples.t_s, q_pc))
-    trial.record_outputs("fuse", [trial.wearable_dir / ORIENTATIONS_NAME, trial.wearable_dir / JOINT_ANGLES_NAME],
+    write_joint_angles_csv(trial.joint_angles_path, samples.t_s, q_pc)
+    trial.record_outputs("fuse", [trial.orientations_path, trial.joint_angles_path],
                          filter=args.filter, beta=args.beta, zeta=args.zeta, imu_only=args.imu_only,
                          imu_choice=args.imu_choice, facing=args.facing)
     print(f"{args.filter}: {len(samples.t_s)} samples × {samples.n_imus} IMUs at {rate_hz:.1f} Hz; T-pose "
           f"{window.t_start_s:.2f}–{window.t_stop_s:.2f} s, facing {np.degrees(heading):+.1f}° → "
-          f"{trial.wearable_dir / ORIENTATIONS_NAME}, {trial.wearable_dir / JOINT_ANGLES_NAME}", file=sys.stderr)
+          f"{trial.orientations_path}, {trial.joint_angles_path}", file=sys.stderr)
     return 0
-
-
-def joint_angles_csv(t_s: np.ndarray, q_parent_child: np.ndarray) -> str:
-    """CSV text: t_s, then per joint (child segment name) qx, qy, qz, qw and Z, X, Y Euler degrees."""
-    euler = euler_angles_deg(q_parent_child, EULER_ORDER)
-    header = ["t_s"]
-    for j in PAPER_JOINTS:
-        header += [f"{j.child}_q{c}" for c in "xyzw"] + [f"{j.child}_{a.lower()}_deg" for a in EULER_ORDER]
-    table = np.concatenate([t_s[:, None], np.concatenate([q_parent_child, euler], axis=2).reshape(len(t_s), -1)], axis=1)
-    buf = io.StringIO()
-    # time with fixed nanosecond decimals (host clocks can be ~1e9 s); angles to 9 significant digits
-    np.savetxt(buf, table, fmt=["%.9f"] + ["%.9g"] * (table.shape[1] - 1), delimiter=",", header=",".join(header),
-               comments="")
-    return buf.getvalue().replace("nan", "")

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         session = Session.create(args.session, {args.camera: first.intrinsics})
         intrinsics = first.intrinsics
     stream = _target_stream(session, args.camera, args.into)
-    if (stream.path / "frames.csv").exists() or (stream.depth_dir.is_dir() and any(stream.depth_dir.iterdir())):
+    if stream.frames_path.exists() or (stream.depth_dir.is_dir() and any(stream.depth_dir.iterdir())):
         raise FileExistsError(f"{stream.path} already holds frames; import into a new recording")
     stream.intrinsics = intrinsics
     n = import_frames(list(args.files), stream, args.format, rate_hz=args.rate)

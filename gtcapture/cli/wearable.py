@@ -21,8 +21,6 @@ from gtcapture import atomic
 from gtcapture.errors import InputError
 from gtcapture.layout import Trial
 
-REPORT_NAME = "ingest_report.json"
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     g = sub.add_parser("garment", help="the garment's side of the wearable link")
@@ -123,8 +121,8 @@ def run_ingest(args: argparse.Namespace) -> int:
     log = capture_log.read_capture_log(trial.packets_path)
     result = ingest.ingest(log, load_garment(), rate_hz=args.rate, max_gap_s=args.max_gap_s, method=args.method)
     result.samples.save(trial.imu_path)
-    atomic.write_json(trial.wearable_dir / REPORT_NAME, result.report)
-    trial.record_outputs("ingest", [trial.imu_path, trial.wearable_dir / REPORT_NAME], rate_hz=args.rate,
+    atomic.write_json(trial.ingest_report_path, result.report)
+    trial.record_outputs("ingest", [trial.imu_path, trial.ingest_report_path], rate_hz=args.rate,
                          max_gap_s=args.max_gap_s, method=args.method)
     rep = result.report
     lost = {c: v["lost"] for c, v in rep["cpus"].items()}

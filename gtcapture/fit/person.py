@@ -51,12 +51,8 @@ def pair_frames(streams: dict[str, DepthStream]) -> FramePairs:
         other = streams[cam].frames()
         if len(other) == 0:
             raise InputError("the stream has no frames", source=str(streams[cam].path))
-        i = np.clip(np.searchsorted(other.t_host_s, first.t_host_s), 1, max(len(other) - 1, 1))
-        i0 = np.clip(i - 1, 0, len(other) - 1)
-        i = np.clip(i, 0, len(other) - 1)
-        pick = np.where(np.abs(other.t_host_s[i0] - first.t_host_s) <= np.abs(other.t_host_s[i] - first.t_host_s), i0, i)
-        frames[cam] = other.frame[pick]
-        gap = np.maximum(gap, np.abs(other.t_host_s[pick] - first.t_host_s))
+        frames[cam], gap_cam = other.nearest_to_host_time(first.t_host_s)
+        gap = np.maximum(gap, gap_cam)
     return FramePairs(cams, frames, first.t_host_s.copy(), gap)
 
 
@@ -92,7 +88,7 @@ class PersonSegmenter:
         for cam in session.camera_names:
             streams[cam] = trial.kinect(cam)
             empty = session.background(cam)
-            if (empty.path / "frames.csv").is_file() and len(empty.frames()):
+            if empty.frames_path.is_file() and len(empty.frames()):
                 backgrounds[cam] = stream_background(empty, "empty-room")
             else:
                 backgrounds[cam] = stream_background(streams[cam], "temporal-far")

@@ -1,0 +1,84 @@
+"""The tables stages hand each other inside a trial, each read and written here only.
+
+- wearable/joint_angles.csv (fuse → evaluate): column t_s (trial clock, s), then for each of the
+  paper's 12 joints, named by its child segment, the parent-to-child rotation as qx, qy, qz, qw
+  (x,y,z,w) and as Z, X, Y Euler degrees (intrinsic ZXY, the BVH order; for reading by eye — the
+  reader uses the quaternion).  Empty cells are NaN (joint not estimated).
+- gt/confidence.csv (fit → evaluate): columns frame, t_host_s (the host time of every BVH frame of
+  gt/skeleton.bvh), then the fit's per-frame figures (mean_residual_mm, inlier_fraction, n_points…).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from gtcapture.body import PAPER_JOINTS
+from gtcapture.errors import FormatError, InputError
+from gtcapture.tables import read_csv_numeric, write_csv
+
+JOINT_ANGLES_EULER_ORDER = "ZXY"  # intrinsic, as the BVH channels "Zrotation Xrotation Yrotation"
+
+
+def _joint_angle_columns() -> tuple[list[str], list[list[str]]]:
+    header, q_cols = ["t_s"], []
+    for j in PAPER_JOINTS:
+        q = [f"{j.child}_q{c}" for c in "xyzw"]
+        q_cols.append(q)
+        header += q + [f"{j.child}_{a.lower()}_deg" for a in JOINT_ANGLES_EULER_ORDER]
+    return header, q_cols
+
+
+def write_joint_angles_csv(path: str | os.PathLike, t_s: np.ndarray, q_parent_child_xyzw: np.ndarray, *,
+                           overwrite: bool = True) -> Path:
+    """Write t_s (N,) s and q_parent_child_xyzw (N, 12, 4) in PAPER_JOINTS order (NaN rows allowed)."""
+    t_s = np.asarray(t_s, dtype=np.float64)
+    q = np.asarray(q_parent_child_xyzw, dtype=np.float64)
+    if q.shape != (len(t_s), len(PAPER_JOINTS), 4):
+        raise InputError(f"q_parent_child_xyzw must be ({len(t_s)}, {len(PAPER_JOINTS)}, 4), got {q.shape}")
+    flat = q.reshape(-1, 4)
+    euler_deg = np.full((len(flat), 3), np.nan)
+    ok = np.all(np.isfinite(flat), axis=1)
+    euler_deg[ok] = Rotation.from_quat(flat[ok]).as_euler(JOINT_ANGLES_EULER_ORDER, degrees=True)
+    table = np.concatenate([t_s[:, None], np.concatenate([q, euler_deg.reshape(q.shape[:2] + (3,))], axis=2)
+                            .reshape(len(t_s), -1)], axis=1)
+    header, _ = _joint_angle_columns()
+    # time with nanosecond decimals (host clocks can be ~1e9 s); angles to 9 significant digits
+    return write_csv(path, header, table, float_format=["{:.9f}"] + ["{:.9g}"] * (len(header) - 1),
+                     overwrite=overwrite)
+
+
+def read_joint_angles_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """wearable/joint_angles.csv → t_s (N,) s and q_parent_child_xyzw (N, 12, 4) (NaN where empty)."""
+    header, q_cols = _joint_angle_columns()
+    columns = read_csv_numeric(path, required=header, what="joint angles (run `gtcapture fuse` first)")
+    t_s = columns["t_s"]
+    if len(t_s) < 2 or not np.all(np.isfinite(t_s)) or np.any(np.diff(t_s) <= 0):
+        raise FormatError("t_s must be ≥ 2 finite, strictly increasing times", source=str(path))
+    return t_s, np.stack([np.stack([columns[c] for c in q], axis=-1) for q in q_cols], axis=1)
+
+
+def write_confidence_csv(path: str | os.PathLike, t_host_s: np.ndarray, per_frame: dict[str, np.ndarray], *,
+                         overwrite: bool = False) -> Path:
+    """Write gt/confidence.csv: frame, t_host_s (F,) s exactly (repr), then each per-frame column (F,)."""
+    t_host_s = np.asarray(t_host_s, dtype=np.float64)
+    for name, values in per_frame.items():
+        if np.shape(values) != t_host_s.shape:
+            raise InputError(f"confidence column {name!r} has shape {np.shape(values)}, expected {t_host_s.shape}")
+    header = ["frame", "t_host_s", *per_frame]
+    rows = ([i, float(t), *(per_frame[c][i] for c in per_frame)] for i, t in enumerate(t_host_s))
+    return write_csv(path, header, rows, float_format=["{}", "{!r}"] + ["{:.6g}"] * len(per_frame),
+                     overwrite=overwrite)
+
+
+def read_confidence_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """gt/confidence.csv → {column: (F,) float64}; t_host_s checked finite and strictly increasing."""
+    columns = read_csv_numeric(path, required=("frame", "t_host_s"),
+                               what="per-frame confidence of the fit (run `gtcapture fit`)")
+    t = columns["t_host_s"]
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise FormatError("t_host_s must be finite and strictly increasing", source=str(path))
+    return columns
