@@ -1,15 +1,19 @@
-"""Skeleton fit (gtcapture fit) of a simulated trial against the simulator's true motion.
+"""Skeleton fit (gtcapture fit) of simulated trials against the simulator's true motion, both
+fitters (capsules-v2 and the capsules-v1 baseline) in the same run.
 
-Prints JSON: runtime, frames, fitted vs true height, per-joint position error (cm) at the same
-host times, and the paper's 12 joint-angle errors (deg, geodesic and Euler norm) of the fit.
-Reference measured in the same run: the same position and angle errors of the T-pose held
-in place (the fit that does nothing), so the figures show how much of the motion the fit explains.
+Prints JSON, per trial and model: frames, runtime and frames per second (and the seconds a
+600-frame, 20 s trial would take at that rate), fitted vs true height and segment lengths,
+joint position error (cm; mean, p95, max over joints and frames) at the frames' own times
+(v2: exposure times; v1: host times), the lag (ms) at which the fit matches the truth best,
+jitter (mean joint acceleration, m/s²) beside the truth's at the same times, and the paper's
+12 joint-angle errors split into swing (of the child bone's direction) and twist (about it).
+Reference measured in the same run: the same errors of the first frame's pose held for the
+whole trial (the fit that does nothing), and v1 beside v2.
 
-    .venv/bin/gtcapture simulate /tmp/fitsess --motion upper-arms --seconds 12 --seed 1 --quiet
-    .venv/bin/gtcapture calibrate /tmp/fitsess
-    .venv/bin/python bench/bench_skeleton_fit.py /tmp/fitsess/trials/upper-arms-01 [--write]
+    .venv/bin/python bench/bench_skeleton_fit.py [TRIAL …] [--motion M --seconds S --seed N]
 
-Without a trial it simulates and calibrates that session itself in a temporary directory.
+Without trials it simulates and calibrates a session per --motion (procedural name or a BVH
+file; repeatable) in a temporary directory.
 """
 
 from __future__ import annotations
@@ -25,77 +29,123 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from eval.metrics import joint_errors
-from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, body_pose_world, paper_joint_rotations
+from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, BodyDimensions, body_pose_world, paper_joint_rotations, segment_bones_m
 from gtcapture.bvh import forward_kinematics, read_bvh
 from gtcapture.cli import main as gtcapture_main
-from gtcapture.cli.fit import fit_trial, write_ground_truth
+from gtcapture.cli.fit import fit_trial, fit_trial_v2
+from gtcapture.fit.skeleton import SequenceFit
 from gtcapture.layout import Trial
 
+SEGMENT_LENGTHS = ("arm", "forearm", "thigh", "shin", "shoulder_half_width", "hip_half_width", "middle_spine")
 
-def _interp_truth(truth_bvh, t0_host_s: float, t_host_s: np.ndarray):
-    """Truth joint positions (F, J, 3) (linear) and world rotations (nearest frame) at host times."""
+
+def _truth_at(truth_bvh, t0_host_s: float, t_s: np.ndarray):
+    """Truth joint positions (F, J, 3) (linear) and world rotations (nearest frame) at times t_s (host clock)."""
     pos, R = forward_kinematics(truth_bvh)
-    u = (t_host_s - t0_host_s) / truth_bvh.frame_time_s
+    u = (t_s - t0_host_s) / truth_bvh.frame_time_s
     i0 = np.clip(np.floor(u).astype(int), 0, truth_bvh.n_frames - 2)
     w = np.clip(u - i0, 0.0, 1.0)[:, None, None]
-    p = (1 - w) * pos[i0] + w * pos[i0 + 1]
-    return p, R[np.clip(np.round(u).astype(int), 0, truth_bvh.n_frames - 1)]
+    return (1 - w) * pos[i0] + w * pos[i0 + 1], R[np.clip(np.round(u).astype(int), 0, truth_bvh.n_frames - 1)]
 
 
-def _angle_errors(R_true, R_fit) -> dict:
-    q = [Rotation.from_matrix(paper_joint_rotations(R).reshape(-1, 3, 3)).as_quat().reshape(len(R), -1, 4)
-         for R in (R_true, R_fit)]
-    e = joint_errors(q[0], q[1])
-    return {k: {j.name: round(float(np.nanmean(e[k][:, n])), 1) for n, j in enumerate(PAPER_JOINTS)}
-            for k in ("geodesic_deg", "euler_norm_deg")}
+def _swing_twist_deg(R_true, R_fit) -> dict:
+    """Mean swing and twist errors (deg) of the paper's 12 joints: the error rotation in the
+    child's frame, split about the child bone's T-pose axis."""
+    bones = segment_bones_m(BodyDimensions())
+    rel = [paper_joint_rotations(R) for R in (R_true, R_fit)]
+    err = Rotation.from_matrix(np.swapaxes(rel[0], -1, -2).reshape(-1, 3, 3) @ rel[1].reshape(-1, 3, 3))
+    axis = np.array([bones[j.child] / np.linalg.norm(bones[j.child]) for j in PAPER_JOINTS])
+    axis = np.tile(axis, (len(R_true), 1))
+    moved = err.apply(axis)
+    swing = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", moved, axis), -1, 1))).reshape(len(R_true), -1)
+    q = err.as_quat()
+    twist = np.degrees(2 * np.arctan2(np.abs(np.einsum("ni,ni->n", q[:, :3], axis)), np.abs(q[:, 3])))
+    twist = twist.reshape(len(R_true), -1)
+    return {"swing_deg": {j.name: round(float(swing[:, k].mean()), 1) for k, j in enumerate(PAPER_JOINTS)},
+            "swing_deg_mean": round(float(swing.mean()), 2),
+            "twist_deg": {j.name: round(float(twist[:, k].mean()), 1) for k, j in enumerate(PAPER_JOINTS)}}
+
+
+def _jitter(p: np.ndarray, t_s: np.ndarray) -> float:
+    """Mean joint acceleration magnitude, m/s², by second differences of positions (F, J, 3)."""
+    dt = np.diff(t_s)
+    v = np.diff(p, axis=0) / dt[:, None, None]
+    a = np.diff(v, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None, None]
+    return float(np.linalg.norm(a, axis=-1).mean())
+
+
+def _errors(truth, t0, t_s, p_fit, R_fit) -> dict:
+    p_true, R_true = _truth_at(truth, t0, t_s)
+    err_cm = 100 * np.linalg.norm(p_fit - p_true, axis=-1)
+    shifts_ms = np.arange(-100, 101, 2)
+    mean_at = [np.linalg.norm(p_fit - _truth_at(truth, t0, t_s - s / 1000)[0], axis=-1).mean() for s in shifts_ms]
+    return {"position_error_cm": {"mean": round(float(err_cm.mean()), 2),
+                                  "p95": round(float(np.percentile(err_cm, 95)), 2),
+                                  "max": round(float(err_cm.max()), 1),
+                                  "frames_over_10cm": int((err_cm.max(axis=1) > 10).sum()),
+                                  "per_joint_mean": {n: round(float(v), 1) for n, v in zip(JOINT_NAMES, err_cm.mean(0))}},
+            "best_lag_ms": int(shifts_ms[int(np.argmin(mean_at))]),
+            "jitter_m_s2": round(_jitter(p_fit, t_s), 2), "jitter_truth_m_s2": round(_jitter(p_true, t_s), 2),
+            "angles": _swing_twist_deg(R_true, R_fit)}
+
+
+def bench_trial(trial: Trial) -> dict:
+    truth = read_bvh(trial.session.truth_dir / trial.trial_id / "motion.bvh")
+    t0 = float(trial.meta["t_start_host_s"])
+    subject = trial.session.meta["simulated"]["subject"]
+    true_dims = BodyDimensions(float(subject["height_m"]), subject["scale"])
+    out = {"trial": trial.trial_id, "height_true_m": round(true_dims.height_m, 3)}
+    held = None
+    for model in ("capsules-v2", "capsules-v1"):
+        t = time.perf_counter()
+        fit, t_s = fit_trial_v2(trial) if model == "capsules-v2" else fit_trial(trial)
+        runtime_s = time.perf_counter() - t
+        p_fit, R_fit = body_pose_world(fit.dims, fit.root_position_m(), fit.R_local())
+        fps = len(t_s) / runtime_s
+        out[model] = {"frames": len(t_s), "runtime_s": round(runtime_s, 1), "frames_per_s": round(fps, 2),
+                      "seconds_for_20s_trial": round(600 / fps, 1), "height_fit_m": round(fit.dims.height_m, 3),
+                      "segment_length_error_cm": {k: round(100 * (fit.dims.length_m(k) - true_dims.length_m(k)), 1)
+                                                  for k in SEGMENT_LENGTHS},
+                      "mean_residual_mm": round(float(np.nanmean(fit.mean_residual_m)) * 1000, 1),
+                      "inlier_fraction": round(float(np.mean(fit.inlier_fraction)), 3),
+                      **_errors(truth, t0, t_s, p_fit, R_fit)}
+        if model == "capsules-v2":
+            out[model]["start_pose"] = fit.start_pose
+            out[model]["predicted_frames"] = int(fit.held.sum())
+            forward = SequenceFit(fit.dims, fit.x_forward, fit.n_points, fit.mean_residual_m, fit.inlier_fraction)
+            p_fwd = forward.joint_positions_m()
+            out[model]["forward_pass_only"] = {"jitter_m_s2": round(_jitter(p_fwd, t_s), 2),
+                                               "best_lag_ms": _errors(truth, t0, t_s, p_fwd, R_fit)["best_lag_ms"]}
+            held = (t_s, np.broadcast_to(p_fit[:1], p_fit.shape), np.broadcast_to(R_fit[:1], R_fit.shape))
+    t_s, p_hold, R_hold = held
+    ref = _errors(truth, t0, t_s, p_hold, R_hold)
+    out["reference_first_frame_held"] = {"position_error_cm_mean": ref["position_error_cm"]["mean"],
+                                         "swing_deg_mean": ref["angles"]["swing_deg_mean"]}
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("trial", nargs="?", help="a simulated, calibrated trial (default: simulate a 12 s upper-arms "
-                                              "trial and calibrate it in a temporary directory)")
-    ap.add_argument("--write", action="store_true", help="also write gt/skeleton.bvh and gt/confidence.csv")
+    ap.add_argument("trials", nargs="*", help="simulated, calibrated trials (default: simulate one per --motion)")
+    ap.add_argument("--motion", action="append", default=None, help="motion to simulate (default: upper-arms)")
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
+    results = []
     with tempfile.TemporaryDirectory() as tmp:
-        if args.trial is None:
-            session = Path(tmp) / "session"
-            for argv in (["simulate", str(session), "--motion", "upper-arms", "--seconds", "12", "--seed", "1",
-                          "--quiet"], ["calibrate", str(session)]):
+        trials = list(args.trials)
+        for k, motion in enumerate([] if trials else (args.motion or ["upper-arms"])):
+            session = Path(tmp) / f"session{k}"
+            for argv in (["simulate", str(session), "--motion", motion, "--seconds", str(args.seconds), "--seed",
+                          str(args.seed), "--quiet"], ["calibrate", str(session)]):
                 with contextlib.redirect_stdout(sys.stderr):  # stdout carries only the JSON
                     code = gtcapture_main(argv)
                 if code:
                     raise SystemExit(f"bench: gtcapture {argv[0]} failed")
-            args.trial = str(next((session / "trials").iterdir()))
-        run(Trial.open(args.trial), args.write)
-
-
-def run(trial: Trial, write: bool) -> None:
-    t = time.perf_counter()
-    fit, t_host_s = fit_trial(trial)
-    runtime_s = time.perf_counter() - t
-    if write:
-        write_ground_truth(trial, fit, t_host_s, overwrite=True)
-    truth = read_bvh(trial.session.truth_dir / trial.trial_id / "motion.bvh")
-    p_true, R_true = _interp_truth(truth, float(trial.meta["t_start_host_s"]), t_host_s)
-    p_fit, R_fit = body_pose_world(fit.dims, fit.root_position_m(), fit.R_local())
-    # Reference: the first frame's fitted T-pose held for the whole trial.
-    p_hold = np.broadcast_to(p_fit[:1], p_fit.shape)
-    R_hold = np.broadcast_to(R_fit[:1], R_fit.shape)
-    err_cm = 100 * np.linalg.norm(p_fit - p_true, axis=-1)
-    hold_cm = 100 * np.linalg.norm(p_hold - p_true, axis=-1)
-    print(json.dumps({
-        "frames": len(t_host_s), "runtime_s": round(runtime_s, 1),
-        "height_fit_m": round(fit.dims.height_m, 3),
-        "height_true_m": round(float(trial.session.meta["simulated"]["subject"]["height_m"]), 3),
-        "mean_residual_mm": round(float(np.nanmean(fit.mean_residual_m)) * 1000, 1),
-        "inlier_fraction": round(float(np.mean(fit.inlier_fraction)), 3),
-        "position_error_cm": {"mean": round(float(err_cm.mean()), 2), "p95": round(float(np.percentile(err_cm, 95)), 2),
-                              "per_joint_mean": {n: round(float(v), 1) for n, v in zip(JOINT_NAMES, err_cm.mean(axis=0))}},
-        "angle_error_deg": _angle_errors(R_true, R_fit),
-        "reference_tpose_held": {"position_error_cm_mean": round(float(hold_cm.mean()), 2),
-                                 "angle_error_deg": _angle_errors(R_true, R_hold)},
-    }, indent=1))
+            trials.append(str(next((session / "trials").iterdir())))
+        for path in trials:
+            results.append(bench_trial(Trial.open(path)))
+    print(json.dumps(results, indent=1))
 
 
 if __name__ == "__main__":

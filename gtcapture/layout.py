@@ -45,6 +45,11 @@ SESSION_VERSION = 1
 _CAMERA_NAME = re.compile(r"^cam\d+$")
 _TRIAL_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 FRAMES_CSV_COLUMNS = ("frame", "t_device_s", "t_host_s")
+# A camera's exposure-to-host latency when cameras/<cam>.json gives none: our assumption for a
+# Kinect over USB (the simulator's cameras draw theirs from 20–40 ms); override per camera
+# with "latency_s" in cameras/<cam>.json or `gtcapture fit --latency`.
+DEFAULT_CAMERA_LATENCY_S = 0.030
+SUBJECT_FORMAT = "gtcapture-subject"
 
 
 def _read_json(path: Path, what: str) -> dict:
@@ -345,6 +350,21 @@ class Session:
     def background(self, camera: str) -> DepthStream:
         return DepthStream(self.path / "background" / camera, self.intrinsics(camera))
 
+    def camera_latency_s(self, camera: str) -> float:
+        """Exposure-to-host-arrival latency of a camera, s: cameras/<cam>.json's optional
+        "latency_s", else DEFAULT_CAMERA_LATENCY_S."""
+        path = self.path / "cameras" / f"{camera}.json"
+        value = _read_json(path, f"intrinsics of {camera}").get("latency_s", DEFAULT_CAMERA_LATENCY_S)
+        if not isinstance(value, (int, float)) or not 0.0 <= value < 1.0:
+            raise FormatError(f"latency_s must be seconds in [0, 1), got {value!r}", source=str(path))
+        return float(value)
+
+    def subject_path(self, subject: str) -> Path:
+        """subjects/<subject>.json: the subject's fitted body shape (`write_subject_shape`)."""
+        if not _TRIAL_ID.match(subject):
+            raise InputError(f"subject ids are letters, digits, '_', '.', '-'; got {subject!r}")
+        return self.path / "subjects" / f"{subject}.json"
+
     @property
     def truth_dir(self) -> Path:
         return self.path / "truth"
@@ -409,3 +429,26 @@ def read_extrinsics(path: Path, cameras: list[str] | None = None) -> dict[str, n
         except (KeyError, TypeError, ValueError) as e:
             raise FormatError(f"camera {cam}: T_world_cam must be a 4×4 rigid transform ({e})", source=str(path)) from e
     return out
+
+
+def write_subject_shape(path: Path, height_m: float, scale: dict[str, float], girth: float, *, source: dict,
+                        overwrite: bool = False) -> Path:
+    """Write subjects/<id>.json: {"format": "gtcapture-subject", "version": 1, "height_m",
+    "scale" {BodyDimensions scale key: multiplier}, "girth" (capsule radius multiplier),
+    "source" (where it was fitted: trial, frames)}."""
+    return atomic.write_json(Path(path), {"format": SUBJECT_FORMAT, "version": 1, "height_m": float(height_m),
+                                          "scale": {k: float(v) for k, v in scale.items()}, "girth": float(girth),
+                                          "source": source}, overwrite=overwrite)
+
+
+def read_subject_shape(path: Path) -> dict:
+    """subjects/<id>.json → {"height_m": float, "scale": {key: float}, "girth": float, "source": dict}."""
+    d = _read_json(Path(path), "subject shape")
+    if d.get("format") != SUBJECT_FORMAT:
+        raise FormatError(f"not a subject shape (format={d.get('format')!r})", source=str(path))
+    try:
+        return {"height_m": float(d["height_m"]), "scale": {str(k): float(v) for k, v in d["scale"].items()},
+                "girth": float(d["girth"]), "source": d.get("source", {})}
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise FormatError(f"subject shape needs height_m, scale {{key: number}} and girth ({e})",
+                          source=str(path)) from None

@@ -8,15 +8,14 @@ when there is one, else the farthest readings of the trial itself (`calibration.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 
 from calibration.background import BackgroundModel, foreground_mask, stream_background
-from gtcapture.camera import depth_to_points
 from gtcapture.errors import InputError
-from gtcapture.frames import apply_transform
 from gtcapture.layout import DepthStream, Trial
 
 FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its depth noise)
@@ -24,8 +23,9 @@ FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its d
 
 @dataclass(frozen=True)
 class FramePairs:
-    """Paired frames of two cameras: frames[cam] (N,) frame indices, t_host_s (N,) seconds
-    (the first camera's host time), gap_s (N,) |t_host(second) − t_host(first)|."""
+    """Paired frames of the cameras: frames[cam] (N,) frame indices, t_host_s (N,) seconds (the
+    first camera's host time, less its latency when pair_frames was given one), gap_s (N,) the
+    largest |time(other) − time(first)|."""
 
     cameras: tuple[str, ...]
     frames: dict[str, np.ndarray]
@@ -36,24 +36,27 @@ class FramePairs:
         return len(self.t_host_s)
 
 
-def pair_frames(streams: dict[str, DepthStream]) -> FramePairs:
-    """Pair every frame of the first camera (sorted names) with the nearest-in-host-time frame
-    of each other camera."""
+def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | None = None) -> FramePairs:
+    """Pair every frame of the first camera (sorted names) with the nearest-in-time frame of
+    each other camera.  latency_s {cam: s}: each camera's exposure-to-host latency, subtracted
+    from its host times before pairing (exposure times on the host clock); None: host times."""
     cams = tuple(sorted(streams))
     if not cams:
         raise InputError("no depth streams to pair")
-    first = streams[cams[0]].frames()
-    if len(first) == 0:
-        raise InputError("the stream has no frames", source=str(streams[cams[0]].path))
+    latency_s = latency_s or {}
+    tables = {}
+    for cam in cams:
+        tables[cam] = streams[cam].frames()
+        if len(tables[cam]) == 0:
+            raise InputError(f"{cam}: the stream has no frames", source=str(streams[cam].path))
+    first = tables[cams[0]]
+    t_s = first.t_host_s - latency_s.get(cams[0], 0.0)
     frames = {cams[0]: first.frame}
     gap = np.zeros(len(first))
     for cam in cams[1:]:
-        other = streams[cam].frames()
-        if len(other) == 0:
-            raise InputError("the stream has no frames", source=str(streams[cam].path))
-        frames[cam], gap_cam = other.nearest_to_host_time(first.t_host_s)
+        frames[cam], gap_cam = tables[cam].nearest_to_host_time(t_s + latency_s.get(cam, 0.0))
         gap = np.maximum(gap, gap_cam)
-    return FramePairs(cams, frames, first.t_host_s.copy(), gap)
+    return FramePairs(cams, frames, t_s, gap)
 
 
 class PersonSegmenter:
@@ -77,6 +80,9 @@ class PersonSegmenter:
         self.stride = stride
         self.voxel_m = voxel_m
         self.cluster_eps_m = cluster_eps_m
+        # per camera, world-frame ray directions (h·w, 3) at the stride (z = 1 in the camera)
+        self._rays_world = {cam: stream.intrinsics.pixel_rays()[::stride, ::stride].reshape(-1, 3)
+                            @ T_world_cam[cam][:3, :3].T for cam, stream in streams.items()}
 
     @classmethod
     def for_trial(cls, trial: Trial, **kwargs) -> PersonSegmenter:
@@ -95,30 +101,77 @@ class PersonSegmenter:
         return cls(streams, backgrounds, T_world_cam, **kwargs)
 
     def camera_points(self, cam: str, depth_raw: np.ndarray) -> np.ndarray:
-        """(N, 3) world-frame foreground points, metres, of one camera's raw depth image (H, W)."""
+        """(N, 3) world-frame foreground points, metres, above the floor, of one camera's raw
+        depth image (H, W): the pixels in front of the background (`foreground_mask`'s test)
+        at the stride, back-projected along precomputed rays."""
         intr = self.streams[cam].intrinsics
-        bg = self.backgrounds[cam]
-        points_cam, index = depth_to_points(depth_raw, intr, stride=self.stride)
-        depth_m = np.zeros(bg.depth_m.size)
-        depth_m[index] = points_cam[:, 2]
-        fg = foreground_mask(depth_m.reshape(bg.depth_m.shape), bg).reshape(-1)[index]
-        return apply_transform(self.T_world_cam[cam], points_cam[fg])
+        if depth_raw.shape != (intr.height, intr.width):
+            raise InputError(f"{cam}: depth image is {depth_raw.shape[1]}×{depth_raw.shape[0]}, camera is "
+                             f"{intr.width}×{intr.height}")
+        z = depth_raw[::self.stride, ::self.stride].astype(np.float64) * intr.depth_scale_m
+        fg = np.flatnonzero(foreground_mask(z, self.backgrounds[cam]))
+        pts = self._rays_world[cam][fg] * z.reshape(-1)[fg, None] + self.T_world_cam[cam][:3, 3]
+        return pts[pts[:, 1] > FLOOR_MARGIN_M]
 
-    def segment(self, depth_raw: dict[str, np.ndarray]) -> np.ndarray:
-        """(N, 3) world-frame person points, metres: foreground of every camera, above the
-        floor, voxel-downsampled, the largest connected cluster.  Empty (0, 3) if none."""
-        pts = np.concatenate([self.camera_points(cam, depth_raw[cam]) for cam in self.streams])
-        pts = pts[pts[:, 1] > FLOOR_MARGIN_M]
-        if len(pts) == 0:
-            return pts
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(self.voxel_m)
+    def foreground(self, depth_raw: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Foreground points of every camera above the floor: points (N, 3) world metres and
+        camera (N,) int8, the index of each point's camera in `self.streams` order."""
+        parts = [self.camera_points(cam, depth_raw[cam]) for cam in self.streams]
+        return np.concatenate(parts), np.repeat(np.arange(len(parts), dtype=np.int8), [len(p) for p in parts])
+
+    def largest_cluster(self, points_world: np.ndarray) -> np.ndarray:
+        """(M, 3) the largest connected cluster (DBSCAN on the voxel-downsampled cloud) of
+        points (N, 3); empty (0, 3) if none."""
+        if len(points_world) == 0:
+            return np.zeros((0, 3))
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_world)).voxel_down_sample(self.voxel_m)
         labels = np.asarray(cloud.cluster_dbscan(eps=self.cluster_eps_m, min_points=4))
         pts = np.asarray(cloud.points)
         if np.all(labels < 0):
             return np.zeros((0, 3))
-        largest = np.bincount(labels[labels >= 0]).argmax()
-        return pts[labels == largest]
+        return pts[labels == np.bincount(labels[labels >= 0]).argmax()]
+
+    def segment(self, depth_raw: dict[str, np.ndarray]) -> np.ndarray:
+        """(N, 3) world-frame person points, metres: foreground of every camera, above the
+        floor, voxel-downsampled, the largest connected cluster.  Empty (0, 3) if none."""
+        return self.largest_cluster(self.foreground(depth_raw)[0])
+
+    def read(self, frames: dict[str, int]) -> dict[str, np.ndarray]:
+        """The raw depth images (H, W) of the given frame index of each camera's stream."""
+        return {cam: self.streams[cam].read_frame(int(frames[cam])) for cam in self.streams}
 
     def segment_frames(self, frames: dict[str, int]) -> np.ndarray:
         """`segment` of the given frame index of each camera's stream."""
-        return self.segment({cam: self.streams[cam].read_frame(int(frames[cam])) for cam in self.streams})
+        return self.segment(self.read(frames))
+
+
+class ForegroundFrames:
+    """The foreground points of a trial's frame pairs, read on demand with a read-ahead of
+    `ahead` pairs on `workers` threads (PNG decoding and back-projection release the GIL).
+
+    frames[i] → (points (N, 3) world m, camera (N,) int8 index into segmenter.streams' order).
+    """
+
+    def __init__(self, segmenter: PersonSegmenter, pairs: FramePairs, *, ahead: int = 6, workers: int = 2):
+        self.segmenter, self.pairs, self.ahead = segmenter, pairs, ahead
+        self._pool = ThreadPoolExecutor(max_workers=workers)
+        self._futures: dict[int, Future] = {}
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def _load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.segmenter.foreground(self.segmenter.read({c: self.pairs.frames[c][i] for c in self.pairs.cameras}))
+
+    def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        for k in range(i, min(i + self.ahead + 1, len(self))):
+            if k not in self._futures:
+                self._futures[k] = self._pool.submit(self._load, k)
+        for k in [k for k in self._futures if k < i]:
+            del self._futures[k]
+        return self._futures[i].result()
+
+    def close(self) -> None:
+        self._pool.shutdown(cancel_futures=True)
