@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.confidence import MIN_SEGMENT_POINTS, confident_joints
 from eval.evaluate import GroundTruth, compare, estimate_skeleton, sensor_displacement
 from eval.report import JOINT_LABELS, TrialErrors, write_motion_table, write_trial_report
 from eval.rerun_log import write_trial_recording
@@ -46,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 GT_SOURCES = ("auto", "fit", "truth")
+FIT_NOTE = "Ground truth: the skeleton fitted to both Kinects"
 
 
 def fitted_ground_truth(trial: layout.Trial) -> GroundTruth:
@@ -87,7 +89,7 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
             raise InputError("no ground truth: run `gtcapture fit` on the trial first", source=str(trial.path))
         return simulated_ground_truth(trial), ["Ground truth: the simulator's true motion (truth/…/motion.bvh)."]
     gt = fitted_ground_truth(trial)
-    notes = ["Ground truth: the skeleton fitted to both Kinects (gt/skeleton.bvh, `gtcapture fit`)."]
+    notes = [f"{FIT_NOTE} (gt/skeleton.bvh, `gtcapture fit`)."]
     if (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
         fit_err = compare(simulated_ground_truth(trial), gt.t_s, gt.q_joints)
         notes.append(f"Against the simulator's true motion the fit's joint angles are off by "
@@ -101,6 +103,13 @@ def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "a
     gt, notes = ground_truth(trial, gt_source)
     t_est, q_est = read_joint_angles_csv(trial.joint_angles_path)
     err = compare(gt, t_est, q_est, motion=str(trial.meta.get("motion", "")))
+    if notes[0].startswith(FIT_NOTE):
+        # joints the fit did not see well leave the error tables (the lag used every frame)
+        ok = confident_joints(read_confidence_csv(trial.confidence_path))
+        err = dataclasses.replace(err, q_gt=np.where(ok[..., None], err.q_gt, np.nan))
+        notes.append(f"Excluded as low-confidence ground truth: {1 - ok.mean():.1%} of the joint samples "
+                     f"({(~ok.all(axis=1)).mean():.1%} of the frames have at least one; a joint needs its frame "
+                     f"fitted and ≥ {MIN_SEGMENT_POINTS} points on each of its two segments).")
     displacement = None
     if trial.orientations_path.is_file():
         with np.load(trial.orientations_path) as z:
