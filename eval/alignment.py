@@ -57,8 +57,15 @@ def resample_rotations(t_src_s: np.ndarray, q_src_xyzw: np.ndarray, t_dst_s: np.
                        valid_src: np.ndarray | None = None) -> np.ndarray:
     """Slerp (N, K, 4) rotations from t_src_s onto t_dst_s (M,); NaN outside the source span
     and wherever a bracketing source sample is invalid (valid_src (N,) or (N, K) bool) or NaN."""
+    t_src_s = np.asarray(t_src_s, dtype=np.float64)
+    t_dst_s = np.asarray(t_dst_s, dtype=np.float64)
+    q_src_xyzw = np.asarray(q_src_xyzw, dtype=np.float64)
+    if q_src_xyzw.ndim != 3 or q_src_xyzw.shape[0] != len(t_src_s) or q_src_xyzw.shape[2] != 4:
+        raise InputError(f"q_src_xyzw must be (N={len(t_src_s)}, K, 4), got {q_src_xyzw.shape}")
     n, k, _ = q_src_xyzw.shape
     out = np.full((len(t_dst_s), k, 4), np.nan)
+    if n < 2:
+        return out
     inside = (t_dst_s >= t_src_s[0]) & (t_dst_s <= t_src_s[-1])
     finite = np.all(np.isfinite(q_src_xyzw), axis=-1)
     if valid_src is None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from fusion.madgwick import madgwick_orientations
 from gtcapture.errors import InputError
-from gtcapture.frames import wxyz_to_xyzw
+from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw, wxyz_to_xyzw
 
 FILTERS = ("madgwick", "vqf", "fusion")
 # β = 0.12 rad/s is the gain with the lowest mean error over all 39 BROAD trials (the
@@ -150,14 +150,10 @@ def orientation_rmse_deg(q_est: np.ndarray, q_ref: np.ndarray, mask: np.ndarray 
         raise InputError(f"mask must be (N,) = ({len(q_est)},), got {mask.shape}")
     a = q_est / np.linalg.norm(q_est, axis=1, keepdims=True)
     b = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
-    # error quaternion in the earth frame: e = a ⊗ b*, w,x,y,z components (Hamilton product)
-    ax, ay, az, aw = a.T
-    bx, by, bz, bw = -b[:, 0], -b[:, 1], -b[:, 2], b[:, 3]
-    ew = aw * bw - ax * bx - ay * by - az * bz
-    ez = aw * bz + ax * by - ay * bx + az * bw
-    norm = np.sqrt(ew**2 + (aw * bx + ax * bw + ay * bz - az * by) ** 2
-                   + (aw * by - ax * bz + ay * bw + az * bx) ** 2 + ez**2)
-    ew, ez = ew / norm, ez / norm
+    # error quaternion in the earth frame: e = a ⊗ b*
+    e = quat_multiply_xyzw(a, quat_conjugate_xyzw(b))
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    ez, ew = e[:, 2], e[:, 3]
     with np.errstate(invalid="ignore", divide="ignore"):
         total = 2.0 * np.arccos(np.clip(np.abs(ew), 0.0, 1.0))
         heading = 2.0 * np.arctan(np.abs(ez / ew))

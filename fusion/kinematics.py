@@ -150,30 +150,3 @@ def euler_angles_deg(q: np.ndarray, order: str = EULER_ORDER) -> np.ndarray:
     ok = np.all(np.isfinite(flat), axis=1)
     out[ok] = Rotation.from_quat(flat[ok]).as_euler(order, degrees=True)
     return out.reshape(q.shape[:-1] + (3,))
-
-
-def resample_rotations(t_src_s: np.ndarray, q_src: np.ndarray, t_dst_s: np.ndarray) -> np.ndarray:
-    """Slerp each column of q_src (N, K, 4) x,y,z,w from t_src_s (N,) to t_dst_s (M,) → (M, K, 4).
-
-    Times outside t_src_s, and intervals touching a NaN sample, give NaN.
-    """
-    from scipy.spatial.transform import Slerp
-
-    t_src_s = np.asarray(t_src_s, dtype=np.float64)
-    t_dst_s = np.asarray(t_dst_s, dtype=np.float64)
-    q_src = np.asarray(q_src, dtype=np.float64)
-    if q_src.ndim != 3 or q_src.shape[0] != len(t_src_s) or q_src.shape[2] != 4:
-        raise InputError(f"q_src must be (N={len(t_src_s)}, K, 4), got {q_src.shape}")
-    out = np.full((len(t_dst_s), q_src.shape[1], 4), np.nan)
-    inside = (t_dst_s >= t_src_s[0]) & (t_dst_s <= t_src_s[-1])
-    left = np.clip(np.searchsorted(t_src_s, t_dst_s, side="right") - 1, 0, len(t_src_s) - 1)
-    right = np.clip(left + 1, 0, len(t_src_s) - 1)
-    for k in range(q_src.shape[1]):
-        ok = np.all(np.isfinite(q_src[:, k]), axis=1)
-        if ok.sum() < 2:
-            continue
-        idx = np.flatnonzero(ok)
-        slerp = Slerp(t_src_s[idx], Rotation.from_quat(q_src[idx, k]))
-        use = inside & ok[left] & ok[right]
-        out[use, k] = slerp(t_dst_s[use]).as_quat()
-    return out

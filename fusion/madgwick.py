@@ -42,7 +42,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gtcapture.errors import InputError
-from gtcapture.frames import R_ENU_NWU, wxyz_to_xyzw, xyzw_to_wxyz
+from gtcapture.frames import R_ENU_NWU, quat_multiply_xyzw, wxyz_to_xyzw, xyzw_to_wxyz
 
 _ROT_ENU_NWU = Rotation.from_matrix(R_ENU_NWU)
 
@@ -84,19 +84,12 @@ def initial_orientation_nwu(acc: np.ndarray, mag: np.ndarray | None) -> np.ndarr
 # Reference implementation: one sensor, one sample at a time, in the report's notation
 # ---------------------------------------------------------------------------------------------
 
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of w,x,y,z quaternions (eq. 5)."""
-    a0, a1, a2, a3 = a
-    b0, b1, b2, b3 = b
-    return np.array([
-        a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-        a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-        a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
-        a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0,
-    ])
+def _qmul_wxyz(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of w,x,y,z quaternions (eq. 5): gtcapture.frames' product, in the report's order."""
+    return xyzw_to_wxyz(quat_multiply_xyzw(wxyz_to_xyzw(a), wxyz_to_xyzw(b)))
 
 
-def _qconj(q: np.ndarray) -> np.ndarray:
+def _qconj_wxyz(q: np.ndarray) -> np.ndarray:
     return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
@@ -105,7 +98,7 @@ def _objective_and_jacobian(q: np.ndarray, d: np.ndarray, s: np.ndarray) -> tupl
     for an earth-frame direction d = (d_x, 0, d_z) (the only form the filter uses)."""
     q1, q2, q3, q4 = q
     dx, _, dz = d
-    f = _qmul(_qmul(_qconj(q), np.concatenate([[0.0], d])), q)[1:] - s
+    f = _qmul_wxyz(_qmul_wxyz(_qconj_wxyz(q), np.concatenate([[0.0], d])), q)[1:] - s
     J = np.array([
         [-2 * dz * q3, 2 * dz * q4, -4 * dx * q3 - 2 * dz * q1, -4 * dx * q4 + 2 * dz * q2],
         [-2 * dx * q4 + 2 * dz * q2, 2 * dx * q3 + 2 * dz * q1, 2 * dx * q2 + 2 * dz * q4, -2 * dx * q1 + 2 * dz * q3],
@@ -161,7 +154,7 @@ def madgwick_reference(
             f, J = _objective_and_jacobian(q, g_earth, a)
             if m is not None:
                 m = m / np.linalg.norm(m)
-                h = _qmul(_qmul(q, np.concatenate([[0.0], m])), _qconj(q))[1:]  # eq. 45
+                h = _qmul_wxyz(_qmul_wxyz(q, np.concatenate([[0.0], m])), _qconj_wxyz(q))[1:]  # eq. 45
                 b = scale * np.array([np.hypot(h[0], h[1]), 0.0, h[2]])  # eq. 46
                 f_b, J_b = _objective_and_jacobian(q, b, m)
                 f, J = np.concatenate([f, f_b]), np.vstack([J, J_b])  # eqs. 33–34
@@ -169,9 +162,9 @@ def madgwick_reference(
             norm = np.linalg.norm(grad)
             if norm > 0.0:
                 step = grad / norm  # eq. 44
-            omega_err = 2.0 * _qmul(_qconj(q), step)[1:]  # eq. 47
+            omega_err = 2.0 * _qmul_wxyz(_qconj_wxyz(q), step)[1:]  # eq. 47
             omega_bias = omega_bias + zeta * omega_err * dt  # eq. 48
-        q_dot_omega = 0.5 * _qmul(q, np.concatenate([[0.0], w - omega_bias]))  # eqs. 11, 49
+        q_dot_omega = 0.5 * _qmul_wxyz(q, np.concatenate([[0.0], w - omega_bias]))  # eqs. 11, 49
         q = q + (q_dot_omega - beta * step) * dt  # eqs. 42–43
         q = q / np.linalg.norm(q)
         out[t] = q

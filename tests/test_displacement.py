@@ -7,10 +7,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 from test_kinematics import geodesic_deg, true_q_earth_imu, window_on
 
+from eval.alignment import resample_rotations
 from fusion.displacement import _chain_from, displacement_summary, quantify_displacement
 from fusion.filters import estimate_orientations
 from fusion.garment import load_garment
-from fusion.kinematics import resample_rotations
 from fusion.tpose import calibrate_segments, detect_tpose_window
 from gtcapture.body import SEGMENTS
 from gtcapture.sim.garment import simulate_garment

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from eval.alignment import resample_rotations
 from fusion.filters import estimate_orientations
 from fusion.garment import load_garment
 from fusion.kinematics import (
     chordal_l1_mean,
     euler_angles_deg,
     joint_angles,
-    resample_rotations,
     segment_imus,
     segment_orientations,
 )
