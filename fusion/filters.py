@@ -132,15 +132,16 @@ def _run_imufusion(acc, gyr, mag, rate_hz):
     return wxyz_to_xyzw(out)
 
 
-def orientation_rmse_deg(q_est: np.ndarray, q_ref: np.ndarray, mask: np.ndarray | None = None) -> dict[str, float]:
+def orientation_rmse_deg(q_est_xyzw: np.ndarray, q_ref_xyzw: np.ndarray, mask: np.ndarray | None = None
+                         ) -> dict[str, float]:
     """BROAD's total / heading / inclination RMSE (degrees) of q_est against q_ref.
 
-    q_est, q_ref : (N, 4) x,y,z,w q_earth_imu, same earth frame (z up); NaN rows in either are
+    q_est_xyzw, q_ref_xyzw : (N, 4) x,y,z,w q_earth_imu, same earth frame (z up); NaN rows in either are
         ignored.  mask : (N,) bool, the samples to score (BROAD's ``movement``), default all.
     Returns {"total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg"}.
     """
-    q_est = np.asarray(q_est, dtype=np.float64)
-    q_ref = np.asarray(q_ref, dtype=np.float64)
+    q_est = np.asarray(q_est_xyzw, dtype=np.float64)
+    q_ref = np.asarray(q_ref_xyzw, dtype=np.float64)
     if q_est.shape != q_ref.shape or q_est.ndim != 2 or q_est.shape[1] != 4:
         raise InputError(f"q_est and q_ref must both be (N, 4), got {q_est.shape} and {q_ref.shape}")
     if mask is None:

@@ -25,7 +25,6 @@ for tables as in the paper; the rotations are the data.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from fusion.garment import Garment
 from gtcapture.body import PAPER_JOINTS, SEGMENTS
@@ -63,16 +62,16 @@ def segment_imus(garment: Garment, imu_choice: str | dict[str, int] = "first") -
     return out
 
 
-def chordal_l1_mean(q: np.ndarray, *, iterations: int = 30, eps: float = 1e-12) -> np.ndarray:
+def chordal_l1_mean(q_xyzw: np.ndarray, *, iterations: int = 30, eps: float = 1e-12) -> np.ndarray:
     """Geometric median of K rotations in the quaternion chordal metric, for each of N sets.
 
-    q : (N, K, 4) x,y,z,w; NaN members are ignored (a set with none gives NaN).  Returns (N, 4).
+    q_xyzw : (N, K, 4) x,y,z,w; NaN members are ignored (a set with none gives NaN).  Returns (N, 4).
     d(q, q_k) = min ‖q ∓ q_k‖ (Hartley et al. 2013, d_quat = 2 sin(θ/4)): start from the
     sign-aligned normalised mean, then Weiszfeld's iteration q ← normalise(Σ w_k s_k q_k),
     w_k = 1 / d(q, q_k), with s_k = sign(q · q_k) re-chosen every step, until no component
     moves by 1e-10 or `iterations` steps.
     """
-    q = np.asarray(q, dtype=np.float64)
+    q = np.asarray(q_xyzw, dtype=np.float64)
     ok = np.all(np.isfinite(q), axis=-1)  # (N, K)
     qz = np.where(ok[..., None], q, 0.0)
     first = qz[np.arange(len(q)), np.argmax(ok, axis=1)]  # a valid member per set (zeros if none)
@@ -139,14 +138,3 @@ def joint_angles(q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment: Garmen
     Returns q_parent_child (N, 12, 4) x,y,z,w in PAPER_JOINTS order.
     """
     return joint_rotations(segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice=imu_choice))
-
-
-def euler_angles_deg(q: np.ndarray, order: str = EULER_ORDER) -> np.ndarray:
-    """(…, 4) x,y,z,w → (…, 3) Euler angles in degrees, scipy `order` (default intrinsic ZXY);
-    NaN stays NaN."""
-    q = np.asarray(q, dtype=np.float64)
-    flat = q.reshape(-1, 4)
-    out = np.full((len(flat), 3), np.nan)
-    ok = np.all(np.isfinite(flat), axis=1)
-    out[ok] = Rotation.from_quat(flat[ok]).as_euler(order, degrees=True)
-    return out.reshape(q.shape[:-1] + (3,))

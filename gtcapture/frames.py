@@ -132,3 +132,14 @@ def quat_conjugate_xyzw(q: np.ndarray) -> np.ndarray:
     """Inverse of unit x,y,z,w quaternions (…, 4)."""
     q = np.asarray(q, dtype=np.float64)
     return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
+
+
+def euler_deg_from_quat_xyzw(q_xyzw: np.ndarray, order: str) -> np.ndarray:
+    """(…, 4) x,y,z,w → (…, 3) Euler angles in degrees in scipy's `order` (upper case: intrinsic);
+    NaN quaternions give NaN angles."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    flat = q.reshape(-1, 4)
+    out = np.full((len(flat), 3), np.nan)
+    ok = np.all(np.isfinite(flat), axis=1)
+    out[ok] = Rotation.from_quat(flat[ok]).as_euler(order, degrees=True)
+    return out.reshape(q.shape[:-1] + (3,))

@@ -14,10 +14,10 @@ import os
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from gtcapture.body import PAPER_JOINTS
 from gtcapture.errors import FormatError, InputError
+from gtcapture.frames import euler_deg_from_quat_xyzw
 from gtcapture.tables import read_csv_numeric, write_csv
 
 JOINT_ANGLES_EULER_ORDER = "ZXY"  # intrinsic, as the BVH channels "Zrotation Xrotation Yrotation"
@@ -39,12 +39,8 @@ def write_joint_angles_csv(path: str | os.PathLike, t_s: np.ndarray, q_parent_ch
     q = np.asarray(q_parent_child_xyzw, dtype=np.float64)
     if q.shape != (len(t_s), len(PAPER_JOINTS), 4):
         raise InputError(f"q_parent_child_xyzw must be ({len(t_s)}, {len(PAPER_JOINTS)}, 4), got {q.shape}")
-    flat = q.reshape(-1, 4)
-    euler_deg = np.full((len(flat), 3), np.nan)
-    ok = np.all(np.isfinite(flat), axis=1)
-    euler_deg[ok] = Rotation.from_quat(flat[ok]).as_euler(JOINT_ANGLES_EULER_ORDER, degrees=True)
-    table = np.concatenate([t_s[:, None], np.concatenate([q, euler_deg.reshape(q.shape[:2] + (3,))], axis=2)
-                            .reshape(len(t_s), -1)], axis=1)
+    euler_deg = euler_deg_from_quat_xyzw(q, JOINT_ANGLES_EULER_ORDER)
+    table = np.concatenate([t_s[:, None], np.concatenate([q, euler_deg], axis=2).reshape(len(t_s), -1)], axis=1)
     header, _ = _joint_angle_columns()
     # time with nanosecond decimals (host clocks can be ~1e9 s); angles to 9 significant digits
     return write_csv(path, header, table, float_format=["{:.9f}"] + ["{:.9g}"] * (len(header) - 1),

@@ -11,7 +11,6 @@ from fusion.filters import estimate_orientations
 from fusion.garment import load_garment
 from fusion.kinematics import (
     chordal_l1_mean,
-    euler_angles_deg,
     joint_angles,
     segment_imus,
     segment_orientations,
@@ -19,6 +18,7 @@ from fusion.kinematics import (
 from fusion.tpose import TposeWindow, calibrate_segments, detect_tpose_window
 from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import InputError
+from gtcapture.frames import euler_deg_from_quat_xyzw
 from gtcapture.sim.garment import Site, simulate_garment
 from gtcapture.sim.motion import TPOSE_HOLD_S, procedural_motion
 
@@ -169,8 +169,8 @@ def test_imu_choice_rules(garment):
 
 def test_euler_and_resampling():
     q = Rotation.random(7, random_state=8).as_quat()
-    np.testing.assert_allclose(euler_angles_deg(q), Rotation.from_quat(q).as_euler("ZXY", degrees=True))
-    assert np.isnan(euler_angles_deg(np.full((2, 4), np.nan))).all()
+    np.testing.assert_allclose(euler_deg_from_quat_xyzw(q, "ZXY"), Rotation.from_quat(q).as_euler("ZXY", degrees=True))
+    assert np.isnan(euler_deg_from_quat_xyzw(np.full((2, 4), np.nan), "ZXY")).all()
     t = np.arange(5.0)
     rv = np.stack([np.zeros(5), np.zeros(5), 0.2 * t], axis=1)
     q_src = Rotation.from_rotvec(rv).as_quat()[:, None]
