@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from test_kinematics import geodesic_deg, true_q_earth_imu, window_on
 
 from eval.alignment import resample_rotations
 from fusion.displacement import _chain_from, displacement_summary, quantify_displacement
@@ -15,6 +14,7 @@ from fusion.tpose import calibrate_segments, detect_tpose_window
 from gtcapture.body import SEGMENTS
 from gtcapture.sim.garment import simulate_garment
 from gtcapture.sim.motion import procedural_motion
+from tests.synthetic import geodesic_deg, true_q_earth_imu, window_on
 
 GLOVE_SEGMENTS = ("LHand", "RHand")
 

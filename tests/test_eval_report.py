@@ -7,6 +7,7 @@ from eval.rerun_log import bone_strips, write_trial_recording
 from gtcapture.body import JOINT_NAMES, PARENT_INDEX, tpose_positions
 from gtcapture.camera import CameraIntrinsics
 from gtcapture.frames import make_transform
+from gtcapture.tables import read_csv_numeric, read_csv_rows
 
 
 def fake_trial(motion, offset_deg, n=300):
@@ -27,6 +28,27 @@ def test_trial_report_files_and_values(tmp_path):
     assert float(text[1].split(",")[1]) == 7.0
     for name in ("report.md", "per_joint.png", "profile.png", "speed.png", "correlation.png", "error_vs_speed.csv"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+def test_profile_and_error_correlation_read_back(tmp_path):
+    """Errors about z that rise on six joints while they fall on the other six: the correlation
+    table is +1 within each group and −1 across; profile.csv holds the mean joint-angle magnitude."""
+    n = 300
+    t = np.arange(n) / 30.0
+    rotvec = 0.5 * np.sin(t)[:, None, None] * np.ones((1, 12, 3))
+    q_gt = Rotation.from_rotvec(rotvec.reshape(-1, 3)).as_quat().reshape(n, 12, 4)
+    sign = np.where(np.arange(12) < 6, 1.0, -1.0)
+    err_deg = 5.0 + 3.0 * np.sin(t)[:, None] * sign  # (N, 12), always positive
+    R_err = Rotation.from_euler("z", err_deg.reshape(-1, 1), degrees=True)
+    q_est = (Rotation.from_quat(q_gt.reshape(-1, 4)) * R_err).as_quat().reshape(n, 12, 4)
+    write_trial_report(TrialErrors(t, q_gt, q_est, lag_s=0.0, lag_corr=1.0, motion="m"), tmp_path, title="t")
+    corr_header, corr_rows = read_csv_rows(tmp_path / "error_correlation.csv")
+    assert corr_header[1:] == [r[0] for r in corr_rows] and len(corr_rows) == 12
+    corr = np.array([[float(v) for v in r[1:]] for r in corr_rows])
+    np.testing.assert_allclose(corr, np.outer(sign, sign), atol=1e-4)
+    profile = read_csv_numeric(tmp_path / "profile.csv", required=["t_s", "gt_mean_angle_deg", "est_mean_angle_deg"])
+    np.testing.assert_allclose(profile["t_s"], t, atol=1e-4)
+    np.testing.assert_allclose(profile["gt_mean_angle_deg"], np.degrees(0.5 * np.sqrt(3) * np.abs(np.sin(t))), atol=1e-4)
 
 
 def test_motion_table_groups_by_motion(tmp_path):

@@ -7,7 +7,7 @@ from scipy.spatial.transform import Rotation
 from gtcapture.bvh import Bvh, read_bvh, write_bvh
 from gtcapture.cli import main
 from gtcapture.errors import FormatError
-from gtcapture.stage_files import read_joint_angles_csv, write_joint_angles_csv
+from gtcapture.stage_files import read_joint_angles_csv, write_confidence_csv, write_joint_angles_csv
 
 
 def test_joint_angles_csv_round_trip(tmp_path):
@@ -25,12 +25,11 @@ def test_joint_angles_csv_round_trip(tmp_path):
         read_joint_angles_csv(path)
 
 
-def test_simulated_trial_end_to_end(tmp_path, capsys):
-    """simulate (no depth) → ingest → fuse → evaluate on a short trial: the pipeline's numbers."""
-    out = tmp_path / "s"
-    assert main(["simulate", str(out), "--motion", "lower-arms", "--seconds", "12", "--no-depth", "--quiet",
-                 "--seed", "4"]) == 0
-    trial = next((out / "trials").iterdir())
+@pytest.mark.slow
+def test_simulated_trial_end_to_end(imu_session_copy, capsys):
+    """ingest → fuse → evaluate on a simulated trial (no depth): the pipeline's numbers."""
+    out = imu_session_copy.path
+    trial = out / "trials" / "lower-arms-01"
     for argv in (["ingest", str(trial)], ["fuse", str(trial)], ["evaluate", str(trial), "--no-rrd"]):
         assert main(argv) == 0
     rows = (trial / "eval" / "per_joint.csv").read_text().splitlines()[1:]
@@ -39,8 +38,12 @@ def test_simulated_trial_end_to_end(tmp_path, capsys):
     # legs barely move in lower-arms: their errors stay small; the garment-borne arms err more
     assert max(mean[j] for j in ("Left shin", "Right shin", "Left thigh", "Right thigh")) < 15.0
     assert max(mean["Left forearm"], mean["Right forearm"]) > min(mean["Left shin"], mean["Right shin"])
-    assert "lag" in (trial / "eval" / "report.md").read_text()
     provenance = json.loads((trial / "trial.json").read_text())["provenance"]
+    lag_truth_s = provenance["eval/report.md"]["settings"]["lag_s"]
+    # the sleeves' backlash (docs/simulator.md, fabric lag) makes the garment trail the limbs: a
+    # positive lag of tens of milliseconds (72 ms on this trial); a sign error or a clock offset breaks it
+    assert 0.02 < lag_truth_s < 0.15
+    assert f"lags the ground truth by {lag_truth_s * 1000:.1f} ms" in (trial / "eval" / "report.md").read_text()
     assert provenance["wearable/imu.npz"]["stage"] == "ingest"
     assert provenance["wearable/joint_angles.csv"]["settings"]["filter"] == "madgwick"
     assert provenance["eval/report.md"]["stage"] == "evaluate"
@@ -60,9 +63,10 @@ def test_simulated_trial_end_to_end(tmp_path, capsys):
     write_bvh(trial / "gt" / "skeleton.bvh", sub)
     t0 = json.loads((trial / "trial.json").read_text())["t_start_host_s"]
     t_host = t0 + np.arange(sub.n_frames) * sub.frame_time_s
-    rows = "\n".join(f"{i},{t:.9f},9.0,0.97,1500" for i, t in enumerate(t_host))
-    (trial / "gt" / "confidence.csv").write_text("frame,t_host_s,mean_residual_mm,inlier_fraction,n_points\n" + rows + "\n")
+    write_confidence_csv(trial / "gt" / "confidence.csv", t_host, {"mean_residual_mm": np.full(len(t_host), 9.0)})
     assert main(["evaluate", str(trial), "--no-rrd"]) == 0
+    lag_fit_s = json.loads((trial / "trial.json").read_text())["provenance"]["eval/report.md"]["settings"]["lag_s"]
+    assert abs(lag_fit_s - lag_truth_s) < 0.005  # a 33 Hz ground truth finds the same lag
     report = (trial / "eval" / "report.md").read_text()
     assert "skeleton fitted to both Kinects" in report
     assert "off by 0.0° on average" in report  # the "fit" is the truth itself

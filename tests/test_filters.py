@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from test_madgwick import geodesic_deg, smooth_rotations, synthetic_imu_readings
 
 from fusion.filters import FILTERS, estimate_orientations, orientation_rmse_deg
 from gtcapture.errors import InputError
+from tests.synthetic import geodesic_deg, smooth_rotations, synthetic_imu_readings
 
 RATE_HZ = 200.0
 

@@ -13,7 +13,7 @@ from gtcapture import cli
 from gtcapture.camera import CameraIntrinsics
 from gtcapture.errors import InputError
 from gtcapture.layout import Session
-from tests.test_emulator import synthetic_samples
+from tests.synthetic import synthetic_samples
 
 GARMENT = load_garment()
 LAYOUTS = wire.cpu_layouts(GARMENT)

@@ -15,30 +15,16 @@ from fusion.kinematics import (
     segment_imus,
     segment_orientations,
 )
-from fusion.tpose import TposeWindow, calibrate_segments, detect_tpose_window
+from fusion.tpose import calibrate_segments, detect_tpose_window
 from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import InputError
 from gtcapture.frames import euler_deg_from_quat_xyzw
 from gtcapture.sim.garment import Site, simulate_garment
 from gtcapture.sim.motion import TPOSE_HOLD_S, procedural_motion
+from tests.synthetic import geodesic_deg, true_q_earth_imu, window_on
 
 RATE_HZ = 760.0
 BETA = 0.05
-
-
-def geodesic_deg(q_a: np.ndarray, q_b: np.ndarray) -> np.ndarray:
-    """Angle between rotations (…, 4) x,y,z,w; NaN where either is NaN."""
-    a, b = np.asarray(q_a).reshape(-1, 4), np.asarray(q_b).reshape(-1, 4)
-    ok = np.all(np.isfinite(a), 1) & np.all(np.isfinite(b), 1)
-    out = np.full(len(a), np.nan)
-    out[ok] = np.degrees((Rotation.from_quat(a[ok]).inv() * Rotation.from_quat(b[ok])).magnitude())
-    return out.reshape(np.shape(q_a)[:-1])
-
-
-def window_on(window: TposeWindow, t_s: np.ndarray) -> TposeWindow:
-    """The same time interval as sample indices of another time grid."""
-    a, b = np.searchsorted(t_s, [window.t_start_s, window.t_stop_s])
-    return TposeWindow(int(a), int(b), float(t_s[a]), float(t_s[b - 1]))
 
 
 @pytest.fixture(scope="module")
@@ -51,11 +37,6 @@ def rigid_trial(garment):
     """12 s of upper-arm raises after the 3 s T-pose, a perfect T-pose, sensors rigidly mounted."""
     motion = procedural_motion("upper-arms", rng=np.random.default_rng(0), seconds=12.0, tpose_error_deg=0.0)
     return simulate_garment(motion, garment, np.random.default_rng(1), displacement=None)
-
-
-def true_q_earth_imu(truth) -> np.ndarray:
-    q = truth.q_world_imu.reshape(-1, 4)
-    return (Rotation.from_matrix(truth.R_earth_world) * Rotation.from_quat(q)).as_quat().reshape(truth.q_world_imu.shape)
 
 
 def test_tpose_window_is_the_held_pose(rigid_trial):

@@ -15,45 +15,7 @@ from fusion.madgwick import (
 )
 from gtcapture.errors import InputError
 from gtcapture.frames import canonical_quaternion
-
-G_MPS2 = 9.81
-# Earth field in ENU, µT: horizontal 19 µT north, 45 µT down (Berlin, NOAA WMM order of magnitude)
-B_EARTH_ENU_UT = np.array([0.0, 19.0, -45.0])
-
-
-def smooth_rotations(t_s: np.ndarray, rng: np.random.Generator, n: int, amplitude_rad: float = 1.2):
-    """n smooth analytic trajectories R_earth_imu(t) = R0 · Π_k exp(θ_k(t) â_k), θ_k = A sin(ω t + φ),
-    with their exact body-frame angular velocity.  Returns (R (T, n) Rotation array as list, gyr (T, n, 3))."""
-    rots, gyrs = [], []
-    for _ in range(n):
-        r0 = Rotation.random(random_state=rng.integers(1 << 31))
-        axes = np.eye(3)[rng.permutation(3)]
-        amp = amplitude_rad * rng.uniform(0.3, 1.0, 3)
-        freq = 2 * np.pi * rng.uniform(0.1, 0.6, 3)
-        phase = rng.uniform(0, 2 * np.pi, 3)
-        theta = amp * np.sin(freq * t_s[:, None] + phase)
-        theta_dot = amp * freq * np.cos(freq * t_s[:, None] + phase)
-        factors = [Rotation.from_rotvec(theta[:, k:k + 1] * axes[k]) for k in range(3)]
-        R = r0 * factors[0] * factors[1] * factors[2]
-        # ω_body = Σ_k (Π_{j>k} R_j)ᵀ θ̇_k â_k
-        w = theta_dot[:, 2:3] * axes[2]
-        w = w + (factors[2].inv()).apply(theta_dot[:, 1:2] * axes[1])
-        w = w + (factors[1] * factors[2]).inv().apply(theta_dot[:, 0:1] * axes[0])
-        rots.append(R)
-        gyrs.append(w)
-    return rots, np.stack(gyrs, axis=1)
-
-
-def synthetic_imu_readings(rots: list[Rotation], gyr: np.ndarray):
-    """Noise-free acc (specific force, no linear acceleration) and mag for q_earth_imu = rots (ENU)."""
-    acc = np.stack([R.inv().apply([0.0, 0.0, G_MPS2]) for R in rots], axis=1)
-    mag = np.stack([R.inv().apply(B_EARTH_ENU_UT) for R in rots], axis=1)
-    return acc, gyr.copy(), mag
-
-
-def geodesic_deg(q_a_xyzw: np.ndarray, q_b_xyzw: np.ndarray) -> np.ndarray:
-    return np.rad2deg((Rotation.from_quat(q_a_xyzw.reshape(-1, 4)).inv()
-                       * Rotation.from_quat(q_b_xyzw.reshape(-1, 4))).magnitude())
+from tests.synthetic import B_EARTH_ENU_UT, G_MPS2, geodesic_deg, smooth_rotations, synthetic_imu_readings
 
 
 @pytest.fixture(scope="module")

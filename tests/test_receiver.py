@@ -20,7 +20,7 @@ from fusion.garment import load_garment
 from gtcapture import cli
 from gtcapture.camera import CameraIntrinsics
 from gtcapture.layout import Session
-from tests.test_emulator import synthetic_samples
+from tests.synthetic import synthetic_samples
 
 GARMENT = load_garment()
 LAYOUTS = wire.cpu_layouts(GARMENT)

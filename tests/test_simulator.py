@@ -12,15 +12,14 @@ from gtcapture.cli import main
 from gtcapture.errors import InputError
 from gtcapture.layout import Session, read_extrinsics
 from gtcapture.sim.session import SimulationConfig, simulate_session
+from tests.conftest import IMU_SESSION_SECONDS, IMU_SESSION_SEED
 
 N_IMU = len(load_garment().imus)
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "s"
-    return simulate_session(out, SimulationConfig(motion="lower-arms", seconds=4.0, trials=2, seed=3, depth=False),
-                            progress=False)
+def session(imu_session):
+    return imu_session
 
 
 def test_session_layout_and_truth_files(session):
@@ -34,13 +33,13 @@ def test_session_layout_and_truth_files(session):
         meta = trial.meta
         for key in ("subject", "motion", "repetition", "speed", "seconds", "t_start_host_s", "rates"):
             assert key in meta
-        assert meta["seconds"] == pytest.approx(4.0) and meta["rates"]["gyr"] == 760.0
+        assert meta["seconds"] == pytest.approx(IMU_SESSION_SECONDS) and meta["rates"]["gyr"] == 760.0
         assert trial.packets_path.stat().st_size > 100_000
         tdir = s.truth_dir / tid
         samples = GarmentSamples.load(tdir / "imu_samples.npz")
         clean = GarmentSamples.load(tdir / "imu_clean.npz")
         assert samples.acc_mps2.shape == clean.acc_mps2.shape == (len(samples.t_s), N_IMU, 3)
-        assert len(samples.t_s) == pytest.approx(4.0 * 760, abs=2)
+        assert len(samples.t_s) == pytest.approx(IMU_SESSION_SECONDS * 760, abs=2)
         with np.load(tdir / "mountings.npz") as z:
             assert z["q_seg_imu"].shape == (len(z["t_s"]), N_IMU, 4) and z["p_seg_imu_m"].shape[-1] == 3
         with np.load(tdir / "joint_angles.npz") as z:
@@ -65,16 +64,18 @@ def test_truth_bvh_reproduces_the_joint_angles(session):
     _, R_world = forward_kinematics(bvh)
     with np.load(tdir / "joint_angles.npz") as z:
         q = z["q_parent_child"]
-    n = min(len(q), len(R_world))
-    R_true = Rotation.from_quat(q[:n].reshape(-1, 4)).as_matrix().reshape(n, -1, 3, 3)
-    assert np.allclose(paper_joint_rotations(R_world[:n], bvh.skeleton.names), R_true, atol=1e-6)
+    # one truth frame per BVH frame, at the BVH's rate, over the whole trial
+    assert len(q) == len(R_world) == round(IMU_SESSION_SECONDS / bvh.frame_time_s)
+    R_true = Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(len(q), -1, 3, 3)
+    assert np.allclose(paper_joint_rotations(R_world, bvh.skeleton.names), R_true, atol=1e-6)
 
 
 def test_deterministic_for_a_seed(session, tmp_path):
-    again = simulate_session(tmp_path / "again", SimulationConfig(motion="lower-arms", seconds=4.0, trials=1, seed=3,
-                                                                   depth=False), progress=False)
-    other = simulate_session(tmp_path / "other", SimulationConfig(motion="lower-arms", seconds=4.0, trials=1, seed=4,
-                                                                   depth=False), progress=False)
+    def one_trial(name: str, seed: int):
+        return simulate_session(tmp_path / name, SimulationConfig(motion="lower-arms", seconds=IMU_SESSION_SECONDS,
+                                                                  trials=1, seed=seed, depth=False), progress=False)
+
+    again, other = one_trial("again", IMU_SESSION_SEED), one_trial("other", IMU_SESSION_SEED + 1)
     a = GarmentSamples.load(session.truth_dir / "lower-arms-01" / "imu_samples.npz")
     b = GarmentSamples.load(again.truth_dir / "lower-arms-01" / "imu_samples.npz")
     c = GarmentSamples.load(other.truth_dir / "lower-arms-01" / "imu_samples.npz")
