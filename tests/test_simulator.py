@@ -150,4 +150,4 @@ def test_trial_depth_renders_the_same_in_parallel_and_inline(session, tmp_path):
         trial.validate()
         out[workers] = [trial.kinect(cam).read_frame(5) for cam in cameras]
     assert all(np.array_equal(a, b) for a, b in zip(out[1], out[2]))
-    assert (out[1][0] > 0).mean() > 0.5
+    assert (out[1][0] > 0).mean() > 0.4  # parts of the room's far walls lie beyond the v2's range

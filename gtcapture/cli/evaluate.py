@@ -147,7 +147,8 @@ def _write_recording(trial: layout.Trial, gt: GroundTruth, err: TrialErrors) -> 
         cloud_every=max(1, int(round(RECORDING_RATE_HZ / CLOUD_RATE_HZ))))
 
 
-def print_summary(trial_id: str, err: TrialErrors, out=sys.stdout) -> None:
+def print_summary(trial_id: str, err: TrialErrors, out=None) -> None:
+    out = sys.stdout if out is None else out  # looked up per call: a default bound at import goes stale
     mean = np.nanmean(err.euler_norm_deg, axis=0)
     print(f"{trial_id} ({err.motion}): lag {err.lag_s * 1000:+.0f} ms, mean error per joint (Euler norm, deg):", file=out)
     for label, m in zip(JOINT_LABELS, mean):
