@@ -24,7 +24,7 @@ import numpy as np
 
 from fusion.madgwick import madgwick_orientations
 from gtcapture.errors import InputError
-from gtcapture.frames import wxyz_to_xyzw
+from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw, wxyz_to_xyzw
 
 FILTERS = ("madgwick", "vqf", "fusion")
 # β = 0.12 rad/s is the gain with the lowest mean error over all 39 BROAD trials (the
@@ -132,15 +132,16 @@ def _run_imufusion(acc, gyr, mag, rate_hz):
     return wxyz_to_xyzw(out)
 
 
-def orientation_rmse_deg(q_est: np.ndarray, q_ref: np.ndarray, mask: np.ndarray | None = None) -> dict[str, float]:
+def orientation_rmse_deg(q_est_xyzw: np.ndarray, q_ref_xyzw: np.ndarray, mask: np.ndarray | None = None
+                         ) -> dict[str, float]:
     """BROAD's total / heading / inclination RMSE (degrees) of q_est against q_ref.
 
-    q_est, q_ref : (N, 4) x,y,z,w q_earth_imu, same earth frame (z up); NaN rows in either are
+    q_est_xyzw, q_ref_xyzw : (N, 4) x,y,z,w q_earth_imu, same earth frame (z up); NaN rows in either are
         ignored.  mask : (N,) bool, the samples to score (BROAD's ``movement``), default all.
     Returns {"total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg"}.
     """
-    q_est = np.asarray(q_est, dtype=np.float64)
-    q_ref = np.asarray(q_ref, dtype=np.float64)
+    q_est = np.asarray(q_est_xyzw, dtype=np.float64)
+    q_ref = np.asarray(q_ref_xyzw, dtype=np.float64)
     if q_est.shape != q_ref.shape or q_est.ndim != 2 or q_est.shape[1] != 4:
         raise InputError(f"q_est and q_ref must both be (N, 4), got {q_est.shape} and {q_ref.shape}")
     if mask is None:
@@ -150,14 +151,10 @@ def orientation_rmse_deg(q_est: np.ndarray, q_ref: np.ndarray, mask: np.ndarray 
         raise InputError(f"mask must be (N,) = ({len(q_est)},), got {mask.shape}")
     a = q_est / np.linalg.norm(q_est, axis=1, keepdims=True)
     b = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
-    # error quaternion in the earth frame: e = a ⊗ b*, w,x,y,z components (Hamilton product)
-    ax, ay, az, aw = a.T
-    bx, by, bz, bw = -b[:, 0], -b[:, 1], -b[:, 2], b[:, 3]
-    ew = aw * bw - ax * bx - ay * by - az * bz
-    ez = aw * bz + ax * by - ay * bx + az * bw
-    norm = np.sqrt(ew**2 + (aw * bx + ax * bw + ay * bz - az * by) ** 2
-                   + (aw * by - ax * bz + ay * bw + az * bx) ** 2 + ez**2)
-    ew, ez = ew / norm, ez / norm
+    # error quaternion in the earth frame: e = a ⊗ b*
+    e = quat_multiply_xyzw(a, quat_conjugate_xyzw(b))
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    ez, ew = e[:, 2], e[:, 3]
     with np.errstate(invalid="ignore", divide="ignore"):
         total = 2.0 * np.arccos(np.clip(np.abs(ew), 0.0, 1.0))
         heading = 2.0 * np.arctan(np.abs(ez / ew))
