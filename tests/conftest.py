@@ -45,3 +45,11 @@ def imu_session_copy(imu_session, tmp_path):
     from gtcapture.layout import Session
 
     return Session.open(shutil.copytree(imu_session.path, tmp_path / "s"))
+
+
+@pytest.fixture(scope="session")
+def rendered():
+    """tests.synthetic.render_person(): six rendered frames of a person, once per run."""
+    from tests.synthetic import render_person
+
+    return render_person()

@@ -6,6 +6,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusion.garment import load_garment
+from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world
 from fusion.samples import GarmentSamples
 from fusion.tpose import TposeWindow
 
@@ -84,3 +85,54 @@ def synthetic_samples(seconds=2.0, *, t0_s=10.0, seed=0, constant_mag=False) -> 
     ir = 100.0 + 50.0 * np.sin(2 * np.pi * 1.0 * (t_ir[:, None] - t0_s) + np.arange(n_ir))
     ir[::97, 0] = np.nan  # nothing in range now and then
     return GarmentSamples(t, acc, gyr, mag, np.ones((len(t), n_imu), bool), t_ir, ir, np.ones(ir.shape, bool))
+
+
+# -- a rendered person: the simulator's body surface seen by two virtual Kinect v2 ---------------
+JOINT_INDEX = {n: i for i, n in enumerate(JOINT_NAMES)}
+BODY_DIMS = BodyDimensions(1.72)
+BODY_ROOT_M = np.array([0.1, 0.0, -0.05])  # where the subject stands (the hip is above it)
+
+
+def arm_lowering_poses(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n poses of BODY_DIMS: the T-pose, then both upper arms lowering and the left elbow
+    bending (a hinge flexion).  Returns root_m (n, 3) and R_local (n, J, 3, 3)."""
+    from gtcapture.sim.motion import arm_rotvec, mirror_rotvec
+
+    R_local = np.broadcast_to(np.eye(3), (n, len(JOINT_NAMES), 3, 3)).copy()
+    root = np.tile(BODY_ROOT_M + [0.0, BODY_DIMS.length_m("hip_height"), 0.0], (n, 1))
+    for k in range(1, n):
+        s = k / (n - 1)
+        left = arm_rotvec(-35.0 * s, -20.0 * s)
+        R_local[k, JOINT_INDEX["LShoulder"]] = Rotation.from_rotvec(left).as_matrix()
+        R_local[k, JOINT_INDEX["RShoulder"]] = Rotation.from_rotvec(mirror_rotvec(left)).as_matrix()
+        R_local[k, JOINT_INDEX["LForearm"]] = Rotation.from_euler("y", -40.0 * s, degrees=True).as_matrix()
+    return root, R_local
+
+
+def render_person(n: int = 6, seed: int = 3):
+    """`arm_lowering_poses(n)` rendered by two Kinect v2 in the studio: cameras {cam:
+    DepthCamera}, empty {cam: (3, H, W)} empty-room frames, depth [{cam: (H, W)}] × n, and the
+    true joint positions p (n, J, 3) m."""
+    from gtcapture.sim.body_surface import BodySurface
+    from gtcapture.sim.kinect import DepthCamera, kinect_intrinsics, place_cameras
+
+    intr = kinect_intrinsics("v2")
+    cameras = {c: DepthCamera(intr, T, "v2") for c, T in place_cameras(2).items()}
+    rng = np.random.default_rng(seed)
+    empty = {c: np.stack([cam.render([], rng) for _ in range(3)]) for c, cam in cameras.items()}
+    surface = BodySurface.build(BODY_DIMS)
+    root, R_local = arm_lowering_poses(n)
+    p, R = body_pose_world(BODY_DIMS, root, R_local)
+    depth = [{c: cam.render([surface.posed(p[k], R[k])], rng) for c, cam in cameras.items()} for k in range(n)]
+    return cameras, empty, depth, p
+
+
+def person_segmenter(cameras, empty):
+    """A PersonSegmenter of `render_person`'s cameras with their empty-room backgrounds."""
+    from calibration.background import background_from_frames
+    from gtcapture.fit.person import PersonSegmenter
+    from gtcapture.layout import DepthStream
+
+    streams = {c: DepthStream(f"/nonexistent/{c}", cam.intrinsics) for c, cam in cameras.items()}
+    backgrounds = {c: background_from_frames(empty[c], cam.intrinsics, "empty-room") for c, cam in cameras.items()}
+    return PersonSegmenter(streams, backgrounds, {c: cam.T_world_cam for c, cam in cameras.items()})

@@ -3,52 +3,15 @@
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from calibration.background import background_from_frames
-from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world
-from gtcapture.fit.person import FLOOR_MARGIN_M, PersonSegmenter, pair_frames
+from gtcapture.fit.person import FLOOR_MARGIN_M, pair_frames
 from gtcapture.fit.skeleton import fit_sequence
 from gtcapture.layout import DepthStream
-from gtcapture.sim.body_surface import BodySurface
-from gtcapture.sim.kinect import DepthCamera, kinect_intrinsics, place_cameras
-from gtcapture.sim.motion import arm_rotvec, mirror_rotvec
-
-IDX = {n: i for i, n in enumerate(JOINT_NAMES)}
-DIMS = BodyDimensions(1.72)
-ROOT_M = np.array([0.1, 0.0, -0.05])  # where the subject stands (the hip is above it)
-
-
-def poses(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """n poses: the T-pose, then both upper arms lowering and the left elbow bending."""
-    R_local = np.broadcast_to(np.eye(3), (n, len(JOINT_NAMES), 3, 3)).copy()
-    root = np.tile(ROOT_M + [0.0, DIMS.length_m("hip_height"), 0.0], (n, 1))
-    for k in range(1, n):
-        s = k / (n - 1)
-        left = arm_rotvec(-35.0 * s, -20.0 * s)
-        R_local[k, IDX["LShoulder"]] = Rotation.from_rotvec(left).as_matrix()
-        R_local[k, IDX["RShoulder"]] = Rotation.from_rotvec(mirror_rotvec(left)).as_matrix()
-        R_local[k, IDX["LForearm"]] = Rotation.from_euler("y", -40.0 * s, degrees=True).as_matrix()
-    return root, R_local
-
-
-@pytest.fixture(scope="module")
-def rendered():
-    intr = kinect_intrinsics("v2")
-    cameras = {c: DepthCamera(intr, T, "v2") for c, T in place_cameras(2).items()}
-    rng = np.random.default_rng(3)
-    empty = {c: np.stack([cam.render([], rng) for _ in range(3)]) for c, cam in cameras.items()}
-    surface = BodySurface.build(DIMS)
-    root, R_local = poses(6)
-    p, R = body_pose_world(DIMS, root, R_local)
-    depth = [{c: cam.render([surface.posed(p[k], R[k])], rng) for c, cam in cameras.items()} for k in range(len(p))]
-    return cameras, empty, depth, p
-
-
-def segmenter(cameras, empty) -> PersonSegmenter:
-    streams = {c: DepthStream(f"/nonexistent/{c}", cam.intrinsics) for c, cam in cameras.items()}
-    backgrounds = {c: background_from_frames(empty[c], cam.intrinsics, "empty-room") for c, cam in cameras.items()}
-    return PersonSegmenter(streams, backgrounds, {c: cam.T_world_cam for c, cam in cameras.items()})
+from gtcapture.sim.kinect import kinect_intrinsics
+from tests.synthetic import BODY_DIMS as DIMS
+from tests.synthetic import BODY_ROOT_M as ROOT_M
+from tests.synthetic import JOINT_INDEX as IDX
+from tests.synthetic import person_segmenter as segmenter
 
 
 def test_segmentation_keeps_the_person_only(rendered):

@@ -14,7 +14,9 @@ from gtcapture.fit.skeleton import CapsuleBody
 from gtcapture.fit.smoothing import lowpass, smooth_rotvec_parameters
 from gtcapture.fit.tracking import SubjectShape, track
 from gtcapture.layout import DEFAULT_CAMERA_LATENCY_S, Session, read_subject_shape, write_subject_shape
-from tests.test_skeleton_fit import DIMS, IDX, rendered, segmenter  # noqa: F401  (rendered is a fixture)
+from tests.synthetic import BODY_DIMS as DIMS
+from tests.synthetic import JOINT_INDEX as IDX
+from tests.synthetic import person_segmenter as segmenter
 
 HUBER_M = 0.015
 
