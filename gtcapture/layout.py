@@ -5,6 +5,8 @@ session/
   session.json                 {"format": "gtcapture-session", "version": 1, "cameras": [...],
                                 "garment": ..., "software_version": ..., "created_utc": ...}
   cameras/<cam>.json           CameraIntrinsics.to_dict()
+                               (+ optional "latency_s", Session.camera_latency_s)
+  subjects/<subject>.json      a subject's fitted body shape (write_subject_shape)
   calibration/board/<cam>/     a DepthStream (the whiteboard recording)
   calibration.json             {"cameras": {<cam>: {"T_world_cam": 4×4 nested list, metres}}, "qa": {...}}
   background/<cam>/            a DepthStream of the empty room (optional)
