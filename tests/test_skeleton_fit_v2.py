@@ -181,3 +181,27 @@ def test_pair_frames_pairs_exposure_times(tmp_path):
     np.testing.assert_allclose(pairs.t_host_s, [10.0, 10.033], atol=1e-12)
     np.testing.assert_allclose(pairs.gap_s, [0.002, 0.002], atol=1e-9)
     assert list(pair_frames(streams).frames["cam1"]) == [1, 2]
+
+
+def test_a_camera_that_dropped_frames_is_left_out(tmp_path, rendered):
+    from calibration.background import background_from_frames
+    from gtcapture.fit.person import ForegroundFrames, PersonSegmenter, pair_frames
+    from gtcapture.layout import DepthStream
+
+    cameras, empty, depth, _ = rendered
+    streams = {c: DepthStream(tmp_path / c, cam.intrinsics) for c, cam in cameras.items()}
+    for k, d in enumerate(depth):
+        t = 100.0 + k / 30.0
+        streams["cam0"].write_frame(k, d["cam0"], t, t)
+        if k not in (2, 3):  # cam1 dropped two frames
+            streams["cam1"].write_frame(k, d["cam1"], t + 0.005, t + 0.005)
+    for s in streams.values():
+        s.close()
+    seg = PersonSegmenter(streams, {c: background_from_frames(empty[c], cam.intrinsics, "empty-room")
+                                    for c, cam in cameras.items()}, {c: cam.T_world_cam for c, cam in cameras.items()})
+    frames = ForegroundFrames(seg, pair_frames(streams))
+    try:
+        seen = [set(np.unique(frames[k][1]).tolist()) for k in range(len(frames))]
+    finally:
+        frames.close()
+    assert seen == [{0, 1}, {0, 1}, {0}, {0}, {0, 1}, {0, 1}]

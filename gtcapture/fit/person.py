@@ -25,12 +25,13 @@ FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its d
 class FramePairs:
     """Paired frames of the cameras: frames[cam] (N,) frame indices, t_host_s (N,) seconds (the
     first camera's host time, less its latency when pair_frames was given one), gap_s (N,) the
-    largest |time(other) − time(first)|."""
+    largest |time(other) − time(first)|, camera_gap_s {cam: (N,)} each camera's (0 for the first)."""
 
     cameras: tuple[str, ...]
     frames: dict[str, np.ndarray]
     t_host_s: np.ndarray
     gap_s: np.ndarray
+    camera_gap_s: dict[str, np.ndarray]
 
     def __len__(self) -> int:
         return len(self.t_host_s)
@@ -52,11 +53,10 @@ def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | N
     first = tables[cams[0]]
     t_s = first.t_host_s - latency_s.get(cams[0], 0.0)
     frames = {cams[0]: first.frame}
-    gap = np.zeros(len(first))
+    gaps = {cams[0]: np.zeros(len(first))}
     for cam in cams[1:]:
-        frames[cam], gap_cam = tables[cam].nearest_to_host_time(t_s + latency_s.get(cam, 0.0))
-        gap = np.maximum(gap, gap_cam)
-    return FramePairs(cams, frames, t_s, gap)
+        frames[cam], gaps[cam] = tables[cam].nearest_to_host_time(t_s + latency_s.get(cam, 0.0))
+    return FramePairs(cams, frames, t_s, np.max(np.stack(list(gaps.values())), axis=0), gaps)
 
 
 class PersonSegmenter:
@@ -149,11 +149,14 @@ class ForegroundFrames:
     """The foreground points of a trial's frame pairs, read on demand with a read-ahead of
     `ahead` pairs on `workers` threads (PNG decoding and back-projection release the GIL).
 
-    frames[i] → (points (N, 3) world m, camera (N,) int8 index into segmenter.streams' order).
+    frames[i] → (points (N, 3) world m, camera (N,) int8 index into segmenter.streams' order);
+    the points of a camera whose paired frame is more than max_gap_s from the first camera's
+    are left out (it dropped frames: the fit goes on with the others).
     """
 
-    def __init__(self, segmenter: PersonSegmenter, pairs: FramePairs, *, ahead: int = 6, workers: int = 2):
-        self.segmenter, self.pairs, self.ahead = segmenter, pairs, ahead
+    def __init__(self, segmenter: PersonSegmenter, pairs: FramePairs, *, ahead: int = 6, workers: int = 2,
+                 max_gap_s: float = 0.020):
+        self.segmenter, self.pairs, self.ahead, self.max_gap_s = segmenter, pairs, ahead, max_gap_s
         self._pool = ThreadPoolExecutor(max_workers=workers)
         self._futures: dict[int, Future] = {}
 
@@ -161,7 +164,14 @@ class ForegroundFrames:
         return len(self.pairs)
 
     def _load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        return self.segmenter.foreground(self.segmenter.read({c: self.pairs.frames[c][i] for c in self.pairs.cameras}))
+        cams = self.pairs.cameras
+        points, camera = self.segmenter.foreground(self.segmenter.read({c: self.pairs.frames[c][i] for c in cams}))
+        # a camera whose nearest frame is over 0.6 frame periods away (30 Hz: cameras out of step
+        # are at most half a period apart, + 2 ms jitter) dropped this one: its
+        # points show another moment, so they are left out
+        stale = [k for k, c in enumerate(self.segmenter.streams) if self.pairs.camera_gap_s[c][i] > self.max_gap_s]
+        keep = ~np.isin(camera, stale)
+        return points[keep], camera[keep]
 
     def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         if not 0 <= i < len(self):
