@@ -36,8 +36,10 @@ STOP_STEP = 1e-3
 # no step moves a parameter by more than MAX_STEP (rad or m): Gauss–Newton steps far outside
 # the capsules' reach jump into wrong minima
 MAX_STEP = 0.2
-# The head (a near-sphere) and the feet show little of their rotation: stronger rest pull.
-_REST_WEAK = {"Head": 6.0, "LFoot": 6.0, "RFoot": 6.0}
+# The head (a near-sphere) and the feet show little of their rotation, and a straight arm none
+# of its twist (which a hinge elbow would otherwise take up; measured on upper-arms: shoulder
+# twist error 36° / 49° with the plain pull, 10° / 4° with ×4): stronger rest pulls.
+_REST_WEAK = {"Head": 6.0, "LFoot": 6.0, "RFoot": 6.0, "LShoulder": 4.0, "RShoulder": 4.0}
 
 
 def _descends(joint: int, ancestor: int) -> bool:
