@@ -115,6 +115,11 @@ class DepthStream:
         if not ok:
             raise OSError(f"could not encode frame {frame} of {self.path}")
         atomic.write_bytes(self.frame_path(frame), png.tobytes(), overwrite=False)
+        self.note_frame(frame, t_device_s, t_host_s)
+
+    def note_frame(self, frame: int, t_device_s: float, t_host_s: float) -> None:
+        """List a frame whose PNG is already on disk (written by `write_frame`, or found by a
+        recovery of a killed recording) in the frames.csv that `close` writes."""
         self._rows.append((int(frame), float(t_device_s), float(t_host_s)))
 
     def close(self) -> None:
@@ -344,6 +349,19 @@ class Session:
 
     def background(self, camera: str) -> DepthStream:
         return DepthStream(self.path / "background" / camera, self.intrinsics(camera))
+
+    def recording(self, camera: str, into: str, *, source: str) -> DepthStream:
+        """The stream `into` names for one camera: "board", "background" or "trial:ID" (a trial's
+        kinect stream; the trial is created, noting `source` in trial.json, if it does not exist)."""
+        if into == "board":
+            return self.board(camera)
+        if into == "background":
+            return self.background(camera)
+        if into.startswith("trial:") and len(into) > len("trial:"):
+            trial_id = into.split(":", 1)[1]
+            trial = self.trial(trial_id) if trial_id in self.trial_ids() else self.create_trial(trial_id, source=source)
+            return trial.kinect(camera)
+        raise InputError(f"the recording must be board, background or trial:ID, got {into!r}")
 
     @property
     def truth_dir(self) -> Path:

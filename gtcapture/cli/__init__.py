@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "gtcapture.cli.evaluate",
     "gtcapture.cli.bvh",
     "gtcapture.cli.import_depth",
+    "gtcapture.cli.record",
     "gtcapture.cli.fit",
     "gtcapture.cli.batch",
 )

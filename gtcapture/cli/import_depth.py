@@ -1,8 +1,15 @@
-"""`gtcapture import-depth`: drop real depth recordings (TUM, NYU, SUN3D, PCL tiff, 16-bit mm PNG)
-into a session's layout, converted to uint16 mm with the dataset's intrinsics.
+"""`gtcapture import-depth`: drop real depth recordings into a session's layout, converted to
+uint16 mm with their intrinsics.
+
+Frame files (TUM, NYU, SUN3D, PCL tiff, 16-bit mm PNG) get the dataset's intrinsics and nominal
+timestamps (index / rate).  The cameras' own recordings — an Azure Kinect .mkv, a RealSense .bag,
+a Kinect v2 dump directory — bring their calibration and each frame's device and host time.
 
     gtcapture import-depth SESSION --camera cam0 --into background FILE...
     gtcapture import-depth SESSION --camera cam1 --into trial:walk-01 --format tum --rate 30 FILE...
+    gtcapture import-depth SESSION --camera cam0 --into board board-cam0.mkv
+    gtcapture import-depth SESSION --camera cam1 --into trial:walk-01 walk-01-cam1.bag
+    gtcapture import-depth SESSION --camera cam1 --into trial:walk-01 kinect2-dump/
 
 A SESSION that does not exist yet is created with the camera's intrinsics taken from the first
 file; an existing one must already list the camera.  Nothing recorded is replaced: importing
@@ -16,50 +23,75 @@ import sys
 from pathlib import Path
 
 from gtcapture.depth_formats import FORMATS, import_frames, read_depth
+from gtcapture.depth_recording import DepthRecording, import_recording
 from gtcapture.errors import InputError
+from gtcapture.k4a_recording import read_k4a_recording
+from gtcapture.kinect_v2_dump import TIMESTAMPS, read_kinect_v2_dump
 from gtcapture.layout import DepthStream, Session
+from gtcapture.realsense_bag import read_realsense_bag
+
+# The cameras' own recording formats: one file or directory holds a whole timed stream.
+RECORDING_READERS = {"k4a-mkv": read_k4a_recording, "realsense-bag": read_realsense_bag,
+                     "kinect-v2": read_kinect_v2_dump}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("import-depth", help="convert real depth frames (TUM, NYU, SUN3D, PCL) into a session")
+    p = sub.add_parser("import-depth", help="convert real depth recordings (Azure Kinect .mkv, RealSense .bag, "
+                       "Kinect v2 dumps, TUM, NYU, SUN3D, PCL) into a session")
     p.add_argument("session", type=Path, help="session directory (created if it does not exist)")
-    p.add_argument("files", nargs="+", type=Path, help="depth frames, in time order")
+    p.add_argument("files", nargs="+", type=Path, help="depth frames in time order, or one recording "
+                   "(.mkv, .bag, or a Kinect v2 dump directory)")
     p.add_argument("--camera", default="cam0", help="camera name (default cam0)")
     p.add_argument("--into", required=True, metavar="board|background|trial:ID",
                    help="the recording to write: the board recording, the background, or a trial's kinect stream")
-    p.add_argument("--format", choices=FORMATS, default=None, help="source format (default: guessed from the name)")
-    p.add_argument("--rate", type=float, default=30.0, help="frame rate for the nominal timestamps, Hz (default 30)")
+    p.add_argument("--format", choices=(*RECORDING_READERS, *FORMATS), default=None,
+                   help="source format (default: guessed: .mkv k4a-mkv, .bag realsense-bag, a directory with "
+                   f"{TIMESTAMPS} kinect-v2, else from the frame file names)")
+    p.add_argument("--rate", type=float, default=30.0, help="frame files only: frame rate for the nominal "
+                   "timestamps, Hz (default 30)")
     p.set_defaults(func=run)
 
 
-def _target_stream(session: Session, camera: str, into: str) -> DepthStream:
-    if into == "board":
-        return session.board(camera)
-    if into == "background":
-        return session.background(camera)
-    if into.startswith("trial:") and len(into) > len("trial:"):
-        trial_id = into.split(":", 1)[1]
-        trial = session.trial(trial_id) if trial_id in session.trial_ids() else \
-            session.create_trial(trial_id, source="import-depth")
-        return trial.kinect(camera)
-    raise InputError(f"--into must be board, background or trial:ID, got {into!r}")
+def recording_format(path: Path) -> str | None:
+    """The recording format a path is named like (.mkv, .bag, a dump directory), or None."""
+    if path.is_dir():
+        return "kinect-v2" if (path / TIMESTAMPS).is_file() else None
+    return {".mkv": "k4a-mkv", ".bag": "realsense-bag"}.get(path.suffix.lower())
 
 
-def run(args: argparse.Namespace) -> int:
-    first = read_depth(args.files[0], args.format)
-    if first.intrinsics is None:
-        raise InputError("no intrinsics for this format; write cameras/<cam>.json into an existing session first",
-                         source=str(args.files[0]))
+def _open_stream(args: argparse.Namespace, intrinsics, source: Path) -> DepthStream:
+    """The empty target stream; a new session takes `intrinsics`, an existing one keeps its own."""
     if (args.session / "session.json").is_file():
         session = Session.open(args.session)
-        intrinsics = session.intrinsics(args.camera)
+        known = session.intrinsics(args.camera)
+        if intrinsics is not None and (known.width, known.height) != (intrinsics.width, intrinsics.height):
+            raise InputError(f"{args.camera} of {args.session} is {known.width}×{known.height}, the recording is "
+                             f"{intrinsics.width}×{intrinsics.height}", source=str(source))
+        intrinsics = known
+    elif intrinsics is None:
+        raise InputError("no intrinsics in this recording; write cameras/<cam>.json into an existing session first",
+                         source=str(source))
     else:
-        session = Session.create(args.session, {args.camera: first.intrinsics})
-        intrinsics = first.intrinsics
-    stream = _target_stream(session, args.camera, args.into)
+        session = Session.create(args.session, {args.camera: intrinsics})
+    stream = session.recording(args.camera, args.into, source="import-depth")
     if stream.frames_path.exists() or (stream.depth_dir.is_dir() and any(stream.depth_dir.iterdir())):
         raise FileExistsError(f"{stream.path} already holds frames; import into a new recording")
     stream.intrinsics = intrinsics
-    n = import_frames(list(args.files), stream, args.format, rate_hz=args.rate)
+    return stream
+
+
+def run(args: argparse.Namespace) -> int:
+    fmt = args.format or recording_format(args.files[0])
+    if fmt in RECORDING_READERS:
+        if len(args.files) != 1:
+            raise InputError(f"a {fmt} recording is one file or directory; got {len(args.files)}")
+        recording: DepthRecording = RECORDING_READERS[fmt](args.files[0])
+        stream = _open_stream(args, recording.intrinsics, args.files[0])
+        n = import_recording(recording, stream)
+        print(f"imported {n} frames ({fmt}, host time: {recording.host_clock}) into {stream.path}", file=sys.stderr)
+        return 0
+    first = read_depth(args.files[0], fmt)
+    stream = _open_stream(args, first.intrinsics, args.files[0])
+    n = import_frames(list(args.files), stream, fmt, rate_hz=args.rate)
     print(f"imported {n} frames ({first.source_format}) into {stream.path}", file=sys.stderr)
     return 0
