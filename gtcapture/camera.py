@@ -22,7 +22,8 @@ class CameraIntrinsics:
 
     width, height : int, pixels.  fx, fy, cx, cy : float, pixels.
     distortion : (k1, k2, p1, p2, k3), OpenCV's radial-tangential model (all zero for the
-        simulator's ideal cameras and for registered depth).
+        simulator's ideal cameras and for registered depth), or OpenCV's rational model
+        (k1, k2, p1, p2, k3, k4, k5, k6) as the Azure Kinect is calibrated.
     depth_scale_m : metres per raw depth unit.
     """
 

@@ -3,8 +3,10 @@ recorder; a slow disk drops (and counts) frames; a killed recording is recovered
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -76,8 +78,12 @@ def test_slow_disk_drops_frames_counts_them_and_never_stalls_capture(source, tmp
     out = _target(tmp_path, source.intrinsics)
     slow = SlowDisk(out.path, out.intrinsics)
     device = ReplayDevice("replay", str(source.path))
-    summary = Recorder([CameraRecorder("cam0", device, slow, queue_frames=4)]).run()
+    status = io.StringIO()
+    summary = Recorder([CameraRecorder("cam0", device, slow, queue_frames=4)]).run(status_out=status,
+                                                                                 status_every_s=0.5)
     cam = summary["cameras"]["cam0"]
+    last = status.getvalue().strip().split("\r")[-1]
+    assert re.fullmatch(r"cam0 +[\d.]+ fps +\d+ written +[1-9]\d* dropped \| disk +[\d.]+ MB/s", last), last
     assert cam["arrived"] == N_FRAMES  # capture kept the camera's pace
     assert cam["dropped"] > 0 and cam["written"] + cam["dropped"] == N_FRAMES
     table = out.validate()

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gtcapture.camera import CameraIntrinsics
+from gtcapture.camera import CameraIntrinsics, depth_to_points
 from gtcapture.cli import main
 from gtcapture.errors import FormatError, InputError
 from gtcapture.k4a_recording import depth_intrinsics, read_k4a_recording
@@ -155,6 +155,9 @@ def test_import_depth_cli_reads_a_k4a_recording(tmp_path, capsys):
     np.testing.assert_array_equal(table.t_device_s, (np.array([0, 33, 67]) * 1_000_000 + 1_234_567_000) / 1e9)
     for i, want in enumerate(frames):
         np.testing.assert_array_equal(stream.read_frame(i), want)
+    # the 8-coefficient rational distortion back-projects (OpenCV undistorts it)
+    pts, _ = depth_to_points(stream.read_frame(0), session.intrinsics("cam0"))
+    assert len(pts) == np.count_nonzero(frames[0]) and np.all(np.isfinite(pts))
 
 
 # -- RealSense .bag -----------------------------------------------------------------------------------
