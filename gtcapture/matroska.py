@@ -216,7 +216,7 @@ def _scan_cluster(mf: MatroskaFile, data, start: int, end: int, unknown_size: bo
             return pos
         if body_end == _UNKNOWN or body_end > end:
             raise _Truncated(pos)
-        where = f"frame {len(mf.blocks)}"
+        where = f"block {len(mf.blocks)}"
         if eid == CLUSTER_TIMESTAMP:
             ts = _uint(data, body, body_end)
         elif eid == SIMPLE_BLOCK:
@@ -282,9 +282,15 @@ def scan(path: str | Path) -> MatroskaFile:
         eid, body, seg_end = _header(data, body_end, size)
         if eid != SEGMENT:
             raise FormatError("no Matroska Segment after the EBML header", source=str(path))
-        truncated = seg_end != _UNKNOWN and seg_end > size
+    except _Truncated:
+        raise FormatError(f"not a Matroska file: {size} bytes end inside the EBML header", source=str(path)) from None
+    except ValueError as e:
+        if isinstance(e, FormatError):
+            raise
+        raise FormatError(f"not a Matroska file ({e})", source=str(path)) from None
+    try:
         _scan_segment(mf, data, body, size if seg_end == _UNKNOWN else min(seg_end, size))
-        if truncated:
+        if seg_end != _UNKNOWN and seg_end > size:
             raise _Truncated(size)
     except _Truncated as t:
         mf.truncated_at = t.offset

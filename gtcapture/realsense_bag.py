@@ -108,6 +108,8 @@ def read_realsense_bag(path: str | Path) -> DepthRecording:
                           source=source) from None
     if not t_device:
         raise FormatError(f"{image_conn.topic} has no frames", source=source)
+    if info is None:
+        raise FormatError(f"{info_conn.topic} has no message: the depth intrinsics are missing", source=source)
     if len(info.K) != 9 or info.K[0] <= 0 or info.K[4] <= 0:
         raise FormatError(f"camera_info K must be a 3×3 matrix with positive focal lengths, got {list(info.K)}",
                           source=source)

@@ -61,15 +61,32 @@ def sim_frames(width: int, height: int, n: int, seed: int = 0) -> list[np.ndarra
 
 
 # -- Azure Kinect .mkv ---------------------------------------------------------------------------------
+class _Pipe:
+    """A write-only, unseekable output: FFmpeg then writes a live stream (the segment's size unknown)."""
+
+    def __init__(self):
+        self.parts = []
+
+    def write(self, b):
+        self.parts.append(bytes(b))
+        return len(b)
+
+    def seekable(self):
+        return False
+
+
 def write_k4a_mkv(path, frames, pts_ms, *, mode="NFOV_2X2BINNED", start_offset_ns=1_234_567_000,
-                  creation_time="2026-05-04T10:20:30Z", calibration=None):
+                  creation_time="2026-05-04T10:20:30Z", calibration=None, live=False):
     """A k4arecorder-style recording written with PyAV (FFmpeg's Matroska muxer): depth track
     "DEPTH" (V_MS/VFW/FOURCC), big-endian 16-bit frames, tags K4A_DEPTH_MODE and
     K4A_START_OFFSET_NS, the calibration.json attachment, DateUTC from creation_time.  FFmpeg
     leaves raw video's FOURCC 0 and stores the height negative (top-down); the BITMAPINFOHEADER is
-    then set as k4arecorder writes it (FOURCC b16g, positive height): same length, same place."""
+    then set as k4arecorder writes it (FOURCC b16g, positive height): same length, same place.
+    live: written as a stream (unknown segment size) and every cluster's size then marked unknown
+    too (a size field of all ones, same length), as a live muxer leaves them."""
     h, w = frames[0].shape
-    with av.open(str(path), "w", format="matroska", options={"allow_raw_vfw": "1"}) as c:
+    pipe = _Pipe()
+    with av.open(pipe if live else str(path), "w", format="matroska", options={"allow_raw_vfw": "1"}) as c:
         c.metadata["K4A_DEPTH_MODE"] = mode
         c.metadata["K4A_START_OFFSET_NS"] = str(start_offset_ns)
         if creation_time:
@@ -82,6 +99,15 @@ def write_k4a_mkv(path, frames, pts_ms, *, mode="NFOV_2X2BINNED", start_offset_n
             p = av.Packet(np.ascontiguousarray(img, dtype=">u2").tobytes())
             p.stream, p.pts, p.dts, p.time_base = s, int(t), int(t), Fraction(1, 1000)
             c.mux(p)
+    if live:
+        data = bytearray(b"".join(pipe.parts))
+        assert b"\x18\x53\x80\x67\x01\xff\xff\xff\xff\xff\xff\xff" in data  # segment of unknown size
+        at = data.find(b"\x1f\x43\xb6\x75")
+        while at >= 0:
+            n = 9 - data[at + 4].bit_length()
+            data[at + 4:at + 4 + n] = ((1 << (7 * n)) - 1 | (1 << (7 * n))).to_bytes(n, "big")
+            at = data.find(b"\x1f\x43\xb6\x75", at + 4)
+        path.write_bytes(bytes(data))
     data = path.read_bytes()
     ffmpeg_header = struct.pack("<Iii", 40, w, -h)
     assert data.count(ffmpeg_header) == 1
@@ -103,11 +129,12 @@ def test_k4a_mode_intrinsics_match_the_sdk_on_a_real_calibration():
     assert binned.cx + 0.5 == pytest.approx((intr.cx + 0.5) / 2)
 
 
-def test_k4a_recording_round_trip(tmp_path):
+@pytest.mark.parametrize("live", [False, True], ids=["file", "live-stream"])
+def test_k4a_recording_round_trip(tmp_path, live):
     frames = sim_frames(320, 288, 6)
     pts_ms = np.cumsum([0, 33, 34, 33, 33, 34])
     path = tmp_path / "board-cam0.mkv"
-    write_k4a_mkv(path, frames, pts_ms)
+    write_k4a_mkv(path, frames, pts_ms, live=live)
     rec = read_k4a_recording(path)
     assert len(rec) == 6 and rec.source_format == "k4a-mkv"
     assert rec.intrinsics == depth_intrinsics(_k4a_calibration(), "NFOV_2X2BINNED")
@@ -138,8 +165,12 @@ def test_k4a_truncated_and_wrong_recordings_name_file_and_frame(tmp_path):
         read_k4a_recording(colour)
     other = tmp_path / "other.mkv"
     other.write_bytes(b"\x00" * 64)
-    with pytest.raises(FormatError, match="other.mkv"):
+    with pytest.raises(FormatError, match=r"other\.mkv: not a Matroska file"):
         read_k4a_recording(other)
+    empty = tmp_path / "empty.mkv"
+    empty.write_bytes(b"")
+    with pytest.raises(FormatError, match=r"empty\.mkv: not a Matroska file"):
+        read_k4a_recording(empty)
 
 
 def test_import_depth_cli_reads_a_k4a_recording(tmp_path, capsys):

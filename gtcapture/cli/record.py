@@ -14,13 +14,14 @@ image size.  Devices: gtcapture.depth_devices (realsense, k4a, replay).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
 from pathlib import Path
 
 from gtcapture.depth_devices import open_device
-from gtcapture.depth_recorder import QUEUE_FRAMES, CameraRecorder, Recorder, finish_stream, journal_path
+from gtcapture.depth_recorder import JOURNAL, QUEUE_FRAMES, CameraRecorder, Recorder, finish_stream, journal_path
 from gtcapture.errors import InputError
 from gtcapture.layout import Session
 
@@ -50,14 +51,16 @@ def _camera_device(text: str) -> tuple[str, str]:
 
 def _recover(args: argparse.Namespace) -> int:
     session = Session.open(args.session)
+    trial_id = args.into.removeprefix("trial:")
+    if args.into.startswith("trial:") and trial_id not in session.trial_ids():
+        raise InputError(f"no trial {trial_id!r} to recover (have: {session.trial_ids()})", source=str(args.session))
     report = {}
     for cam in session.camera_names:
         stream = session.recording(cam, args.into, source="record")
         if journal_path(stream).is_file():
-            report[cam] = finish_stream(stream).__dict__
+            report[cam] = dataclasses.asdict(finish_stream(stream))
     if not report:
-        raise InputError(f"no unfinished recording (no {journal_path(stream).name}) in {args.into}",
-                         source=str(args.session))
+        raise InputError(f"no unfinished recording (no {JOURNAL}) in {args.into}", source=str(args.session))
     print(json.dumps(report, indent=2))
     return 0
 
