@@ -12,6 +12,11 @@ Formats (facts from each dataset's documentation, see ../shared/data/README.md):
 - ``pcl-tiff``: PCL grabber TIFF, uint16 mm; intrinsics from the sibling ``pclzf/<stem>.xml``
   when present, else fx = fy = 525, cx = 320, cy = 240.
 - ``gtcapture``: the layout's own 16-bit PNG in mm.
+
+These are single frames without trustworthy times.  The cameras' own recordings, which carry
+their calibration and each frame's timestamps, have readers of their own returning a
+gtcapture.depth_recording.DepthRecording: k4a_recording (.mkv), realsense_bag (.bag),
+kinect_v2_dump (PNG directory + timestamps.txt).
 """
 
 from __future__ import annotations

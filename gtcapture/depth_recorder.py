@@ -40,13 +40,22 @@ def journal_path(stream: DepthStream) -> Path:
 @dataclass
 class CameraCounters:
     """Per camera: frames that arrived, were written, were dropped (queue full); PNG bytes written;
-    the writer's error, if it failed."""
+    host arrival time of the first and last frame (s); the writer's error, if it failed."""
 
     arrived: int = 0
     written: int = 0
     dropped: int = 0
     bytes_written: int = 0
+    first_t_host_s: float | None = None
+    last_t_host_s: float | None = None
     error: str | None = None
+
+    @property
+    def fps(self) -> float:
+        """Arrival rate over the recording, frames/s (0 with fewer than two frames)."""
+        if self.arrived < 2 or self.last_t_host_s == self.first_t_host_s:
+            return 0.0
+        return (self.arrived - 1) / (self.last_t_host_s - self.first_t_host_s)
 
 
 @dataclass
@@ -102,6 +111,9 @@ class CameraRecorder:
                 t_host_s = time.time()
                 depth_mm, t_device_s = got
                 index = self.counters.arrived
+                if index == 0:
+                    self.counters.first_t_host_s = t_host_s
+                self.counters.last_t_host_s = t_host_s
                 self.counters.arrived += 1
                 try:
                     self._queue.put_nowait((index, depth_mm, t_device_s, t_host_s))
@@ -237,7 +249,7 @@ class Recorder:
             c = cam.counters
             summary["cameras"][cam.camera] = {
                 "device": cam.device.spec, "stream": str(cam.stream.path), "arrived": c.arrived, "written": c.written,
-                "dropped": c.dropped, "fps": c.arrived / elapsed if elapsed > 0 else 0.0,
+                "dropped": c.dropped, "fps": c.fps,
                 "bytes_written": c.bytes_written, "error": c.error, "listed": fin.frames}
         return summary
 

@@ -55,6 +55,7 @@ def test_replay_at_30_hz_records_every_frame_with_both_clocks(source, tmp_path):
     summary = Recorder([CameraRecorder("cam0", open_device(f"replay:{source.path}"), out)]).run()
     cam = summary["cameras"]["cam0"]
     assert (cam["arrived"], cam["written"], cam["dropped"], cam["listed"]) == (N_FRAMES, N_FRAMES, 0, N_FRAMES)
+    assert cam["fps"] == pytest.approx(RATE_HZ, rel=0.15)
     assert not journal_path(out).exists()
     table = out.validate()
     np.testing.assert_array_equal(table.frame, np.arange(N_FRAMES))
