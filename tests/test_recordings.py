@@ -21,9 +21,6 @@ from gtcapture.kinect_v2_dump import read_kinect_v2_dump
 from gtcapture.layout import Session
 from gtcapture.realsense_bag import read_realsense_bag
 
-av = pytest.importorskip("av", reason="PyAV writes the Matroska test recordings (test extra)")
-rosbags = pytest.importorskip("rosbags", reason="rosbags writes the .bag test recordings (test extra)")
-
 # A real Azure Kinect's depth calibration (raw, unitized) and the NFOV_UNBINNED intrinsics the SDK
 # printed for it (github.com/panispani/3DReconstruct, pointCloudGen/calib.md): cx, cy, fx, fy,
 # k1…k6, codx, cody, p2, p1.
@@ -84,6 +81,7 @@ def write_k4a_mkv(path, frames, pts_ms, *, mode="NFOV_2X2BINNED", start_offset_n
     then set as k4arecorder writes it (FOURCC b16g, positive height): same length, same place.
     live: written as a stream (unknown segment size) and every cluster's size then marked unknown
     too (a size field of all ones, same length), as a live muxer leaves them."""
+    av = pytest.importorskip("av", reason="PyAV writes the Matroska test recordings (test extra)")
     h, w = frames[0].shape
     pipe = _Pipe()
     with av.open(pipe if live else str(path), "w", format="matroska", options={"allow_raw_vfw": "1"}) as c:
@@ -198,6 +196,7 @@ RS_K = [308.5, 0.0, 213.1, 0.0, 308.9, 119.7, 0.0, 0.0, 1.0]  # a D435 at 424×2
 def write_realsense_bag(path, frames, t_device_s, t_host_ms, *, depth_units_m=0.001, raw=None):
     """A RealSense-SDK-style bag written with rosbags: camera_info, Depth Units, the depth images
     (mono16, header stamp = device time) and their system_time metadata at the image's bag time."""
+    pytest.importorskip("rosbags", reason="rosbags writes the .bag test recordings (test extra)")
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
