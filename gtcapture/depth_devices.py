@@ -13,7 +13,8 @@
 
 A device is opened by `open_device` and then `start`ed; `read(timeout_s)` blocks for the next
 frame and returns (depth_mm (H, W) uint16, t_device_s) or None on a timeout; `finished` is true
-once a device can deliver no more frames (the end of a replay).
+once a device can deliver no more frames (the end of a replay); `period_s` is its frame period
+on the device clock (the recorder counts frames the device itself lost from it).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ RATE_HZ = 30
 class DepthDevice(Protocol):
     spec: str
     intrinsics: CameraIntrinsics
+    period_s: float
     finished: bool
 
     def start(self) -> None: ...
@@ -58,7 +60,7 @@ class RealSenseDevice:
             import pyrealsense2 as rs
         except ImportError:
             raise _missing("pyrealsense2", "realsense", f"camera {spec!r}") from None
-        self.spec, self._rs, self.finished = spec, rs, False
+        self.spec, self._rs, self.finished, self.period_s = spec, rs, False, 1.0 / RATE_HZ
         self._pipe = rs.pipeline()
         config = rs.config()
         if serial:
@@ -100,7 +102,7 @@ class AzureKinectDevice:
             raise _missing("pyk4a", "k4a", f"camera {spec!r}") from None
         if mode not in DEPTH_MODES:
             raise InputError(f"{spec!r}: depth mode {mode!r}; known: {sorted(DEPTH_MODES)}")
-        self.spec, self._pyk4a, self.finished = spec, pyk4a, False
+        self.spec, self._pyk4a, self.finished, self.period_s = spec, pyk4a, False, 1.0 / RATE_HZ
         self._k4a = pyk4a.PyK4A(pyk4a.Config(color_resolution=pyk4a.ColorResolution.OFF,
                                              depth_mode=getattr(pyk4a.DepthMode, mode), camera_fps=pyk4a.FPS.FPS_30,
                                              synchronized_images_only=False), device_id=index)
@@ -139,8 +141,9 @@ class ReplayDevice:
         self.intrinsics = Session.open(session_dir).intrinsics(stream_dir.name)
         self._stream = DepthStream(stream_dir, self.intrinsics)
         self._table = self._stream.validate()
-        if not len(self._table):
-            raise InputError("the stream to replay has no frames", source=path)
+        if len(self._table) < 2:
+            raise InputError("the stream to replay needs at least two frames", source=path)
+        self.period_s = float(np.median(np.diff(self._table.t_device_s)))
         self._next = 0
         self._t0 = 0.0
 

@@ -4,7 +4,9 @@ The capture thread only waits for the device's next frame, stamps it with the ho
 moment it arrives (time.time(), Unix seconds) beside the device's own timestamp, and hands it to
 the writer through a bounded queue.  When the queue is full (the disk is slower than the camera)
 the frame is dropped and counted: capture never waits for the disk, and the frame numbers keep
-counting arrivals, so each drop is also a gap in frames.csv's frame column.
+counting arrivals, so each drop is also a gap in frames.csv's frame column.  Frames the device
+itself lost (USB bandwidth, a busy host) never arrive; they are counted from the device clock:
+a step of k frame periods between two arrivals is k − 1 lost frames.
 
 The writer thread writes each frame as an atomic PNG (DepthStream.write_frame) and then appends
 its row to the stream's journal, ``frames.journal.csv`` (frame,t_device_s,t_host_s), with one
@@ -39,12 +41,14 @@ def journal_path(stream: DepthStream) -> Path:
 
 @dataclass
 class CameraCounters:
-    """Per camera: frames that arrived, were written, were dropped (queue full); PNG bytes written;
-    host arrival time of the first and last frame (s); the writer's error, if it failed."""
+    """Per camera: frames that arrived, were written, were dropped (queue full), were lost by the
+    device before arriving (from its clock); PNG bytes written; host arrival time of the first and
+    last frame (s); the writer's error, if it failed."""
 
     arrived: int = 0
     written: int = 0
     dropped: int = 0
+    device_lost: int = 0
     bytes_written: int = 0
     first_t_host_s: float | None = None
     last_t_host_s: float | None = None
@@ -103,6 +107,7 @@ class CameraRecorder:
             t.join()
 
     def _capture(self) -> None:
+        last_t_device_s = None
         try:
             while not self._stop.is_set() and not self.device.finished:
                 got = self.device.read(READ_TIMEOUT_S)
@@ -110,6 +115,9 @@ class CameraRecorder:
                     continue
                 t_host_s = time.time()
                 depth_mm, t_device_s = got
+                if last_t_device_s is not None:
+                    self.counters.device_lost += max(0, round((t_device_s - last_t_device_s) / self.device.period_s) - 1)
+                last_t_device_s = t_device_s
                 index = self.counters.arrived
                 if index == 0:
                     self.counters.first_t_host_s = t_host_s
@@ -249,13 +257,14 @@ class Recorder:
             c = cam.counters
             summary["cameras"][cam.camera] = {
                 "device": cam.device.spec, "stream": str(cam.stream.path), "arrived": c.arrived, "written": c.written,
-                "dropped": c.dropped, "fps": c.fps,
+                "dropped": c.dropped, "device_lost": c.device_lost, "fps": c.fps,
                 "bytes_written": c.bytes_written, "error": c.error, "listed": fin.frames}
         return summary
 
 
 def status_line(cameras: list[CameraRecorder], fps: dict[str, float], disk_mb_s: float) -> str:
-    """One line: per camera fps, written and dropped frames; then the disk rate."""
+    """One line: per camera fps, frames written, dropped (disk behind) and lost by the device; then
+    the disk rate."""
     parts = [f"{c.camera} {fps.get(c.camera, 0.0):5.1f} fps {c.counters.written:6d} written "
-             f"{c.counters.dropped:4d} dropped" for c in cameras]
+             f"{c.counters.dropped:4d} dropped {c.counters.device_lost:4d} lost" for c in cameras]
     return " | ".join(parts) + f" | disk {disk_mb_s:6.2f} MB/s"

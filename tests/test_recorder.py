@@ -55,6 +55,7 @@ def test_replay_at_30_hz_records_every_frame_with_both_clocks(source, tmp_path):
     summary = Recorder([CameraRecorder("cam0", open_device(f"replay:{source.path}"), out)]).run()
     cam = summary["cameras"]["cam0"]
     assert (cam["arrived"], cam["written"], cam["dropped"], cam["listed"]) == (N_FRAMES, N_FRAMES, 0, N_FRAMES)
+    assert cam["device_lost"] == 0
     assert cam["fps"] == pytest.approx(RATE_HZ, rel=0.15)
     assert not journal_path(out).exists()
     table = out.validate()
@@ -84,7 +85,7 @@ def test_slow_disk_drops_frames_counts_them_and_never_stalls_capture(source, tmp
                                                                                  status_every_s=0.5)
     cam = summary["cameras"]["cam0"]
     last = status.getvalue().strip().split("\r")[-1]
-    assert re.fullmatch(r"cam0 +[\d.]+ fps +\d+ written +[1-9]\d* dropped \| disk +[\d.]+ MB/s", last), last
+    assert re.fullmatch(r"cam0 +[\d.]+ fps +\d+ written +[1-9]\d* dropped +0 lost \| disk +[\d.]+ MB/s", last), last
     assert cam["arrived"] == N_FRAMES  # capture kept the camera's pace
     assert cam["dropped"] > 0 and cam["written"] + cam["dropped"] == N_FRAMES
     table = out.validate()
@@ -155,6 +156,18 @@ def test_ctrl_c_stops_cleanly(source, tmp_path):
     assert summary["written"] < N_FRAMES  # it stopped before the replay ended
     assert not (stream_dir / JOURNAL).exists()
     assert len(DepthStream(stream_dir).validate()) == summary["written"]
+
+
+def test_frames_the_device_lost_are_counted_from_its_clock(source, tmp_path):
+    gappy = Session.create(tmp_path / "gappy", {"cam0": source.intrinsics}).board("cam0")
+    kept = [i for i in range(20) if i not in (5, 11, 12)]  # the camera lost 3 frames
+    for i in kept:
+        gappy.write_frame(i, source.read_frame(i), 100.0 + i / RATE_HZ, 5000.0 + i / RATE_HZ)
+    gappy.close()
+    out = _target(tmp_path, source.intrinsics)
+    summary = Recorder([CameraRecorder("cam0", open_device(f"replay:{gappy.path}"), out)]).run()
+    cam = summary["cameras"]["cam0"]
+    assert (cam["arrived"], cam["device_lost"], cam["dropped"]) == (len(kept), 3, 0)
 
 
 def test_finish_stream_drops_a_torn_row_and_unwritten_frames(source, tmp_path):
