@@ -184,6 +184,13 @@ def test_import_depth_cli_reads_a_k4a_recording(tmp_path, capsys):
     np.testing.assert_array_equal(table.t_device_s, (np.array([0, 33, 67]) * 1_000_000 + 1_234_567_000) / 1e9)
     for i, want in enumerate(frames):
         np.testing.assert_array_equal(stream.read_frame(i), want)
+    # another device's recording is not filed under the same camera
+    other = _k4a_calibration()
+    other["CalibrationInformation"]["Cameras"][0]["Intrinsics"]["ModelParameters"][2] *= 1.01
+    path2 = tmp_path / "walk-cam0-other-device.mkv"
+    write_k4a_mkv(path2, frames, [0, 33, 67], calibration=other)
+    assert main(["import-depth", str(tmp_path / "s"), "--camera", "cam0", "--into", "board", str(path2)]) == 2
+    assert "another device" in capsys.readouterr().err
     # the 8-coefficient rational distortion back-projects (OpenCV undistorts it)
     pts, _ = depth_to_points(stream.read_frame(0), session.intrinsics("cam0"))
     assert len(pts) == np.count_nonzero(frames[0]) and np.all(np.isfinite(pts))

@@ -22,6 +22,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from gtcapture.depth_formats import FORMATS, import_frames, read_depth
 from gtcapture.depth_recording import DepthRecording, import_recording
 from gtcapture.errors import InputError
@@ -59,14 +61,22 @@ def recording_format(path: Path) -> str | None:
     return {".mkv": "k4a-mkv", ".bag": "realsense-bag"}.get(path.suffix.lower())
 
 
-def _open_stream(args: argparse.Namespace, intrinsics, source: Path) -> DepthStream:
-    """The empty target stream; a new session takes `intrinsics`, an existing one keeps its own."""
+def _open_stream(args: argparse.Namespace, intrinsics, source: Path, *, calibrated: bool = False) -> DepthStream:
+    """The empty target stream; a new session takes `intrinsics`, an existing one keeps its own.
+    calibrated: `intrinsics` are the device's own (a recording's calibration), so an existing
+    session's camera must have the same ones (else it is another device)."""
     if (args.session / "session.json").is_file():
         session = Session.open(args.session)
         known = session.intrinsics(args.camera)
         if intrinsics is not None and (known.width, known.height) != (intrinsics.width, intrinsics.height):
             raise InputError(f"{args.camera} of {args.session} is {known.width}×{known.height}, the recording is "
                              f"{intrinsics.width}×{intrinsics.height}", source=str(source))
+        if calibrated and intrinsics is not None and not np.allclose(
+                [known.fx, known.fy, known.cx, known.cy], [intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy],
+                rtol=0, atol=0.01):
+            raise InputError(f"the recording's calibration (fx {intrinsics.fx:.2f}, cx {intrinsics.cx:.2f}) is not "
+                             f"{args.camera}'s in {args.session} (fx {known.fx:.2f}, cx {known.cx:.2f}): another "
+                             f"device, or another camera name?", source=str(source))
         intrinsics = known
     elif intrinsics is None:
         raise InputError("no intrinsics in this recording; write cameras/<cam>.json into an existing session first",
@@ -86,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         if len(args.files) != 1:
             raise InputError(f"a {fmt} recording is one file or directory; got {len(args.files)}")
         recording: DepthRecording = RECORDING_READERS[fmt](args.files[0])
-        stream = _open_stream(args, recording.intrinsics, args.files[0])
+        stream = _open_stream(args, recording.intrinsics, args.files[0], calibrated=True)
         n = import_recording(recording, stream)
         print(f"imported {n} frames ({fmt}, host time: {recording.host_clock}) into {stream.path}", file=sys.stderr)
         return 0
