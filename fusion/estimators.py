@@ -1,0 +1,84 @@
+"""The joint-angle estimators `gtcapture fuse --method` chooses from, over the same inputs:
+the filtered sensor orientations, the T-pose mountings and the gyroscopes (docs/fusion.md).
+
+- "paper": Xiao & Zarar's baseline — one IMU per segment, T-pose mounting, Eq. (2)
+  (fusion/kinematics.py);
+- "constraints": the paper's, with the sensors on both sides of the elbows and knees re-aligned
+  online from the hinge axis identified in their gyroscopes (fusion/hinge.py);
+- "redundancy": all IMUs of each segment, drifted ones down-weighted (fusion/redundancy.py);
+- "learned": the redundancy estimate corrected by a trained ridge model (fusion/learned.py).
+None reads the simulator's truth or its displacement parameters.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from fusion.garment import Garment
+from fusion.hinge import HINGES, axis_correction, track_hinge_axes
+from fusion.kinematics import joint_angles, joint_rotations, segment_imus
+from fusion.learned import CorrectionModel, joint_features
+from fusion.redundancy import redundant_segment_orientations
+from gtcapture.body import SEGMENTS
+from gtcapture.errors import InputError
+from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
+
+METHODS = ("paper", "constraints", "redundancy", "learned")
+
+
+def hinge_mountings(t_s: np.ndarray, gyr_radps: np.ndarray, q_seg_imu: np.ndarray, garment: Garment) -> np.ndarray:
+    """Time-varying mountings q_seg_imu (N, I, 4) x,y,z,w: the T-pose ones, with the paper's IMU
+    on each side of every hinge (fusion.hinge.HINGES) re-aligned to the tracked axis.  A window's
+    correction applies from its end until the next (causal).  t_s (N,) s; gyr_radps (N, I, 3)."""
+    t_s = np.asarray(t_s, dtype=np.float64)
+    gyr = np.asarray(gyr_radps, dtype=np.float64)
+    chosen = segment_imus(garment, "first")
+    out = np.repeat(np.asarray(q_seg_imu, dtype=np.float64)[None], len(t_s), axis=0)
+    for parent, child, j_seg in HINGES:
+        i1, i2 = chosen[parent][0], chosen[child][0]
+        if not (np.isfinite(q_seg_imu[i1]).all() and np.isfinite(q_seg_imu[i2]).all()):
+            continue
+        track = track_hinge_axes(t_s, gyr[:, i1], gyr[:, i2])
+        at = np.searchsorted(track.t_s, t_s, side="right") - 1  # the last window ended by t
+        for i, j_imu in ((i1, track.j1), (i2, track.j2)):
+            R0 = Rotation.from_quat(q_seg_imu[i]).as_matrix()
+            C = axis_correction(R0, j_imu, j_seg)  # (W, 3, 3)
+            q_w = Rotation.from_matrix(C @ R0).as_quat()
+            out[at >= 0, i] = q_w[at[at >= 0]]
+    return out
+
+
+def _constrained_segments(q_earth_imu: np.ndarray, q_seg_imu_t: np.ndarray, garment: Garment) -> np.ndarray:
+    chosen = segment_imus(garment, "first")
+    ids = np.array([chosen[seg][0] for seg in SEGMENTS])
+    return quat_multiply_xyzw(q_earth_imu[:, ids], quat_conjugate_xyzw(q_seg_imu_t[:, ids]))
+
+
+def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q_earth_imu: np.ndarray,
+                          q_seg_imu: np.ndarray, garment: Garment, *, imu_choice: str = "first",
+                          model: CorrectionModel | None = None) -> np.ndarray:
+    """Joint rotations q_parent_child (N, 12, 4) x,y,z,w, PAPER_JOINTS order, by `method`.
+
+    t_s (N,) s uniform; gyr_radps (N, I, 3) rad/s; q_earth_imu (N, I, 4) filter output;
+    q_seg_imu (I, 4) T-pose mountings.  imu_choice: the paper method's (kinematics.segment_imus).
+    model: the trained correction, required by "learned".
+    """
+    if method not in METHODS:
+        raise InputError(f"method must be one of {METHODS}, got {method!r}")
+    t_s = np.asarray(t_s, dtype=np.float64)
+    if len(t_s) < 2:
+        raise InputError("need ≥ 2 samples")
+    if method == "paper":
+        return joint_angles(q_earth_imu, q_seg_imu, garment, imu_choice=imu_choice)
+    if method == "constraints":
+        return joint_rotations(_constrained_segments(q_earth_imu, hinge_mountings(t_s, gyr_radps, q_seg_imu, garment),
+                                                     garment))
+    rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
+    q_red = joint_rotations(redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0])
+    if method == "redundancy":
+        return q_red
+    if model is None:
+        raise InputError('method "learned" needs a model (train one with `gtcapture train`)')
+    q_paper = joint_angles(q_earth_imu, q_seg_imu, garment, imu_choice="first")
+    return model.apply(q_red, joint_features(t_s, q_paper, q_red))
