@@ -115,10 +115,38 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
+METHODS_HEADER = ["ground_truth", "method", "joint", f"euler_norm_mean_deg({EULER_ORDER})", "geodesic_mean_deg", "n"]
+
+
+def method_rows(by_method: dict[tuple[str, str], TrialErrors]) -> list[list]:
+    """Rows of methods.csv: (ground truth, method) → the mean errors of every joint."""
+    rows = []
+    for (gt_name, method), err in by_method.items():
+        eul, geo = summary_by_joint(err.euler_norm_deg), summary_by_joint(err.geodesic_deg)
+        rows += [[gt_name, method, JOINT_LABELS[k], eul["mean"][k], geo["mean"][k], int(geo["n"][k])]
+                 for k in range(len(JOINT_LABELS))]
+    return rows
+
+
+def _methods_markdown(rows: list[list]) -> list[str]:
+    """The side-by-side table: a row per joint, a column per (ground truth, method)."""
+    columns = list(dict.fromkeys((r[0], r[1]) for r in rows))
+    cell = {(r[0], r[1], r[2]): r[3] for r in rows}
+    lines = ["## Estimators side by side", "",
+             f"Mean error per joint (Euler norm, {EULER_ORDER}, degrees) of every `gtcapture fuse --method` "
+             "whose joint angles the trial has, against each ground truth (eval/methods.csv).", "",
+             "| joint | " + " | ".join(f"{m} vs {g}" for g, m in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    lines += [f"| {j} | " + " | ".join(f"{cell[(g, m, j)]:.1f}" for g, m in columns) + " |" for j in JOINT_LABELS]
+    return lines + [""]
+
+
 def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: list[str] = (),
-                       displacement: dict | None = None) -> Path:
+                       displacement: dict | None = None,
+                       by_method: dict[tuple[str, str], TrialErrors] | None = None) -> Path:
     """Write per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv, figures and report.md;
-    with `displacement` (eval.evaluate.sensor_displacement) also displacement.csv/png."""
+    with `displacement` (eval.evaluate.sensor_displacement) also displacement.csv/png; with
+    `by_method` ((ground truth name, method) → errors) also methods.csv and a side-by-side table."""
     out_dir = Path(out_dir)
     rows = per_joint_rows(err)
     write_csv(out_dir / "per_joint.csv", PER_JOINT_HEADER, rows)
@@ -142,7 +170,12 @@ def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: li
              "measure) and as the geodesic angle, degrees.", "",
              "| joint | Euler norm mean | std | median | p95 | geodesic mean | std |", "|---|---|---|---|---|---|---|"]
     lines += [f"| {r[0]} | {r[1]:.1f} | {r[2]:.1f} | {r[3]:.1f} | {r[4]:.1f} | {r[5]:.1f} | {r[6]:.1f} |" for r in rows]
-    lines += ["", *[f"![{f}]({f})" for f in figures], ""]
+    lines += [""]
+    if by_method:
+        rows = method_rows(by_method)
+        write_csv(out_dir / "methods.csv", METHODS_HEADER, rows)
+        lines += _methods_markdown(rows)
+    lines += [*[f"![{f}]({f})" for f in figures], ""]
     return atomic.write_text(out_dir / "report.md", "\n".join(lines))
 
 
@@ -200,3 +233,21 @@ def motion_table_from_reports(reports: list[tuple[str, Path]], path: Path) -> Pa
     motions = sorted(sums)
     table = np.array([np.where(counts[m] > 0, sums[m] / np.maximum(counts[m], 1), np.nan) for m in motions])
     return _write_table(path, motions, table)
+
+
+def methods_motion_table_from_reports(reports: list[tuple[str, Path]], path: Path) -> Path:
+    """Table III per estimator from evaluated trials: (motion, TRIAL/eval/methods.csv) pairs →
+    columns ground_truth, method, motion, then the mean Euler-norm error of every joint (weighted
+    by sample count, as `motion_table_from_reports`)."""
+    sums: dict[tuple[str, str, str], np.ndarray] = {}
+    counts: dict[tuple[str, str, str], np.ndarray] = {}
+    for motion, csv_path in reports:
+        _, rows = read_csv_rows(csv_path, required=METHODS_HEADER, what="per-method errors (run `gtcapture evaluate`)")
+        for gt_name, method, joint, mean, _, n in rows:
+            key = (gt_name, method, motion)
+            k = JOINT_LABELS.index(joint)
+            sums.setdefault(key, np.zeros(len(JOINT_LABELS)))[k] += np.nan_to_num(parse_number(mean)) * parse_number(n)
+            counts.setdefault(key, np.zeros(len(JOINT_LABELS)))[k] += parse_number(n)
+    keys = sorted(sums)
+    return write_csv(path, ["ground_truth", "method", "motion", *JOINT_LABELS],
+                     ([*key, *np.where(counts[key] > 0, sums[key] / np.maximum(counts[key], 1), np.nan)] for key in keys))

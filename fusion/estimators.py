@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from fusion.garment import Garment
 from fusion.hinge import HINGES, axis_correction, track_hinge_axes
-from fusion.kinematics import joint_angles, joint_rotations, segment_imus
+from fusion.kinematics import joint_angles, joint_rotations, segment_imus, segment_orientations
 from fusion.learned import CorrectionModel, joint_features
 from fusion.redundancy import redundant_segment_orientations
 from gtcapture.body import SEGMENTS
@@ -80,5 +80,5 @@ def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q
         return q_red
     if model is None:
         raise InputError('method "learned" needs a model (train one with `gtcapture train`)')
-    q_paper = joint_angles(q_earth_imu, q_seg_imu, garment, imu_choice="first")
-    return model.apply(q_red, joint_features(t_s, q_paper, q_red))
+    q_seg_paper = segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first")
+    return model.apply(q_red, joint_features(t_s, q_seg_paper, q_red))

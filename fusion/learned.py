@@ -2,21 +2,28 @@
 of the IMU-only estimates to the residual rotation the truth says they miss.
 
 Base estimate: the redundancy method's joint rotations q_red (fusion/redundancy.py).  For joint j
-at each sample the features are (JOINT_FEATURES, 22 with the constant):
+at each sample the features are (JOINT_FEATURES, 31 with the constant):
 - the rotation vectors of the paper's estimate q_paper and of q_red (rad, 3 + 3);
 - the joint's rotation rate ω (rad/s, child frame, central difference of q_paper over ±RATE_DT_S),
-  squashed as v = tanh(ω / RATE_SCALE_RADPS) (3) — fabric play makes the sensor lag the limb
-  against the direction of motion (gtcapture.sim's backlash, paper Sec. IV-A);
-- a memory of that direction, the causal low-pass of v over MEMORY_TAU_S (3): after the limb
-  stops, the sensor stays where the play left it;
-- the products r_paper ⊗ v (9): the lag's direction depends on the pose;
+  squashed as v = tanh(ω / RATE_SCALE_RADPS) (3);
+- fabric play: a sleeve trails its limb until the limb has turned by the play, then is dragged
+  (backlash; paper Sec. IV-A).  For the parent and the child segment, a backlash state per
+  segment axis, b ← clip(b + Δθ / P, −1, 1) of the segment's own rotation increments Δθ
+  (segment frame, from the paper's segment orientations), for two play widths P in
+  PLAY_WIDTHS_DEG (2 segments × 3 axes × 2 = 12) — priors on the size of a garment's play, not
+  anything read from the simulator;
+- the products r_paper ⊗ v (9): the error's direction depends on the pose;
 - a constant.
 The target is the residual r = log(q_redᵀ q_true) (rad, child frame); the corrected joint is
 q_red ⊗ exp(r̂).  Features are standardised with the training mean and scale; ridge penalty
-alpha · n_samples.
+alpha · n_samples.  With groups (one per simulated subject), alpha is chosen per joint from
+ALPHAS by leave-one-group-out cross-validation, and a joint whose best held-out error is not below
+the uncorrected one gets no correction at all (coefficients zero): a trial's own constant
+offsets (its T-pose, its heading) cannot be learned, and fitting them would make unseen
+trials worse.
 
 Model file (`save_model` / `load_model`, .npz, a few kB): format "gtcapture-joint-correction",
-version, feature_names, joint names, mean (12, F), scale (12, F), coef (12, F, 3), alpha, and
+version, feature_names, joint names, mean (12, F), scale (12, F), coef (12, F, 3), alpha (12,), and
 trained_on — a JSON text naming every training trial (session, trial id, motion, subject, seed)
 and the number of samples, so a model says what it was trained on.
 
@@ -34,11 +41,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from gtcapture import atomic
-from gtcapture.body import PAPER_JOINTS
+from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import FormatError, InputError
 from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
 
@@ -46,12 +52,17 @@ MODEL_FORMAT = "gtcapture-joint-correction"
 MODEL_VERSION = 1
 RATE_DT_S = 0.05
 RATE_SCALE_RADPS = 1.0
-MEMORY_TAU_S = 0.5
+PLAY_WIDTHS_DEG = (10.0, 30.0)
 DEFAULT_ALPHA = 1e-3
+ALPHAS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
 JOINT_FEATURES = (
     [f"paper_r{a}" for a in "xyz"] + [f"red_r{a}" for a in "xyz"] + [f"v{a}" for a in "xyz"]
-    + [f"mem_v{a}" for a in "xyz"] + [f"paper_r{a}*v{b}" for a in "xyz" for b in "xyz"] + ["one"]
+    + [f"{side}_play{int(w)}_{a}" for side in ("parent", "child") for w in PLAY_WIDTHS_DEG for a in "xyz"]
+    + [f"paper_r{a}*v{b}" for a in "xyz" for b in "xyz"] + ["one"]
 )
+_SEG = {name: i for i, name in enumerate(SEGMENTS)}
+_PARENT = np.array([_SEG[j.parent] for j in PAPER_JOINTS])
+_CHILD = np.array([_SEG[j.child] for j in PAPER_JOINTS])
 
 
 def _rotvec(q_xyzw: np.ndarray) -> np.ndarray:
@@ -63,31 +74,53 @@ def _rotvec(q_xyzw: np.ndarray) -> np.ndarray:
     return out
 
 
-def joint_features(t_s: np.ndarray, q_paper_xyzw: np.ndarray, q_red_xyzw: np.ndarray) -> np.ndarray:
+def _rate_radps(q_xyzw: np.ndarray, k: int, rate_hz: float) -> np.ndarray:
+    """Body-frame rotation rate (N, …, 3) rad/s by central difference over ±k samples."""
+    ahead = np.concatenate([q_xyzw[k:], np.repeat(q_xyzw[-1:], k, axis=0)])
+    behind = np.concatenate([np.repeat(q_xyzw[:1], k, axis=0), q_xyzw[:-k]])
+    return _rotvec(quat_multiply_xyzw(quat_conjugate_xyzw(behind), ahead)) * (rate_hz / (2 * k))
+
+
+def backlash_states(increments_rad: np.ndarray, widths_rad: np.ndarray) -> np.ndarray:
+    """Backlash (play) state of every signal: b ← clip(b + Δθ / P, −1, 1), from b = 0.
+
+    increments_rad : (N, …) rotation increments per sample (NaN counts as 0); widths_rad : (W,)
+    play widths.  Returns (N, …, W) in [−1, 1]: ±1 once the input has moved by the whole play
+    in one direction, the sleeve being dragged; in between after a reversal.
+    """
+    steps = np.nan_to_num(np.asarray(increments_rad, dtype=np.float64))[..., None] / widths_rad
+    out = np.empty(steps.shape)
+    b = np.zeros(steps.shape[1:])
+    for i, step in enumerate(steps):
+        b = np.clip(b + step, -1.0, 1.0)
+        out[i] = b
+    return out
+
+
+def joint_features(t_s: np.ndarray, q_earth_seg_paper_xyzw: np.ndarray, q_red_xyzw: np.ndarray) -> np.ndarray:
     """Features (N, 12, F) (F = len(JOINT_FEATURES)) of every joint and sample.
 
-    t_s (N,) s uniform; q_paper_xyzw, q_red_xyzw (N, 12, 4) x,y,z,w joint rotations of the paper
-    and redundancy methods.  NaN where an estimate is NaN.
+    t_s (N,) s uniform; q_earth_seg_paper_xyzw (N, 13, 4) x,y,z,w the paper's segment
+    orientations (SEGMENTS order); q_red_xyzw (N, 12, 4) the redundancy method's joint rotations.
+    NaN where an estimate is NaN.
     """
     t_s = np.asarray(t_s, dtype=np.float64)
     n = len(t_s)
-    if np.shape(q_paper_xyzw) != (n, len(PAPER_JOINTS), 4) or np.shape(q_red_xyzw) != (n, len(PAPER_JOINTS), 4):
-        raise InputError(f"joint rotations must be (N={n}, {len(PAPER_JOINTS)}, 4), got "
-                         f"{np.shape(q_paper_xyzw)} and {np.shape(q_red_xyzw)}")
+    if np.shape(q_earth_seg_paper_xyzw) != (n, len(SEGMENTS), 4) or np.shape(q_red_xyzw) != (n, len(PAPER_JOINTS), 4):
+        raise InputError(f"expected segment orientations (N={n}, {len(SEGMENTS)}, 4) and joint rotations "
+                         f"({n}, {len(PAPER_JOINTS)}, 4), got {np.shape(q_earth_seg_paper_xyzw)} and {np.shape(q_red_xyzw)}")
     if n < 2:
         raise InputError("joint features need ≥ 2 samples")
     rate_hz = (n - 1) / (t_s[-1] - t_s[0])
     k = max(1, int(round(RATE_DT_S * rate_hz)))
-    q = np.asarray(q_paper_xyzw, dtype=np.float64)
-    ahead = np.concatenate([q[k:], np.repeat(q[-1:], k, axis=0)])
-    behind = np.concatenate([np.repeat(q[:1], k, axis=0), q[:-k]])
-    omega = _rotvec(quat_multiply_xyzw(quat_conjugate_xyzw(behind), ahead)) * (rate_hz / (2 * k))
-    v = np.tanh(omega / RATE_SCALE_RADPS)
-    alpha = 1.0 - np.exp(-1.0 / (MEMORY_TAU_S * rate_hz))
-    memory = lfilter([alpha], [1.0, alpha - 1.0], np.nan_to_num(v), axis=0)
+    q_seg = np.asarray(q_earth_seg_paper_xyzw, dtype=np.float64)
+    q = quat_multiply_xyzw(quat_conjugate_xyzw(q_seg[:, _PARENT]), q_seg[:, _CHILD])  # Eq. (2)
+    v = np.tanh(_rate_radps(q, k, rate_hz) / RATE_SCALE_RADPS)
+    play = backlash_states(_rate_radps(q_seg, k, rate_hz) / rate_hz, np.radians(PLAY_WIDTHS_DEG))  # (N, 13, 3, W)
+    play = np.moveaxis(play, -1, -2).reshape(n, len(SEGMENTS), -1)  # (N, 13, W·3), width-major
     r_paper = _rotvec(q)
     products = (r_paper[..., :, None] * v[..., None, :]).reshape(n, len(PAPER_JOINTS), 9)
-    return np.concatenate([r_paper, _rotvec(q_red_xyzw), v, memory, products,
+    return np.concatenate([r_paper, _rotvec(q_red_xyzw), v, play[:, _PARENT], play[:, _CHILD], products,
                            np.ones((n, len(PAPER_JOINTS), 1))], axis=-1)
 
 
@@ -98,12 +131,13 @@ def residual_rotvec(q_base_xyzw: np.ndarray, q_true_xyzw: np.ndarray) -> np.ndar
 
 @dataclass(frozen=True)
 class CorrectionModel:
-    """Fitted ridge correction: mean, scale (12, F); coef (12, F, 3); alpha; trained_on (dict)."""
+    """Fitted ridge correction: mean, scale (12, F); coef (12, F, 3); alpha (12,) per joint (NaN:
+    the joint is left uncorrected); trained_on (dict, with the cross-validation figures)."""
 
     mean: np.ndarray
     scale: np.ndarray
     coef: np.ndarray
-    alpha: float
+    alpha: np.ndarray
     trained_on: dict
 
     def predict_rotvec(self, features: np.ndarray) -> np.ndarray:
@@ -122,27 +156,65 @@ class CorrectionModel:
         return quat_multiply_xyzw(q_red_xyzw, corr)
 
 
-def fit_correction(features: np.ndarray, residual: np.ndarray, *, alpha: float = DEFAULT_ALPHA,
-                   trained_on: dict | None = None) -> CorrectionModel:
+def _ridge(z: np.ndarray, y: np.ndarray, alpha: float) -> np.ndarray:
+    return np.linalg.solve(z.T @ z + alpha * len(z) * np.eye(z.shape[1]), z.T @ y)
+
+
+def _standardise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    constant = x.std(axis=0) < 1e-12
+    return np.where(constant, 0.0, x.mean(axis=0)), np.where(constant, 1.0, x.std(axis=0))
+
+
+def fit_correction(features: np.ndarray, residual: np.ndarray, *, groups: np.ndarray | None = None,
+                   alpha: float = DEFAULT_ALPHA, trained_on: dict | None = None) -> CorrectionModel:
     """Ridge regression per joint.  features (M, 12, F), residual (M, 12, 3) rad (rows with NaN
-    in either are left out, per joint).  alpha: penalty per sample on the standardised features."""
+    in either are left out, per joint).  groups (M,): the training subject of every row — with
+    ≥ 2 groups, alpha is chosen per joint from ALPHAS by leave-one-group-out cross-validation and
+    a joint the correction does not help on unseen groups is left uncorrected (module
+    docstring); without, `alpha` (penalty per sample on the standardised features) is used."""
     X, Y = np.asarray(features, dtype=np.float64), np.asarray(residual, dtype=np.float64)
     if X.ndim != 3 or Y.shape != X.shape[:2] + (3,):
         raise InputError(f"features (M, 12, F) and residual (M, 12, 3) expected, got {X.shape} and {Y.shape}")
+    groups = None if groups is None else np.asarray(groups)
+    if groups is not None and groups.shape != (len(X),):
+        raise InputError(f"groups must be ({len(X)},), got {groups.shape}")
+    cross_validate = groups is not None and len(np.unique(groups)) >= 2
     n_j, n_f = X.shape[1:]
     mean, scale, coef = np.zeros((n_j, n_f)), np.ones((n_j, n_f)), np.zeros((n_j, n_f, 3))
+    chosen = np.full(n_j, np.nan)
+    cv = {}
     for j in range(n_j):
         ok = np.isfinite(X[:, j]).all(axis=1) & np.isfinite(Y[:, j]).all(axis=1)
         if ok.sum() < 10 * n_f:
             raise InputError(f"joint {PAPER_JOINTS[j].name}: {int(ok.sum())} valid training samples, "
                              f"need ≥ {10 * n_f}")
         x, y = X[ok, j], Y[ok, j]
-        constant = x.std(axis=0) < 1e-12
-        mean[j] = np.where(constant, 0.0, x.mean(axis=0))
-        scale[j] = np.where(constant, 1.0, x.std(axis=0))
-        z = (x - mean[j]) / scale[j]
-        coef[j] = np.linalg.solve(z.T @ z + alpha * len(z) * np.eye(n_f), z.T @ y)
-    return CorrectionModel(mean, scale, coef, float(alpha), dict(trained_on or {}))
+        mean[j], scale[j] = _standardise(x)
+        if not cross_validate:
+            chosen[j] = alpha
+        else:
+            g = groups[ok]
+            held_out = {a: 0.0 for a in ALPHAS}
+            uncorrected = float(np.mean(np.linalg.norm(y, axis=1)))
+            for group in np.unique(g):
+                train, test = g != group, g == group
+                m, sd = _standardise(x[train])
+                for a in ALPHAS:
+                    w = _ridge((x[train] - m) / sd, y[train], a)
+                    pred = (x[test] - m) / sd @ w
+                    held_out[a] += np.linalg.norm(y[test] - pred, axis=1).sum() / ok.sum()
+            best = min(held_out, key=held_out.get)
+            cv[PAPER_JOINTS[j].child] = {"uncorrected_deg": round(float(np.degrees(uncorrected)), 3),
+                                         "held_out_deg": round(float(np.degrees(held_out[best])), 3),
+                                         "alpha": best}
+            if held_out[best] < uncorrected:
+                chosen[j] = best
+        if np.isfinite(chosen[j]):
+            coef[j] = _ridge((x - mean[j]) / scale[j], y, chosen[j])
+    about = dict(trained_on or {})
+    if cv:
+        about["cross_validation"] = cv
+    return CorrectionModel(mean, scale, coef, chosen, about)
 
 
 def save_model(path: str | os.PathLike, model: CorrectionModel) -> Path:
@@ -150,7 +222,7 @@ def save_model(path: str | os.PathLike, model: CorrectionModel) -> Path:
     return atomic.write_npz(path, format=np.array(MODEL_FORMAT), version=np.array(MODEL_VERSION),
                             feature_names=np.array(JOINT_FEATURES), joints=np.array([j.child for j in PAPER_JOINTS]),
                             mean=model.mean.astype(np.float32), scale=model.scale.astype(np.float32),
-                            coef=model.coef.astype(np.float32), alpha=np.array(model.alpha),
+                            coef=model.coef.astype(np.float32), alpha=np.asarray(model.alpha, dtype=np.float64),
                             trained_on=np.array(json.dumps(model.trained_on, sort_keys=True)))
 
 
@@ -170,4 +242,4 @@ def load_model(path: str | os.PathLike) -> CorrectionModel:
         if list(z["feature_names"]) != JOINT_FEATURES or list(z["joints"]) != [j.child for j in PAPER_JOINTS]:
             raise FormatError("the model's features or joints differ from this software's", source=str(path))
         return CorrectionModel(z["mean"].astype(np.float64), z["scale"].astype(np.float64),
-                               z["coef"].astype(np.float64), float(z["alpha"]), json.loads(str(z["trained_on"])))
+                               z["coef"].astype(np.float64), z["alpha"].astype(np.float64), json.loads(str(z["trained_on"])))

@@ -3,7 +3,9 @@
 - wearable/joint_angles.csv (fuse → evaluate): column t_s (trial clock, s), then for each of the
   paper's 12 joints, named by its child segment, the parent-to-child rotation as qx, qy, qz, qw
   (x,y,z,w) and as Z, X, Y Euler degrees (intrinsic ZXY, the BVH order; for reading by eye — the
-  reader uses the quaternion).  Empty cells are NaN (joint not estimated).
+  reader uses the quaternion).  Empty cells are NaN (joint not estimated).  One file per
+  estimator (`gtcapture fuse --method`): joint_angles.csv is the paper's method, the others are
+  joint_angles_<method>.csv in the same format (`joint_angles_path`).
 - gt/confidence.csv (fit → evaluate): columns frame, t_host_s (the host time of every BVH frame of
   gt/skeleton.bvh), then the fit's per-frame figures (mean_residual_mm, inlier_fraction, n_points…).
 """
@@ -11,6 +13,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +24,21 @@ from gtcapture.frames import euler_deg_from_quat_xyzw
 from gtcapture.tables import read_csv_numeric, write_csv
 
 JOINT_ANGLES_EULER_ORDER = "ZXY"  # intrinsic, as the BVH channels "Zrotation Xrotation Yrotation"
+DEFAULT_METHOD = "paper"  # the estimator whose joint angles are wearable/joint_angles.csv
+
+
+def joint_angles_path(wearable_dir: str | os.PathLike, method: str = DEFAULT_METHOD) -> Path:
+    """The joint-angle table of one estimator in a trial's wearable/ directory:
+    joint_angles.csv for the paper's method, joint_angles_<method>.csv for any other."""
+    if not method.isidentifier():
+        raise InputError(f"method name must be a plain identifier, got {method!r}")
+    name = "joint_angles.csv" if method == DEFAULT_METHOD else f"joint_angles_{method}.csv"
+    return Path(wearable_dir) / name
+
+
+def joint_angle_methods(wearable_dir: str | os.PathLike, methods: Sequence[str]) -> list[str]:
+    """Those of `methods` whose joint-angle table exists in wearable_dir, in the order given."""
+    return [m for m in methods if joint_angles_path(wearable_dir, m).is_file()]
 
 
 def _joint_angle_columns() -> tuple[list[str], list[list[str]]]:

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from fusion.kinematics import joint_rotations
 from fusion.learned import (
     JOINT_FEATURES,
+    backlash_states,
     MODEL_FORMAT,
     fit_correction,
     joint_features,
@@ -15,6 +17,7 @@ from fusion.learned import (
     residual_rotvec,
     save_model,
 )
+from gtcapture.body import SEGMENTS
 from gtcapture.errors import FormatError, InputError
 
 N_J, N_F = 12, len(JOINT_FEATURES)
@@ -22,17 +25,31 @@ N_J, N_F = 12, len(JOINT_FEATURES)
 
 def test_features_follow_the_direction_of_motion():
     t = np.arange(0, 4, 0.01)
-    angle = 0.5 * np.sin(2 * np.pi * 0.25 * t)  # joint turning about z, +z at first
-    q = Rotation.from_rotvec(angle[:, None] * [0, 0, 1]).as_quat()
-    q = np.repeat(q[:, None], N_J, axis=1)
-    f = joint_features(t, q, q)
+    angle = 0.5 * np.sin(2 * np.pi * 0.25 * t)  # the middle spine turning about z on a still hip
+    q_seg = np.tile([0.0, 0.0, 0.0, 1.0], (len(t), len(SEGMENTS), 1))
+    q_seg[:, SEGMENTS.index("MiddleSpine")] = Rotation.from_rotvec(angle[:, None] * [0, 0, 1]).as_quat()
+    q_joint = joint_rotations(q_seg)
+    f = joint_features(t, q_seg, q_joint)
     assert f.shape == (len(t), N_J, N_F)
-    vz = f[:, 0, JOINT_FEATURES.index("vz")]
     rate = np.gradient(angle, t)
     moving = np.abs(rate) > 0.2
-    assert np.all(np.sign(vz[moving]) == np.sign(rate[moving]))
-    assert np.allclose(f[:, :, JOINT_FEATURES.index("paper_rz")], angle[:, None], atol=1e-9)
+    assert np.all(np.sign(f[moving, 0, JOINT_FEATURES.index("vz")]) == np.sign(rate[moving]))
+    assert np.allclose(f[:, 0, JOINT_FEATURES.index("paper_rz")], angle, atol=1e-9)
+    # the child's play state: dragged forward (+1) while the angle rises by more than the play,
+    # the parent's stays 0
+    play = f[:, 0, JOINT_FEATURES.index("child_play10_z")]
+    assert play[np.argmin(np.abs(t - 0.9))] == pytest.approx(1.0)
+    assert play[np.argmin(np.abs(t - 2.9))] == pytest.approx(-1.0)
+    assert np.all(f[:, 0, JOINT_FEATURES.index("parent_play10_z")] == 0.0)
     assert np.all(f[:, :, -1] == 1.0)
+
+
+def test_backlash_states_follow_the_play():
+    steps = np.concatenate([np.full(10, 0.1), np.full(3, -0.1), np.full(30, -0.1)])  # rad per sample
+    b = backlash_states(steps, np.array([0.5]))[:, 0]
+    assert b[4] == pytest.approx(1.0) and b[9] == 1.0  # 0.5 rad forward: at the stop
+    assert b[12] == pytest.approx(0.4)  # 0.3 rad back: inside the play
+    assert b[-1] == -1.0
 
 
 def test_ridge_recovers_a_linear_correction(rng):
@@ -80,3 +97,19 @@ def test_model_file_round_trip_and_refusals(tmp_path, rng):
 def test_too_little_training_data_is_refused(rng):
     with pytest.raises(InputError, match="valid training samples"):
         fit_correction(rng.normal(size=(20, N_J, N_F)), rng.normal(size=(20, N_J, 3)))
+
+
+def test_cross_validation_leaves_unlearnable_joints_alone(rng):
+    # joint 0: residual = a fixed function of the features (learnable); the others: a constant
+    # offset per trial, unrelated to the features (a trial's own T-pose error) — not learnable
+    n_groups, per = 6, 400
+    X = rng.normal(size=(n_groups * per, N_J, N_F))
+    X[..., -1] = 1.0
+    groups = np.repeat(np.arange(n_groups), per)
+    Y = np.repeat(rng.normal(0, 0.1, (n_groups, 1, 3)), per, axis=0) * np.ones((1, N_J, 1))
+    W = rng.normal(0, 0.05, (N_F, 3))
+    Y[:, 0] = X[:, 0] @ W
+    model = fit_correction(X, Y, groups=groups)
+    assert np.isfinite(model.alpha[0]) and np.isnan(model.alpha[1:]).all()
+    assert np.all(model.coef[1:] == 0.0)
+    assert model.trained_on["cross_validation"]["MiddleSpine"]["held_out_deg"] < 0.1

@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "gtcapture.cli.calibrate",
     "gtcapture.cli.wearable",
     "gtcapture.cli.fuse",
+    "gtcapture.cli.train",
     "gtcapture.cli.evaluate",
     "gtcapture.cli.bvh",
     "gtcapture.cli.import_depth",

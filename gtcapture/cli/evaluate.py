@@ -2,8 +2,13 @@
 
 Reads TRIAL/wearable/joint_angles.csv (from `gtcapture fuse`) and the ground-truth motion, and
 writes TRIAL/eval/ (per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv,
-displacement.csv from TRIAL/wearable/orientations.npz, figures, report.md) and TRIAL/trial.rrd.  Given a session, it evaluates every trial that has
-joint angles and writes SESSION/eval/table_iii.csv (mean error per motion type and joint).
+displacement.csv from TRIAL/wearable/orientations.npz, figures, report.md) and TRIAL/trial.rrd.
+Every estimator's joint angles present (joint_angles.csv = the paper's, joint_angles_<method>.csv)
+are compared side by side in TRIAL/eval/methods.csv and report.md — against the ground truth
+and, when that is a fit of a simulated session, also against the simulator's truth.  Given a
+session, it evaluates every trial that has joint angles and writes SESSION/eval/table_iii.csv
+(mean error per motion type and joint, the paper's method) and table_iii_methods.csv (the same
+per ground truth and method).
 
 Ground truth: gt/skeleton.bvh fitted to both Kinects by `gtcapture fit` (frame times in
 gt/confidence.csv), or for a simulated session the simulator's true motion
@@ -22,14 +27,21 @@ from pathlib import Path
 import numpy as np
 
 from eval.evaluate import GroundTruth, compare, estimate_skeleton, sensor_displacement
-from eval.report import JOINT_LABELS, TrialErrors, write_motion_table, write_trial_report
+from eval.report import (
+    JOINT_LABELS,
+    TrialErrors,
+    methods_motion_table_from_reports,
+    write_motion_table,
+    write_trial_report,
+)
 from eval.rerun_log import write_trial_recording
+from fusion.estimators import METHODS
 from fusion.garment import load_garment
 from gtcapture import layout
 from gtcapture.bvh import read_bvh
 from gtcapture.camera import depth_to_points
 from gtcapture.errors import FormatError, InputError
-from gtcapture.stage_files import read_confidence_csv, read_joint_angles_csv
+from gtcapture.stage_files import joint_angle_methods, joint_angles_path, read_confidence_csv, read_joint_angles_csv
 
 RECORDING_RATE_HZ = 30.0  # skeleton frames in trial.rrd (the Kinect rate)
 CLOUD_RATE_HZ = 10.0
@@ -72,6 +84,25 @@ def simulated_ground_truth(trial: layout.Trial) -> GroundTruth:
     return GroundTruth.from_bvh(read_bvh(truth_bvh), float(meta["t_start_host_s"]))
 
 
+def ground_truth_kind(trial: layout.Trial, source: str = "auto") -> str:
+    """"fit" or "truth": which ground truth `ground_truth(trial, source)` uses."""
+    if source not in GT_SOURCES:
+        raise InputError(f"ground-truth source must be one of {GT_SOURCES}, got {source!r}")
+    return "truth" if source == "truth" or (source == "auto" and not trial.skeleton_path.is_file()) else "fit"
+
+
+def method_errors(trial: layout.Trial, gt: GroundTruth, gt_kind: str) -> dict[tuple[str, str], TrialErrors]:
+    """Errors of every estimator whose joint angles the trial has (wearable/joint_angles*.csv),
+    against `gt` and, for a fit of a simulated session, also against the simulator's truth."""
+    methods = joint_angle_methods(trial.wearable_dir, METHODS)
+    truths = {gt_kind: gt}
+    if gt_kind == "fit" and (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
+        truths["truth"] = simulated_ground_truth(trial)
+    motion = str(trial.meta.get("motion", ""))
+    estimates = {m: read_joint_angles_csv(joint_angles_path(trial.wearable_dir, m)) for m in methods}
+    return {(name, m): compare(g, *estimates[m], motion=motion) for name, g in truths.items() for m in methods}
+
+
 def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth, list[str]]:
     """The trial's ground truth and sentences saying where it comes from (and, for a fit of a
     simulated session, how far the fit is from the simulator's truth).
@@ -79,10 +110,7 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
     source : "fit" (gt/skeleton.bvh), "truth" (the simulator's motion), or "auto": the fit when
     there is one, else the simulator's truth.
     """
-    if source not in GT_SOURCES:
-        raise InputError(f"ground-truth source must be one of {GT_SOURCES}, got {source!r}")
-    has_fit = trial.skeleton_path.is_file()
-    if source == "truth" or (source == "auto" and not has_fit):
+    if ground_truth_kind(trial, source) == "truth":
         if source == "auto" and not (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
             raise InputError("no ground truth: run `gtcapture fit` on the trial first", source=str(trial.path))
         return simulated_ground_truth(trial), ["Ground truth: the simulator's true motion (truth/…/motion.bvh)."]
@@ -106,9 +134,10 @@ def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "a
         with np.load(trial.orientations_path) as z:
             displacement = sensor_displacement(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"],
                                                load_garment())
+    by_method = method_errors(trial, gt, ground_truth_kind(trial, gt_source))
     write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
-                       notes=notes, displacement=displacement)
-    outputs = [trial.report_path, trial.eval_dir / "per_joint.csv"]
+                       notes=notes, displacement=displacement, by_method=by_method)
+    outputs = [trial.report_path, trial.eval_dir / "per_joint.csv"] + ([trial.eval_dir / "methods.csv"] if by_method else [])
     if rrd:
         _write_recording(trial, gt, err)
         outputs.append(trial.rrd_path)
@@ -175,4 +204,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("no trial has joint angles to evaluate", source=str(path))
     table = write_motion_table(results, session.path / "eval" / "table_iii.csv")
     print(f"Table III (mean error per motion type and joint): {table}")
+    reports = [(str(session.trial(tid).meta.get("motion", "")), session.trial(tid).eval_dir / "methods.csv")
+               for tid in session.trial_ids() if (session.trial(tid).eval_dir / "methods.csv").is_file()]
+    if reports:
+        table = methods_motion_table_from_reports(reports, session.path / "eval" / "table_iii_methods.csv")
+        print(f"Table III per estimator and ground truth: {table}")
     return 0

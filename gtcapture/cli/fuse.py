@@ -2,11 +2,14 @@
 
 Reads TRIAL/wearable/imu.npz (GarmentSamples on the trial clock, written by `gtcapture ingest`),
 runs the orientation filter over all IMUs, finds the initial T-pose, calibrates the mountings
-and applies Eq. (2).  Writes
+and estimates the joint angles with each chosen `--method` (fusion/estimators.py; "paper" =
+Eq. (2), the default).  Writes
 - TRIAL/wearable/orientations.npz: t_s (N,) s on the trial clock; q_earth_imu (N, I, 4) x,y,z,w,
   earth = ENU (NaN where the samples were not valid); q_seg_imu (I, 4) x,y,z,w, the T-pose
-  calibration; tpose_window_s (2,); facing_heading_rad (); filter, beta, imu_choice (strings/0-d).
-- TRIAL/wearable/joint_angles.csv: column t_s, then for each of the 12 joints (named by the
+  calibration; tpose_window_s (2,); facing_heading_rad (); filter, beta, imu_choice (strings/0-d);
+  methods (M,) the estimators run; model (string, the learned model's path, "" if none).
+- per method, TRIAL/wearable/joint_angles.csv (paper) or joint_angles_<method>.csv
+  (gtcapture.stage_files.joint_angles_path): column t_s, then for each of the 12 joints (named by the
   child segment, PAPER_JOINTS order) <joint>_qx, _qy, _qz, _qw (q_parent_child) and
   <joint>_z_deg, _x_deg, _y_deg (intrinsic Z-X-Y Euler angles, degrees); empty cells where NaN.
 """
@@ -19,15 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
+from fusion.estimators import METHODS, estimate_joint_angles
 from fusion.filters import DEFAULT_BETA, FILTERS, estimate_orientations
-from fusion.garment import load_garment
-from fusion.kinematics import joint_angles
+from fusion.garment import Garment, load_garment
+from fusion.learned import load_model
 from fusion.samples import GarmentSamples
-from fusion.tpose import calibrate_segments, detect_tpose_window
+from fusion.tpose import TposeCalibration, calibrate_segments, detect_tpose_window
 from gtcapture import atomic
 from gtcapture.errors import InputError
 from gtcapture.layout import Trial
-from gtcapture.stage_files import write_joint_angles_csv
+from gtcapture.stage_files import joint_angles_path, write_joint_angles_csv
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,7 +47,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--facing", default="estimate",
                    help='T-pose facing: "north" (the paper\'s assumption, the filter\'s north), '
                         '"estimate" (from the nominal mountings; default), or a heading in degrees')
+    add_method_arguments(p)
     p.set_defaults(func=run_fuse)
+
+
+def add_method_arguments(p: argparse.ArgumentParser) -> None:
+    """--method and --model, shared with the commands that run the estimators."""
+    p.add_argument("--method", choices=METHODS, nargs="+", default=["paper"],
+                   help="joint-angle estimator(s), each written to its own joint_angles file (default: paper, "
+                        "Xiao & Zarar's T-pose calibration and Eq. 2; docs/fusion.md)")
+    p.add_argument("--model", type=Path, default=None,
+                   help="model file of --method learned (from `gtcapture train`)")
 
 
 def _facing(text: str) -> str | float:
@@ -55,42 +69,65 @@ def _facing(text: str) -> str | float:
         raise InputError(f'--facing must be "north", "estimate" or degrees, got {text!r}') from None
 
 
-def run_fuse(args: argparse.Namespace) -> int:
-    trial = Trial.open(args.trial)
-    garment = load_garment()
-    samples = GarmentSamples.load(trial.imu_path)
+def orientations_and_calibration(samples: GarmentSamples, garment: Garment, *, source: str,
+                                 filter: str = "madgwick", beta: float = DEFAULT_BETA, zeta: float = 0.0,
+                                 imu_only: bool = False, facing: str = "estimate"
+                                 ) -> tuple[np.ndarray, TposeCalibration, float]:
+    """The steps every estimator shares: check the samples, filter all IMUs, find the T-pose and
+    calibrate the mountings.  Returns q_earth_imu (N, I, 4), the calibration and the rate (Hz)."""
     if samples.n_imus != len(garment.imus):
-        raise InputError(f"{samples.n_imus} IMUs in the samples, the garment has {len(garment.imus)}",
-                         source=str(trial.imu_path))
+        raise InputError(f"{samples.n_imus} IMUs in the samples, the garment has {len(garment.imus)}", source=source)
     if len(samples.t_s) < 2:
-        raise InputError("fewer than 2 samples", source=str(trial.imu_path))
+        raise InputError("fewer than 2 samples", source=source)
     dt = np.diff(samples.t_s)
     if not np.allclose(dt, dt.mean(), rtol=1e-3, atol=1e-6):
         raise InputError(f"samples are not on a uniform grid (steps {dt.min():.6f}–{dt.max():.6f} s); "
-                         f"run `gtcapture ingest` first", source=str(trial.imu_path))
+                         f"run `gtcapture ingest` first", source=source)
     rate_hz = 1.0 / dt.mean()
-    q = estimate_orientations(samples.acc_mps2, samples.gyr_radps, None if args.imu_only else samples.mag_uT,
-                              rate_hz, filter=args.filter, beta=args.beta, zeta=args.zeta, valid=samples.valid)
+    q = estimate_orientations(samples.acc_mps2, samples.gyr_radps, None if imu_only else samples.mag_uT,
+                              rate_hz, filter=filter, beta=beta, zeta=zeta, valid=samples.valid)
     window = detect_tpose_window(samples.t_s, samples.gyr_radps, samples.acc_mps2, valid=samples.valid,
-                                 source=str(trial.imu_path))
-    facing = _facing(args.facing)
-    calib = calibrate_segments(q, window, facing=facing, garment=garment)
-    heading = calib.facing_heading_rad
+                                 source=source)
+    return q, calibrate_segments(q, window, facing=_facing(facing), garment=garment), rate_hz
+
+
+def run_fuse(args: argparse.Namespace) -> int:
+    trial = Trial.open(args.trial)
+    garment = load_garment()
+    methods = list(dict.fromkeys(args.method))
+    model = None
+    if "learned" in methods:
+        if args.model is None:
+            raise InputError("--method learned needs --model MODEL (from `gtcapture train`)")
+        model = load_model(args.model)
+    elif args.model is not None:
+        raise InputError("--model is only used by --method learned")
+    samples = GarmentSamples.load(trial.imu_path)
+    q, calib, rate_hz = orientations_and_calibration(
+        samples, garment, source=str(trial.imu_path), filter=args.filter, beta=args.beta, zeta=args.zeta,
+        imu_only=args.imu_only, facing=args.facing)
+    window, heading = calib.window, calib.facing_heading_rad
     uncalibrated = np.flatnonzero(~np.isfinite(calib.q_seg_imu).all(axis=1))
     if uncalibrated.size:
         print(f"warning: IMUs {uncalibrated.tolist()} have no valid sample in the T-pose window; they stay "
               f"uncalibrated and the joints they carry are NaN", file=sys.stderr)
-    q_pc = joint_angles(q, calib.q_seg_imu, garment, imu_choice=args.imu_choice)
-
     atomic.write_npz(trial.orientations_path, t_s=samples.t_s, q_earth_imu=q, q_seg_imu=calib.q_seg_imu,
                      tpose_window_s=np.array([window.t_start_s, window.t_stop_s]),
                      facing_heading_rad=np.array(heading), filter=np.array(args.filter),
-                     beta=np.array(args.beta), imu_choice=np.array(args.imu_choice))
-    write_joint_angles_csv(trial.joint_angles_path, samples.t_s, q_pc)
-    trial.record_outputs("fuse", [trial.orientations_path, trial.joint_angles_path],
-                         filter=args.filter, beta=args.beta, zeta=args.zeta, imu_only=args.imu_only,
-                         imu_choice=args.imu_choice, facing=args.facing)
+                     beta=np.array(args.beta), imu_choice=np.array(args.imu_choice), methods=np.array(methods),
+                     model=np.array(str(args.model or "")))
+    settings = dict(filter=args.filter, beta=args.beta, zeta=args.zeta, imu_only=args.imu_only,
+                    imu_choice=args.imu_choice, facing=args.facing)
+    trial.record_outputs("fuse", [trial.orientations_path], **settings, methods=methods)
+    outputs = [trial.orientations_path]
+    for method in methods:
+        q_pc = estimate_joint_angles(method, samples.t_s, samples.gyr_radps, q, calib.q_seg_imu, garment,
+                                     imu_choice=args.imu_choice, model=model)
+        outputs.append(write_joint_angles_csv(joint_angles_path(trial.wearable_dir, method), samples.t_s, q_pc))
+        about_model = {"model": str(args.model), "model_trained_on": model.trained_on.get("summary", "")} \
+            if method == "learned" else {}
+        trial.record_outputs("fuse", [outputs[-1]], **settings, method=method, **about_model)
     print(f"{args.filter}: {len(samples.t_s)} samples × {samples.n_imus} IMUs at {rate_hz:.1f} Hz; T-pose "
-          f"{window.t_start_s:.2f}–{window.t_stop_s:.2f} s, facing {np.degrees(heading):+.1f}° → "
-          f"{trial.orientations_path}, {trial.joint_angles_path}", file=sys.stderr)
+          f"{window.t_start_s:.2f}–{window.t_stop_s:.2f} s, facing {np.degrees(heading):+.1f}°; "
+          f"methods {', '.join(methods)} → {', '.join(map(str, outputs))}", file=sys.stderr)
     return 0

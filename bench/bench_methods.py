@@ -1,0 +1,127 @@
+"""Joint-angle estimators side by side on held-out simulated sessions (IMU only).
+
+Trains the learned correction on training sessions (their own subjects and seeds, all five
+motion types), then runs every `gtcapture fuse --method` on held-out sessions — other seeds,
+hence other subjects, all five motion types, and BVH-driven trials from real mocap clips
+(../shared/data/bvh, never used in training) — and compares each with the simulator's truth.
+Sessions are made with `gtcapture simulate --no-depth` and `gtcapture ingest` into WORKDIR
+unless already there.  Prints JSON: per method, the mean Euler-norm error per joint and per
+group (upper limbs = both shoulders and forearms; torso+head; legs), the change against the
+paper's baseline, and the runtime per trial (the shared filter + T-pose steps plus the method)
+with its ratio to the baseline's, all measured in the same run.
+
+    .venv/bin/python bench/bench_methods.py WORKDIR [--seconds 12] [--train-seeds 101 102] [--test-seeds 201]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from eval.evaluate import compare
+from eval.report import JOINT_LABELS
+from fusion.estimators import METHODS, estimate_joint_angles
+from fusion.garment import load_garment
+from fusion.learned import load_model
+from fusion.samples import GarmentSamples
+from gtcapture import layout
+from gtcapture.cli.evaluate import simulated_ground_truth
+from gtcapture.cli.fuse import orientations_and_calibration
+
+MOTIONS = ("upper-arms", "lower-arms", "arm-swing", "boxing", "walking")
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "bvh"
+BVH_CLIPS = ("cmu/131_01.bvh", "bandai_namco/dataset-1_punch_normal_001.bvh")
+GROUPS = {"upper_limbs": [2, 3, 4, 5], "torso_head": [0, 1], "legs": [6, 7, 8, 9, 10, 11]}
+
+
+def make_session(path: Path, motion: str, seed: int, seconds: float) -> Path:
+    """`gtcapture simulate --no-depth` + `gtcapture ingest` unless `path` is complete."""
+    if (path / "ingested").is_file():
+        return path
+    if path.exists():
+        raise SystemExit(f"{path} exists but is incomplete: remove it")
+    run = [sys.executable, "-m", "gtcapture"]
+    subprocess.run([*run, "simulate", str(path), "--no-depth", "--motion", motion, "--seed", str(seed),
+                    "--seconds", str(seconds), "--quiet"], check=True, stdout=subprocess.DEVNULL)
+    for trial in sorted((path / "trials").iterdir()):
+        subprocess.run([*run, "ingest", str(trial)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    (path / "ingested").touch()
+    return path
+
+
+def evaluate_methods(trial: layout.Trial, garment, model) -> dict:
+    """Per method: mean Euler-norm error per joint (deg) against the truth, runtime (s)."""
+    samples = GarmentSamples.load(trial.imu_path)
+    t0 = time.perf_counter()
+    q, calib, _ = orientations_and_calibration(samples, garment, source=str(trial.imu_path))
+    shared_s = time.perf_counter() - t0
+    gt = simulated_ground_truth(trial)
+    out = {}
+    for method in METHODS:
+        t0 = time.perf_counter()
+        q_pc = estimate_joint_angles(method, samples.t_s, samples.gyr_radps, q, calib.q_seg_imu, garment, model=model)
+        runtime_s = shared_s + time.perf_counter() - t0
+        err = compare(gt, samples.t_s, q_pc)
+        out[method] = {"joint_mean_deg": np.nanmean(err.euler_norm_deg, axis=0), "runtime_s": runtime_s}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("workdir", type=Path)
+    ap.add_argument("--seconds", type=float, default=12.0)
+    ap.add_argument("--train-seeds", type=int, nargs="+", default=[101, 102])
+    ap.add_argument("--test-seeds", type=int, nargs="+", default=[201])
+    args = ap.parse_args()
+    if set(args.train_seeds) & set(args.test_seeds):
+        raise SystemExit("training and test seeds must be disjoint")
+    train = [make_session(args.workdir / "train" / f"{m}-{s}", m, s, args.seconds)
+             for s in args.train_seeds for m in MOTIONS]
+    test = [(m, make_session(args.workdir / "test" / f"{m}-{s}", m, s, args.seconds))
+            for s in args.test_seeds for m in MOTIONS]
+    clips = [c for c in BVH_CLIPS if (DATA / c).is_file()]
+    test += [(f"bvh:{Path(c).stem}", make_session(args.workdir / "test" / f"bvh-{Path(c).stem}-{s + 1}",
+                                                   str(DATA / c), s + 1, args.seconds))
+             for s in args.test_seeds for c in clips]
+    model_path = args.workdir / "correction.npz"
+    subprocess.run([sys.executable, "-m", "gtcapture", "train", *map(str, train), "--out", str(model_path)],
+                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    model, garment = load_model(model_path), load_garment()
+    per_trial = {}
+    for label, path in test:
+        session = layout.Session.open(path)
+        for tid in session.trial_ids():
+            per_trial[f"{path.name}/{tid}"] = (label, evaluate_methods(session.trial(tid), garment, model))
+    result = {"load_avg_1min": os.getloadavg()[0], "train_sessions": [p.name for p in train],
+              "test_trials": {k: v[0] for k, v in per_trial.items()}, "model_bytes": model_path.stat().st_size,
+              "methods": {}}
+    base = np.mean([r["paper"]["joint_mean_deg"] for _, r in per_trial.values()], axis=0)
+    base_s = np.mean([r["paper"]["runtime_s"] for _, r in per_trial.values()])
+    for method in METHODS:
+        joint = np.mean([r[method]["joint_mean_deg"] for _, r in per_trial.values()], axis=0)
+        runtime_s = np.mean([r[method]["runtime_s"] for _, r in per_trial.values()])
+        groups = {g: float(np.mean(joint[i])) for g, i in GROUPS.items()}
+        result["methods"][method] = {
+            "per_joint_deg": dict(zip(JOINT_LABELS, np.round(joint, 2).tolist())),
+            "group_deg": {g: round(v, 2) for g, v in groups.items()},
+            "change_vs_paper": {g: round(v / float(np.mean(base[i])) - 1.0, 3) for (g, i), v in
+                                zip(GROUPS.items(), groups.values())},
+            "upper_limbs_by_test_set": {
+                label: round(float(np.mean([r[method]["joint_mean_deg"][GROUPS["upper_limbs"]]
+                                            for lab, r in per_trial.values() if lab == label])), 2)
+                for label in dict.fromkeys(lab for lab, _ in per_trial.values())},
+            "runtime_per_trial_s": round(float(runtime_s), 3),
+            "runtime_ratio_to_paper": round(float(runtime_s / base_s), 3),
+        }
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
