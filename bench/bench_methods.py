@@ -87,9 +87,9 @@ def main() -> None:
     test = [(m, make_session(args.workdir / "test" / f"{m}-{s}", m, s, args.seconds))
             for s in args.test_seeds for m in MOTIONS]
     clips = [c for c in BVH_CLIPS if (DATA / c).is_file()]
-    test += [(f"bvh:{Path(c).stem}", make_session(args.workdir / "test" / f"bvh-{Path(c).stem}-{s + 1}",
-                                                   str(DATA / c), s + 1, args.seconds))
-             for s in args.test_seeds for c in clips]
+    test += [(f"bvh:{Path(c).stem}", make_session(args.workdir / "test" / f"bvh-{Path(c).stem}-{s + 1 + k}",
+                                                   str(DATA / c), s + 1 + k, args.seconds))
+             for s in args.test_seeds for k, c in enumerate(clips)]
     model_path = args.workdir / "correction.npz"
     subprocess.run([sys.executable, "-m", "gtcapture", "train", *map(str, train), "--out", str(model_path)],
                    check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -4,9 +4,11 @@ the filtered sensor orientations, the T-pose mountings and the gyroscopes (docs/
 - "paper": Xiao & Zarar's baseline — one IMU per segment, T-pose mounting, Eq. (2)
   (fusion/kinematics.py);
 - "constraints": the paper's, with the sensors on both sides of the elbows and knees re-aligned
-  online from the hinge axis identified in their gyroscopes (fusion/hinge.py);
+  online from the hinge axis identified in their gyroscopes, and the joints' anatomical limits
+  (no axial twist at the elbow, the knee a hinge) imposed by turning both segments (fusion/hinge.py);
 - "redundancy": all IMUs of each segment, drifted ones down-weighted (fusion/redundancy.py);
-- "learned": the redundancy estimate corrected by a trained ridge model (fusion/learned.py).
+- "learned": all IMUs (redundancy) with the joint limits of the elbows and knees
+  (`correction_inputs`), corrected by a trained ridge model (fusion/learned.py).
 None reads the simulator's truth or its displacement parameters.
 """
 
@@ -16,7 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusion.garment import Garment
-from fusion.hinge import HINGES, axis_correction, track_hinge_axes
+from fusion.hinge import HINGES, axis_correction, constrain_joints, track_hinge_axes
 from fusion.kinematics import joint_angles, joint_rotations, segment_imus, segment_orientations
 from fusion.learned import CorrectionModel, joint_features
 from fusion.redundancy import redundant_segment_orientations
@@ -55,6 +57,17 @@ def _constrained_segments(q_earth_imu: np.ndarray, q_seg_imu_t: np.ndarray, garm
     return quat_multiply_xyzw(q_earth_imu[:, ids], quat_conjugate_xyzw(q_seg_imu_t[:, ids]))
 
 
+def correction_inputs(t_s: np.ndarray, q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment: Garment
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """What the learned correction starts from: the paper's segment orientations q_earth_seg
+    (N, 13, 4) and the base joint rotations (N, 12, 4) it corrects — all IMUs of each segment
+    (redundancy) with the joint limits (fusion.hinge.constrain_joints)."""
+    rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
+    q_seg_red = redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0]
+    return (segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first"),
+            joint_rotations(constrain_joints(q_seg_red, SEGMENTS)))
+
+
 def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q_earth_imu: np.ndarray,
                           q_seg_imu: np.ndarray, garment: Garment, *, imu_choice: str = "first",
                           model: CorrectionModel | None = None) -> np.ndarray:
@@ -72,13 +85,12 @@ def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q
     if method == "paper":
         return joint_angles(q_earth_imu, q_seg_imu, garment, imu_choice=imu_choice)
     if method == "constraints":
-        return joint_rotations(_constrained_segments(q_earth_imu, hinge_mountings(t_s, gyr_radps, q_seg_imu, garment),
-                                                     garment))
-    rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
-    q_red = joint_rotations(redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0])
+        q_seg = _constrained_segments(q_earth_imu, hinge_mountings(t_s, gyr_radps, q_seg_imu, garment), garment)
+        return joint_rotations(constrain_joints(q_seg, SEGMENTS))
     if method == "redundancy":
-        return q_red
+        rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
+        return joint_rotations(redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0])
     if model is None:
         raise InputError('method "learned" needs a model (train one with `gtcapture train`)')
-    q_seg_paper = segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first")
-    return model.apply(q_red, joint_features(t_s, q_seg_paper, q_red))
+    q_seg_paper, q_base = correction_inputs(t_s, q_earth_imu, q_seg_imu, garment)
+    return model.apply(q_base, joint_features(t_s, q_seg_paper, q_base))

@@ -42,6 +42,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from gtcapture.errors import InputError
+from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
 
 # (parent segment, child segment, axis in both segments' frames at the T-pose) — the body
 # model's (gtcapture.body) T-pose axes: x = subject's left, y = up, z = forward.
@@ -194,3 +195,65 @@ def axis_correction(R_seg_imu: np.ndarray, j_imu: np.ndarray, j_seg: np.ndarray,
     angle = np.where(angle <= np.radians(max_deg), angle, 0.0)
     rotvec = np.where(n > 1e-12, cross / np.where(n > 1e-12, n, 1.0), 0.0) * angle[:, None]
     return Rotation.from_rotvec(rotvec).as_matrix()
+
+
+# Anatomical limits used by `constrain_joints`: the elbow carries no axial twist (forearm
+# pronation is the wrist's in the body model), the knee turns about its hinge axis only.
+# (parent, child, axis in the child segment's frame, which part of the joint rotation is kept)
+JOINT_LIMITS = (
+    ("LShoulder", "LForearm", (1.0, 0.0, 0.0), "swing"),
+    ("RShoulder", "RForearm", (1.0, 0.0, 0.0), "swing"),
+    ("LThigh", "LShin", (1.0, 0.0, 0.0), "twist"),
+    ("RThigh", "RShin", (1.0, 0.0, 0.0), "twist"),
+)
+
+
+def swing_twist_xyzw(q_xyzw: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Swing–twist decomposition q = swing ⊗ twist about the unit `axis` (of q's own frame).
+
+    q_xyzw (…, 4) x,y,z,w.  twist: the rotation about axis nearest q (the projection of q's vector
+    part on the axis, renormalised; identity for a pure swing of 180°); swing = q ⊗ twist⁻¹, a
+    rotation about an axis perpendicular to `axis`.  Returns (swing, twist), each (…, 4).
+    """
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    twist = np.concatenate([(q[..., :3] @ a)[..., None] * a, q[..., 3:]], axis=-1)
+    norm = np.linalg.norm(twist, axis=-1, keepdims=True)
+    twist = np.where(norm > 1e-12, twist / np.where(norm > 1e-12, norm, 1.0), [0.0, 0.0, 0.0, 1.0])
+    return quat_multiply_xyzw(q, quat_conjugate_xyzw(twist)), twist
+
+
+def constrain_joint(q_earth_parent: np.ndarray, q_earth_child: np.ndarray, axis: np.ndarray, keep: str
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Make a joint obey its anatomical limit by turning both segments half way each.
+
+    q_earth_parent, q_earth_child (N, 4) x,y,z,w; axis (3,) in the child frame; keep "twist"
+    (a hinge: only the rotation about axis is allowed) or "swing" (no rotation about axis).
+    With the joint E = R_pᵀ R_c = A Δ, A the allowed part, the segments become
+    R_c' = R_c Δ^(−1/2) and R_p' = R_p A Δ^(1/2) A⁻¹, so R_p'ᵀ R_c' = A: the disallowed part Δ —
+    what the two sensors' mountings disagree by — is split evenly between the segments.
+    NaN rows stay NaN.  Returns (q_earth_parent', q_earth_child').
+    """
+    if keep not in ("twist", "swing"):
+        raise InputError(f'keep must be "twist" or "swing", got {keep!r}')
+    E = quat_multiply_xyzw(quat_conjugate_xyzw(q_earth_parent), q_earth_child)
+    swing, twist = swing_twist_xyzw(E, axis)
+    allowed = twist if keep == "twist" else swing
+    delta = quat_multiply_xyzw(quat_conjugate_xyzw(allowed), E)
+    ok = np.all(np.isfinite(delta), axis=-1)
+    half = np.full(delta.shape, np.nan)
+    half[ok] = Rotation.from_quat(delta[ok]).__pow__(0.5).as_quat()
+    child = quat_multiply_xyzw(q_earth_child, quat_conjugate_xyzw(half))
+    parent = quat_multiply_xyzw(q_earth_parent,
+                                quat_multiply_xyzw(allowed, quat_multiply_xyzw(half, quat_conjugate_xyzw(allowed))))
+    return parent, child
+
+
+def constrain_joints(q_earth_seg: np.ndarray, segments: tuple[str, ...]) -> np.ndarray:
+    """`constrain_joint` for every JOINT_LIMITS joint, on segment orientations (N, S, 4) x,y,z,w
+    in the order of `segments`.  Returns a constrained copy."""
+    out = np.array(q_earth_seg, dtype=np.float64)
+    for parent, child, axis, keep in JOINT_LIMITS:
+        p, c = segments.index(parent), segments.index(child)
+        out[:, p], out[:, c] = constrain_joint(out[:, p], out[:, c], np.array(axis), keep)
+    return out

@@ -1,9 +1,10 @@
 """A learned correction of the joint angles: per joint, a ridge regression (numpy) from features
 of the IMU-only estimates to the residual rotation the truth says they miss.
 
-Base estimate: the redundancy method's joint rotations q_red (fusion/redundancy.py).  For joint j
+Base estimate q_base: all IMUs of each segment (fusion/redundancy.py) with the elbows' and knees'
+joint limits (fusion/hinge.py), `fusion.estimators.correction_inputs`.  For joint j
 at each sample the features are (JOINT_FEATURES, 31 with the constant):
-- the rotation vectors of the paper's estimate q_paper and of q_red (rad, 3 + 3);
+- the rotation vectors of the paper's estimate q_paper and of q_base (rad, 3 + 3);
 - the joint's rotation rate ω (rad/s, child frame, central difference of q_paper over ±RATE_DT_S),
   squashed as v = tanh(ω / RATE_SCALE_RADPS) (3);
 - fabric play: a sleeve trails its limb until the limb has turned by the play, then is dragged
@@ -14,8 +15,8 @@ at each sample the features are (JOINT_FEATURES, 31 with the constant):
   anything read from the simulator;
 - the products r_paper ⊗ v (9): the error's direction depends on the pose;
 - a constant.
-The target is the residual r = log(q_redᵀ q_true) (rad, child frame); the corrected joint is
-q_red ⊗ exp(r̂).  Features are standardised with the training mean and scale; ridge penalty
+The target is the residual r = log(q_baseᵀ q_true) (rad, child frame); the corrected joint is
+q_base ⊗ exp(r̂).  Features are standardised with the training mean and scale; ridge penalty
 alpha · n_samples.  With groups (one per simulated subject), alpha is chosen per joint from
 ALPHAS by leave-one-group-out cross-validation, and a joint whose best held-out error is not below
 the uncorrected one gets no correction at all (coefficients zero): a trial's own constant
@@ -56,7 +57,7 @@ PLAY_WIDTHS_DEG = (10.0, 30.0)
 DEFAULT_ALPHA = 1e-3
 ALPHAS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
 JOINT_FEATURES = (
-    [f"paper_r{a}" for a in "xyz"] + [f"red_r{a}" for a in "xyz"] + [f"v{a}" for a in "xyz"]
+    [f"paper_r{a}" for a in "xyz"] + [f"base_r{a}" for a in "xyz"] + [f"v{a}" for a in "xyz"]
     + [f"{side}_play{int(w)}_{a}" for side in ("parent", "child") for w in PLAY_WIDTHS_DEG for a in "xyz"]
     + [f"paper_r{a}*v{b}" for a in "xyz" for b in "xyz"] + ["one"]
 )
@@ -97,18 +98,18 @@ def backlash_states(increments_rad: np.ndarray, widths_rad: np.ndarray) -> np.nd
     return out
 
 
-def joint_features(t_s: np.ndarray, q_earth_seg_paper_xyzw: np.ndarray, q_red_xyzw: np.ndarray) -> np.ndarray:
+def joint_features(t_s: np.ndarray, q_earth_seg_paper_xyzw: np.ndarray, q_base_xyzw: np.ndarray) -> np.ndarray:
     """Features (N, 12, F) (F = len(JOINT_FEATURES)) of every joint and sample.
 
     t_s (N,) s uniform; q_earth_seg_paper_xyzw (N, 13, 4) x,y,z,w the paper's segment
-    orientations (SEGMENTS order); q_red_xyzw (N, 12, 4) the redundancy method's joint rotations.
+    orientations (SEGMENTS order); q_base_xyzw (N, 12, 4) the base joint rotations (module docstring).
     NaN where an estimate is NaN.
     """
     t_s = np.asarray(t_s, dtype=np.float64)
     n = len(t_s)
-    if np.shape(q_earth_seg_paper_xyzw) != (n, len(SEGMENTS), 4) or np.shape(q_red_xyzw) != (n, len(PAPER_JOINTS), 4):
+    if np.shape(q_earth_seg_paper_xyzw) != (n, len(SEGMENTS), 4) or np.shape(q_base_xyzw) != (n, len(PAPER_JOINTS), 4):
         raise InputError(f"expected segment orientations (N={n}, {len(SEGMENTS)}, 4) and joint rotations "
-                         f"({n}, {len(PAPER_JOINTS)}, 4), got {np.shape(q_earth_seg_paper_xyzw)} and {np.shape(q_red_xyzw)}")
+                         f"({n}, {len(PAPER_JOINTS)}, 4), got {np.shape(q_earth_seg_paper_xyzw)} and {np.shape(q_base_xyzw)}")
     if n < 2:
         raise InputError("joint features need ≥ 2 samples")
     rate_hz = (n - 1) / (t_s[-1] - t_s[0])
@@ -120,7 +121,7 @@ def joint_features(t_s: np.ndarray, q_earth_seg_paper_xyzw: np.ndarray, q_red_xy
     play = np.moveaxis(play, -1, -2).reshape(n, len(SEGMENTS), -1)  # (N, 13, W·3), width-major
     r_paper = _rotvec(q)
     products = (r_paper[..., :, None] * v[..., None, :]).reshape(n, len(PAPER_JOINTS), 9)
-    return np.concatenate([r_paper, _rotvec(q_red_xyzw), v, play[:, _PARENT], play[:, _CHILD], products,
+    return np.concatenate([r_paper, _rotvec(q_base_xyzw), v, play[:, _PARENT], play[:, _CHILD], products,
                            np.ones((n, len(PAPER_JOINTS), 1))], axis=-1)
 
 
@@ -147,13 +148,13 @@ class CorrectionModel:
         z = (features - self.mean) / self.scale
         return np.einsum("njf,jfk->njk", z, self.coef)
 
-    def apply(self, q_red_xyzw: np.ndarray, features: np.ndarray) -> np.ndarray:
-        """Corrected joint rotations (N, 12, 4) x,y,z,w: q_red ⊗ exp(predicted residual)."""
+    def apply(self, q_base_xyzw: np.ndarray, features: np.ndarray) -> np.ndarray:
+        """Corrected joint rotations (N, 12, 4) x,y,z,w: q_base ⊗ exp(predicted residual)."""
         pred = self.predict_rotvec(features)
         ok = np.all(np.isfinite(pred), axis=-1)
         corr = np.full(pred.shape[:-1] + (4,), np.nan)
         corr[ok] = Rotation.from_rotvec(pred[ok]).as_quat()
-        return quat_multiply_xyzw(q_red_xyzw, corr)
+        return quat_multiply_xyzw(q_base_xyzw, corr)
 
 
 def _ridge(z: np.ndarray, y: np.ndarray, alpha: float) -> np.ndarray:

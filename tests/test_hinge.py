@@ -7,7 +7,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 from synthetic import smooth_rotations
 
-from fusion.hinge import axis_correction, identify_hinge_axes, rigid_residual_radps, track_hinge_axes
+from fusion.hinge import (
+    axis_correction,
+    constrain_joint,
+    identify_hinge_axes,
+    rigid_residual_radps,
+    swing_twist_xyzw,
+    track_hinge_axes,
+)
 from gtcapture.errors import InputError
 
 RATE_HZ = 100.0
@@ -93,3 +100,34 @@ def test_bad_input_is_named():
         identify_hinge_axes(np.zeros((10, 2)), np.zeros((10, 2)))
     with pytest.raises(InputError, match="≥ 4 valid"):
         identify_hinge_axes(np.full((10, 3), np.nan), np.zeros((10, 3)))
+
+
+def test_swing_twist_decomposition(rng):
+    q = Rotation.random(50, random_state=4).as_quat()
+    axis = np.array([1.0, 0.0, 0.0])
+    swing, twist = swing_twist_xyzw(q, axis)
+    assert np.allclose(np.abs((Rotation.from_quat(swing) * Rotation.from_quat(twist)).as_quat()),
+                       np.abs(q))
+    assert np.allclose(np.cross(Rotation.from_quat(twist).as_rotvec(), axis), 0.0, atol=1e-12)
+    assert np.allclose(Rotation.from_quat(swing).as_rotvec() @ axis, 0.0, atol=1e-12)
+
+
+def test_joint_limits_split_the_disallowed_part_between_the_segments(rng):
+    parent = Rotation.random(20, random_state=5)
+    flex = Rotation.from_rotvec(rng.uniform(-1.5, 1.5, (20, 1)) * [0.0, 1.0, 0.0])  # allowed at the elbow
+    bad_twist = Rotation.from_rotvec(np.full((20, 1), np.radians(24.0)) * [1.0, 0.0, 0.0])
+    child = parent * flex * bad_twist  # the sensors disagree by a 24° twist about the forearm bone
+    p2, c2 = constrain_joint(parent.as_quat(), child.as_quat(), np.array([1.0, 0, 0]), "swing")
+    joint = Rotation.from_quat(p2).inv() * Rotation.from_quat(c2)
+    assert np.allclose(np.degrees((joint.inv() * flex).magnitude()), 0.0, atol=1e-6)
+    assert np.allclose(np.degrees((parent.inv() * Rotation.from_quat(p2)).magnitude()), 12.0)
+    assert np.allclose(np.degrees((child.inv() * Rotation.from_quat(c2)).magnitude()), 12.0)
+    # an allowed joint is left alone; a knee keeps only its hinge rotation
+    p3, c3 = constrain_joint(parent.as_quat(), (parent * flex).as_quat(), np.array([1.0, 0, 0]), "swing")
+    assert np.allclose(np.abs(np.sum(c3 * (parent * flex).as_quat(), axis=1)), 1.0)
+    knee = Rotation.from_rotvec(rng.uniform(0, 1.2, (20, 1)) * [1.0, 0, 0])
+    p4, c4 = constrain_joint(parent.as_quat(), (parent * knee * flex).as_quat(), np.array([1.0, 0, 0]), "twist")
+    joint = Rotation.from_quat(p4).inv() * Rotation.from_quat(c4)
+    assert np.allclose(np.cross(joint.as_rotvec(), [1.0, 0, 0]), 0.0, atol=1e-9)
+    with pytest.raises(InputError, match="keep"):
+        constrain_joint(parent.as_quat(), child.as_quat(), np.array([1.0, 0, 0]), "hinge")

@@ -2,8 +2,8 @@
 on simulated sessions.
 
 For every trial with wearable/imu.npz (run `gtcapture ingest` first): the shared steps of
-`gtcapture fuse` (filter, T-pose, mountings, default settings), the paper's and the redundancy
-method's joint angles, their features; the labels are the simulator's true joint angles
+`gtcapture fuse` (filter, T-pose, mountings, default settings), the correction's inputs
+(fusion.estimators.correction_inputs) and their features; the labels are the simulator's true joint angles
 (truth/<trial>/motion.bvh), shifted by the lag `evaluate` measures and slerped onto the samples.  The ridge penalty is chosen per joint
 by leave-one-subject-out cross-validation (subject = session seed), and joints the correction
 does not improve on unseen subjects are left uncorrected.
@@ -21,9 +21,8 @@ import numpy as np
 
 from eval.alignment import resample_rotations
 from eval.evaluate import compare
-from fusion.estimators import estimate_joint_angles
+from fusion.estimators import correction_inputs
 from fusion.garment import Garment, load_garment
-from fusion.kinematics import segment_orientations
 from fusion.learned import DEFAULT_ALPHA, fit_correction, joint_features, residual_rotvec, save_model
 from fusion.samples import GarmentSamples
 from gtcapture import layout
@@ -52,20 +51,18 @@ def trial_training_data(trial: layout.Trial, garment: Garment) -> tuple[np.ndarr
     TRAIN_RATE_HZ, and a description of the trial (session, trial, motion, subject, seed)."""
     samples = GarmentSamples.load(trial.imu_path)
     q, calib, rate_hz = orientations_and_calibration(samples, garment, source=str(trial.imu_path))
-    args = (samples.t_s, samples.gyr_radps, q, calib.q_seg_imu, garment)
-    q_seg_paper = segment_orientations(q, calib.q_seg_imu, garment, imu_choice="first")
-    q_red = estimate_joint_angles("redundancy", *args)
+    q_seg_paper, q_base = correction_inputs(samples.t_s, q, calib.q_seg_imu, garment)
     gt = simulated_ground_truth(trial)
-    lag_s = compare(gt, samples.t_s, q_red).lag_s
+    lag_s = compare(gt, samples.t_s, q_base).lag_s
     q_true = resample_rotations(gt.t_s + lag_s, gt.q_joints, samples.t_s)
     pick = slice(0, None, max(1, int(round(rate_hz / TRAIN_RATE_HZ))))
-    features = joint_features(samples.t_s, q_seg_paper, q_red)[pick]
+    features = joint_features(samples.t_s, q_seg_paper, q_base)[pick]
     simulated = trial.session.meta.get("simulated", {})
     info = {"session": trial.session.path.name, "trial": trial.trial_id, "motion": str(trial.meta.get("motion", "")),
             "subject": simulated.get("subject", {}).get("name", trial.meta.get("subject", "")),
             "subject_height_m": simulated.get("subject", {}).get("height_m"), "seed": simulated.get("seed"),
             "samples": int(len(features))}
-    return features, residual_rotvec(q_red[pick], q_true[pick]), info
+    return features, residual_rotvec(q_base[pick], q_true[pick]), info
 
 
 def _subject_key(info: dict) -> str:
