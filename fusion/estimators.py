@@ -4,11 +4,11 @@ the filtered sensor orientations, the T-pose mountings and the gyroscopes (docs/
 - "paper": Xiao & Zarar's baseline — one IMU per segment, T-pose mounting, Eq. (2)
   (fusion/kinematics.py);
 - "constraints": the paper's, with the sensors on both sides of the elbows and knees re-aligned
-  online from the hinge axis identified in their gyroscopes, and the joints' anatomical limits
-  (no axial twist at the elbow, the knee a hinge) imposed by turning both segments (fusion/hinge.py);
+  online from the hinge axis identified in their gyroscopes, and the knees made hinges by
+  turning both adjacent segments (fusion/hinge.py);
 - "redundancy": all IMUs of each segment, drifted ones down-weighted (fusion/redundancy.py);
-- "learned": all IMUs (redundancy) with the joint limits of the elbows and knees
-  (`correction_inputs`), corrected by a trained ridge model (fusion/learned.py).
+- "learned": all IMUs (redundancy) with the knees made hinges (`correction_inputs`), corrected
+  by a trained ridge model (fusion/learned.py).
 None reads the simulator's truth or its displacement parameters.
 """
 
@@ -61,7 +61,7 @@ def correction_inputs(t_s: np.ndarray, q_earth_imu: np.ndarray, q_seg_imu: np.nd
                       ) -> tuple[np.ndarray, np.ndarray]:
     """What the learned correction starts from: the paper's segment orientations q_earth_seg
     (N, 13, 4) and the base joint rotations (N, 12, 4) it corrects — all IMUs of each segment
-    (redundancy) with the joint limits (fusion.hinge.constrain_joints)."""
+    (redundancy) with the knees made hinges (fusion.hinge.constrain_joints)."""
     rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
     q_seg_red = redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0]
     return (segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first"),

@@ -26,6 +26,11 @@ corrected by the smallest rotation taking R0 j_imu(t) onto ±j_seg — a sensor 
 the bone turns the hinge axis in its frame, and is re-aligned.  A rotation about the hinge
 axis itself stays unobservable and is not corrected.
 
+Hinge limit (`constrain_joints`): at the knees the joint rotation is projected onto its hinge
+axis (swing–twist decomposition) and the off-axis part — how far the two sensors' mountings
+disagree — is split evenly between thigh and shin, so each segment is re-aligned by its
+neighbour instead of kept where its drifted sensor says.
+
 Assumptions and failure: the joint is a hinge.  The human elbow is nearly one (plus forearm
 pronation, which the forearm sensor sees as a rotation about the bone — it breaks the
 constraint), the knee nearly one when not loaded; a ball-like motion (the simulator's
@@ -197,14 +202,13 @@ def axis_correction(R_seg_imu: np.ndarray, j_imu: np.ndarray, j_seg: np.ndarray,
     return Rotation.from_rotvec(rotvec).as_matrix()
 
 
-# Anatomical limits used by `constrain_joints`: the elbow carries no axial twist (forearm
-# pronation is the wrist's in the body model), the knee turns about its hinge axis only.
-# (parent, child, axis in the child segment's frame, which part of the joint rotation is kept)
-JOINT_LIMITS = (
-    ("LShoulder", "LForearm", (1.0, 0.0, 0.0), "swing"),
-    ("RShoulder", "RForearm", (1.0, 0.0, 0.0), "swing"),
-    ("LThigh", "LShin", (1.0, 0.0, 0.0), "twist"),
-    ("RThigh", "RShin", (1.0, 0.0, 0.0), "twist"),
+# Hinges imposed by `constrain_joints`: (parent, child, hinge axis in the child segment's frame).
+# Only the knees: an elbow limit (no axial twist, pronation left to the wrist) halves the
+# forearm error on the procedural motions but doubles it on motions retargeted from real mocap,
+# whose elbows do twist (docs/fusion.md) — it is not imposed.
+HINGE_LIMITS = (
+    ("LThigh", "LShin", (1.0, 0.0, 0.0)),
+    ("RThigh", "RShin", (1.0, 0.0, 0.0)),
 )
 
 
@@ -223,26 +227,22 @@ def swing_twist_xyzw(q_xyzw: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, 
     return quat_multiply_xyzw(q, quat_conjugate_xyzw(twist)), twist
 
 
-def constrain_joint(q_earth_parent: np.ndarray, q_earth_child: np.ndarray, axis: np.ndarray, keep: str
+def constrain_joint(q_earth_parent: np.ndarray, q_earth_child: np.ndarray, axis: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Make a joint obey its anatomical limit by turning both segments half way each.
+    """Make a joint a hinge about `axis` (3,) (child frame) by turning both segments half way each.
 
-    q_earth_parent, q_earth_child (N, 4) x,y,z,w; axis (3,) in the child frame; keep "twist"
-    (a hinge: only the rotation about axis is allowed) or "swing" (no rotation about axis).
-    With the joint E = R_pᵀ R_c = A Δ, A the allowed part, the segments become
-    R_c' = R_c Δ^(−1/2) and R_p' = R_p A Δ^(1/2) A⁻¹, so R_p'ᵀ R_c' = A: the disallowed part Δ —
-    what the two sensors' mountings disagree by — is split evenly between the segments.
-    NaN rows stay NaN.  Returns (q_earth_parent', q_earth_child').
+    q_earth_parent, q_earth_child (N, 4) x,y,z,w.  With the joint E = R_pᵀ R_c = A Δ, A its
+    rotation about the axis (`swing_twist_xyzw`), the segments become R_c' = R_c Δ^(−1/2) and
+    R_p' = R_p A Δ^(1/2) A⁻¹, so R_p'ᵀ R_c' = A: the off-axis part Δ — what the two sensors'
+    mountings disagree by — is split evenly between the segments.  NaN rows stay NaN.
+    Returns (q_earth_parent', q_earth_child').
     """
-    if keep not in ("twist", "swing"):
-        raise InputError(f'keep must be "twist" or "swing", got {keep!r}')
     E = quat_multiply_xyzw(quat_conjugate_xyzw(q_earth_parent), q_earth_child)
-    swing, twist = swing_twist_xyzw(E, axis)
-    allowed = twist if keep == "twist" else swing
+    allowed = swing_twist_xyzw(E, axis)[1]
     delta = quat_multiply_xyzw(quat_conjugate_xyzw(allowed), E)
     ok = np.all(np.isfinite(delta), axis=-1)
     half = np.full(delta.shape, np.nan)
-    half[ok] = Rotation.from_quat(delta[ok]).__pow__(0.5).as_quat()
+    half[ok] = (Rotation.from_quat(delta[ok]) ** 0.5).as_quat()
     child = quat_multiply_xyzw(q_earth_child, quat_conjugate_xyzw(half))
     parent = quat_multiply_xyzw(q_earth_parent,
                                 quat_multiply_xyzw(allowed, quat_multiply_xyzw(half, quat_conjugate_xyzw(allowed))))
@@ -250,10 +250,10 @@ def constrain_joint(q_earth_parent: np.ndarray, q_earth_child: np.ndarray, axis:
 
 
 def constrain_joints(q_earth_seg: np.ndarray, segments: tuple[str, ...]) -> np.ndarray:
-    """`constrain_joint` for every JOINT_LIMITS joint, on segment orientations (N, S, 4) x,y,z,w
+    """`constrain_joint` for every HINGE_LIMITS joint, on segment orientations (N, S, 4) x,y,z,w
     in the order of `segments`.  Returns a constrained copy."""
     out = np.array(q_earth_seg, dtype=np.float64)
-    for parent, child, axis, keep in JOINT_LIMITS:
+    for parent, child, axis in HINGE_LIMITS:
         p, c = segments.index(parent), segments.index(child)
-        out[:, p], out[:, c] = constrain_joint(out[:, p], out[:, c], np.array(axis), keep)
+        out[:, p], out[:, c] = constrain_joint(out[:, p], out[:, c], np.array(axis))
     return out

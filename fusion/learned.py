@@ -1,8 +1,8 @@
 """A learned correction of the joint angles: per joint, a ridge regression (numpy) from features
 of the IMU-only estimates to the residual rotation the truth says they miss.
 
-Base estimate q_base: all IMUs of each segment (fusion/redundancy.py) with the elbows' and knees'
-joint limits (fusion/hinge.py), `fusion.estimators.correction_inputs`.  For joint j
+Base estimate q_base: all IMUs of each segment (fusion/redundancy.py) with the knees made hinges
+(fusion/hinge.py), `fusion.estimators.correction_inputs`.  For joint j
 at each sample the features are (JOINT_FEATURES, 31 with the constant):
 - the rotation vectors of the paper's estimate q_paper and of q_base (rad, 3 + 3);
 - the joint's rotation rate ω (rad/s, child frame, central difference of q_paper over ±RATE_DT_S),

@@ -112,22 +112,17 @@ def test_swing_twist_decomposition(rng):
     assert np.allclose(Rotation.from_quat(swing).as_rotvec() @ axis, 0.0, atol=1e-12)
 
 
-def test_joint_limits_split_the_disallowed_part_between_the_segments(rng):
+def test_hinge_limit_splits_the_off_axis_part_between_the_segments(rng):
     parent = Rotation.random(20, random_state=5)
-    flex = Rotation.from_rotvec(rng.uniform(-1.5, 1.5, (20, 1)) * [0.0, 1.0, 0.0])  # allowed at the elbow
-    bad_twist = Rotation.from_rotvec(np.full((20, 1), np.radians(24.0)) * [1.0, 0.0, 0.0])
-    child = parent * flex * bad_twist  # the sensors disagree by a 24° twist about the forearm bone
-    p2, c2 = constrain_joint(parent.as_quat(), child.as_quat(), np.array([1.0, 0, 0]), "swing")
+    knee = Rotation.from_rotvec(rng.uniform(0, 1.2, (20, 1)) * [1.0, 0.0, 0.0])  # about the hinge
+    off_axis = Rotation.from_rotvec(np.full((20, 1), np.radians(24.0)) * [0.0, 0.0, 1.0])
+    child = parent * knee * off_axis  # the sensors disagree by 24° off the hinge axis
+    p2, c2 = constrain_joint(parent.as_quat(), child.as_quat(), np.array([1.0, 0, 0]))
     joint = Rotation.from_quat(p2).inv() * Rotation.from_quat(c2)
-    assert np.allclose(np.degrees((joint.inv() * flex).magnitude()), 0.0, atol=1e-6)
+    assert np.allclose(np.degrees((joint.inv() * knee).magnitude()), 0.0, atol=1e-6)
     assert np.allclose(np.degrees((parent.inv() * Rotation.from_quat(p2)).magnitude()), 12.0)
     assert np.allclose(np.degrees((child.inv() * Rotation.from_quat(c2)).magnitude()), 12.0)
-    # an allowed joint is left alone; a knee keeps only its hinge rotation
-    p3, c3 = constrain_joint(parent.as_quat(), (parent * flex).as_quat(), np.array([1.0, 0, 0]), "swing")
-    assert np.allclose(np.abs(np.sum(c3 * (parent * flex).as_quat(), axis=1)), 1.0)
-    knee = Rotation.from_rotvec(rng.uniform(0, 1.2, (20, 1)) * [1.0, 0, 0])
-    p4, c4 = constrain_joint(parent.as_quat(), (parent * knee * flex).as_quat(), np.array([1.0, 0, 0]), "twist")
-    joint = Rotation.from_quat(p4).inv() * Rotation.from_quat(c4)
-    assert np.allclose(np.cross(joint.as_rotvec(), [1.0, 0, 0]), 0.0, atol=1e-9)
-    with pytest.raises(InputError, match="keep"):
-        constrain_joint(parent.as_quat(), child.as_quat(), np.array([1.0, 0, 0]), "hinge")
+    # a joint that is already a hinge is left alone
+    p3, c3 = constrain_joint(parent.as_quat(), (parent * knee).as_quat(), np.array([1.0, 0, 0]))
+    assert np.allclose(np.abs(np.sum(c3 * (parent * knee).as_quat(), axis=1)), 1.0)
+    assert np.allclose(np.abs(np.sum(p3 * parent.as_quat(), axis=1)), 1.0)
