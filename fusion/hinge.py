@@ -61,6 +61,7 @@ WINDOW_S = 4.0
 STEP_S = 0.5
 FIT_RATE_HZ = 25.0
 MIN_FLEXION_RADPS = 0.5
+MAX_FIT_EVALUATIONS = 60  # Levenberg–Marquardt steps per window (from the previous window's axes)
 MAX_FIT_RESIDUAL = 0.25  # hinge fit RMS residual / flexion rate above which the joint is no hinge
 MAX_CORRECTION_DEG = 30.0  # an axis further than this from the T-pose one is not believed
 
@@ -92,24 +93,28 @@ def identify_hinge_axes(gyr1_radps: np.ndarray, gyr2_radps: np.ndarray, *,
         raise InputError(f"hinge-axis identification needs ≥ 4 valid samples, got {len(g1)}")
     x0 = np.array([*_angles(j0[0]), *_angles(j0[1])]) if j0 is not None else np.array([0.0, 0.0, 0.0, 0.0])
 
+    gg1, gg2 = (g1 * g1).sum(axis=1), (g2 * g2).sum(axis=1)
+
+    def orthogonal_norm(g, gg, j):  # ‖g × j‖ = √(‖g‖² − (g·j)²) for a unit j
+        return np.sqrt(np.maximum(gg - (g @ j) ** 2, 1e-18))
+
     def residual(x):
-        return (np.linalg.norm(np.cross(g1, _axis(x[0], x[1])), axis=1)
-                - np.linalg.norm(np.cross(g2, _axis(x[2], x[3])), axis=1))
+        return orthogonal_norm(g1, gg1, _axis(x[0], x[1])) - orthogonal_norm(g2, gg2, _axis(x[2], x[3]))
 
     def jacobian(x):
         # ∂‖g × j‖/∂j = (‖g‖² j − (g·j) g) / ‖g × j‖, chained with ∂j/∂(φ, θ)
         out = np.empty((len(g1), 4))
-        for k, (g, sign) in enumerate(((g1, 1.0), (g2, -1.0))):
+        for k, (g, gg, sign) in enumerate(((g1, gg1, 1.0), (g2, gg2, -1.0))):
             phi, theta = x[2 * k], x[2 * k + 1]
             j = _axis(phi, theta)
             dj = np.array([[-np.sin(phi) * np.cos(theta), -np.sin(phi) * np.sin(theta), np.cos(phi)],
                            [-np.cos(phi) * np.sin(theta), np.cos(phi) * np.cos(theta), 0.0]])
-            norm = np.maximum(np.linalg.norm(np.cross(g, j), axis=1), 1e-9)
-            grad = ((g * g).sum(axis=1)[:, None] * j - (g @ j)[:, None] * g) / norm[:, None]
+            gj = g @ j
+            grad = (gg[:, None] * j - gj[:, None] * g) / orthogonal_norm(g, gg, j)[:, None]
             out[:, 2 * k:2 * k + 2] = sign * grad @ dj.T
         return out
 
-    sol = least_squares(residual, x0, jac=jacobian, method="lm")
+    sol = least_squares(residual, x0, jac=jacobian, method="lm", max_nfev=MAX_FIT_EVALUATIONS)
     return _axis(*sol.x[:2]), _axis(*sol.x[2:]), float(np.sqrt(np.mean(sol.fun ** 2)))
 
 
