@@ -1,7 +1,7 @@
 """Joint-angle estimators side by side on held-out simulated sessions (IMU only).
 
 Trains the learned correction on training sessions (their own subjects and seeds, all five
-motion types), then runs every `gtcapture fuse --method` on held-out sessions — other seeds,
+motion types, plus BVH-driven trials from other real clips), then runs every `gtcapture fuse --method` on held-out sessions — other seeds,
 hence other subjects, all five motion types, and BVH-driven trials from real mocap clips
 (../shared/data/bvh, never used in training) — and compares each with the simulator's truth.
 Sessions are made with `gtcapture simulate --no-depth` and `gtcapture ingest` into WORKDIR
@@ -10,7 +10,8 @@ group (upper limbs = both shoulders and forearms; torso+head; legs), the change 
 paper's baseline, and the runtime per trial (the shared filter + T-pose steps plus the method)
 with its ratio to the baseline's, all measured in the same run.
 
-    .venv/bin/python bench/bench_methods.py WORKDIR [--seconds 12] [--train-seeds 101 102] [--test-seeds 201]
+    PYTHONPATH=. .venv/bin/python bench/bench_methods.py WORKDIR [--seconds 12] [--train-seeds 101 102 103 104]
+        [--test-seeds 201]
 """
 
 from __future__ import annotations
@@ -37,7 +38,9 @@ from gtcapture.cli.fuse import orientations_and_calibration
 
 MOTIONS = ("upper-arms", "lower-arms", "arm-swing", "boxing", "walking")
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "bvh"
-BVH_CLIPS = ("cmu/131_01.bvh", "bandai_namco/dataset-1_punch_normal_001.bvh")
+BVH_CLIPS = ("cmu/131_01.bvh", "bandai_namco/dataset-1_punch_normal_001.bvh")  # held out: test only
+TRAIN_CLIPS = ("bandai_namco/dataset-1_kick_normal_001.bvh", "bandai_namco/dataset-1_run_normal_001.bvh",
+               "cmu/01_01.bvh")  # other real clips, other subjects (seeds 301…), for training
 GROUPS = {"upper_limbs": [2, 3, 4, 5], "torso_head": [0, 1], "legs": [6, 7, 8, 9, 10, 11]}
 
 
@@ -77,13 +80,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("workdir", type=Path)
     ap.add_argument("--seconds", type=float, default=12.0)
-    ap.add_argument("--train-seeds", type=int, nargs="+", default=[101, 102])
+    ap.add_argument("--train-seeds", type=int, nargs="+", default=[101, 102, 103, 104])
     ap.add_argument("--test-seeds", type=int, nargs="+", default=[201])
     args = ap.parse_args()
-    if set(args.train_seeds) & set(args.test_seeds):
+    used = set(args.train_seeds) | {301 + k for k in range(len(TRAIN_CLIPS))}
+    if used & ({s + d for s in args.test_seeds for d in range(len(BVH_CLIPS) + 1)}):
         raise SystemExit("training and test seeds must be disjoint")
     train = [make_session(args.workdir / "train" / f"{m}-{s}", m, s, args.seconds)
              for s in args.train_seeds for m in MOTIONS]
+    train += [make_session(args.workdir / "train" / f"bvh-{Path(c).stem}-{301 + k}", str(DATA / c), 301 + k,
+                           args.seconds) for k, c in enumerate(TRAIN_CLIPS) if (DATA / c).is_file()]
     test = [(m, make_session(args.workdir / "test" / f"{m}-{s}", m, s, args.seconds))
             for s in args.test_seeds for m in MOTIONS]
     clips = [c for c in BVH_CLIPS if (DATA / c).is_file()]
