@@ -10,7 +10,8 @@ import pytest
 
 from fusion.learned import load_model
 from gtcapture.cli import main
-from gtcapture.stage_files import joint_angles_path, read_joint_angles_csv
+from gtcapture.errors import InputError
+from gtcapture.stage_files import joint_angle_methods, joint_angles_path, read_joint_angles_csv
 
 
 @pytest.mark.slow
@@ -58,3 +59,12 @@ def test_every_method_is_written_named_and_evaluated(imu_session_copy, tmp_path,
     assert table[0].startswith("ground_truth,method,motion,Middle spine")
     assert {tuple(r.split(",")[:3]) for r in table[1:]} == {("truth", m, "lower-arms") for m in
                                                             ("constraints", "learned", "paper", "redundancy")}
+
+
+def test_joint_angles_file_per_method(tmp_path):
+    assert joint_angles_path(tmp_path, "paper") == tmp_path / "joint_angles.csv"
+    assert joint_angles_path(tmp_path, "redundancy") == tmp_path / "joint_angles_redundancy.csv"
+    (tmp_path / "joint_angles_learned.csv").write_text("")
+    assert joint_angle_methods(tmp_path, ("paper", "learned", "constraints")) == ["learned"]
+    with pytest.raises(InputError, match="identifier"):
+        joint_angles_path(tmp_path, "../x")
