@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 from fusion.garment import Garment
 from fusion.hinge import HINGES, axis_correction, constrain_joints, track_hinge_axes
 from fusion.kinematics import joint_angles, joint_rotations, segment_imus, segment_orientations
-from fusion.learned import CorrectionModel, joint_features
+from fusion.learned import CorrectionModel
 from fusion.redundancy import redundant_segment_orientations
 from gtcapture.body import SEGMENTS
 from gtcapture.errors import InputError
@@ -93,4 +93,4 @@ def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q
     if model is None:
         raise InputError('method "learned" needs a model (train one with `gtcapture train`)')
     q_seg_paper, q_base = correction_inputs(t_s, q_earth_imu, q_seg_imu, garment)
-    return model.apply(q_base, joint_features(t_s, q_seg_paper, q_base))
+    return model.apply(t_s, q_seg_paper, q_base)

@@ -54,6 +54,7 @@ MODEL_VERSION = 1
 RATE_DT_S = 0.05
 RATE_SCALE_RADPS = 1.0
 PLAY_WIDTHS_DEG = (10.0, 30.0)
+FEATURE_RATE_HZ = 50.0  # features and predictions on this grid; the correction is interpolated between
 DEFAULT_ALPHA = 1e-3
 ALPHAS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
 JOINT_FEATURES = (
@@ -125,6 +126,21 @@ def joint_features(t_s: np.ndarray, q_earth_seg_paper_xyzw: np.ndarray, q_base_x
                            np.ones((n, len(PAPER_JOINTS), 1))], axis=-1)
 
 
+def feature_stride(t_s: np.ndarray) -> int:
+    """Samples between feature rows: the rate of t_s (N,) s over FEATURE_RATE_HZ, at least 1."""
+    rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
+    return max(1, int(round(rate_hz / FEATURE_RATE_HZ)))
+
+
+def _interp_nan(t_s: np.ndarray, t_pick_s: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Linear interpolation that is NaN wherever a bracketing value is NaN."""
+    ok = np.isfinite(values)
+    out = np.interp(t_s, t_pick_s[ok], values[ok]) if ok.any() else np.full(len(t_s), np.nan)
+    bad = np.interp(t_s, t_pick_s, (~ok).astype(np.float64)) > 0
+    out[bad] = np.nan
+    return out
+
+
 def residual_rotvec(q_base_xyzw: np.ndarray, q_true_xyzw: np.ndarray) -> np.ndarray:
     """Training target (…, 3) rad: log(q_baseᵀ q_true), child frame (NaN where either is NaN)."""
     return _rotvec(quat_multiply_xyzw(quat_conjugate_xyzw(q_base_xyzw), q_true_xyzw))
@@ -148,9 +164,21 @@ class CorrectionModel:
         z = (features - self.mean) / self.scale
         return np.einsum("njf,jfk->njk", z, self.coef)
 
-    def apply(self, q_base_xyzw: np.ndarray, features: np.ndarray) -> np.ndarray:
-        """Corrected joint rotations (N, 12, 4) x,y,z,w: q_base ⊗ exp(predicted residual)."""
-        pred = self.predict_rotvec(features)
+    def apply(self, t_s: np.ndarray, q_earth_seg_paper_xyzw: np.ndarray, q_base_xyzw: np.ndarray) -> np.ndarray:
+        """Corrected joint rotations (N, 12, 4) x,y,z,w: q_base ⊗ exp(predicted residual).
+
+        t_s (N,) s uniform; the inputs of `joint_features`.  Features and predictions are taken
+        on every `feature_stride`-th sample and the predicted rotation vectors interpolated
+        linearly in between (the correction changes slowly next to the motion itself).
+        """
+        t_s = np.asarray(t_s, dtype=np.float64)
+        pick = np.arange(0, len(t_s), feature_stride(t_s))
+        if pick[-1] != len(t_s) - 1:
+            pick = np.append(pick, len(t_s) - 1)
+        coarse = self.predict_rotvec(joint_features(t_s[pick], q_earth_seg_paper_xyzw[pick], q_base_xyzw[pick]))
+        flat = coarse.reshape(len(pick), -1)
+        pred = np.stack([_interp_nan(t_s, t_s[pick], flat[:, c]) for c in range(flat.shape[1])],
+                        axis=-1).reshape(len(t_s), *coarse.shape[1:])
         ok = np.all(np.isfinite(pred), axis=-1)
         corr = np.full(pred.shape[:-1] + (4,), np.nan)
         corr[ok] = Rotation.from_rotvec(pred[ok]).as_quat()

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 from fusion.kinematics import joint_rotations
 from fusion.learned import (
     JOINT_FEATURES,
+    CorrectionModel,
     backlash_states,
     MODEL_FORMAT,
     fit_correction,
@@ -113,3 +114,19 @@ def test_cross_validation_leaves_unlearnable_joints_alone(rng):
     assert np.isfinite(model.alpha[0]) and np.isnan(model.alpha[1:]).all()
     assert np.all(model.coef[1:] == 0.0)
     assert model.trained_on["cross_validation"]["MiddleSpine"]["held_out_deg"] < 0.1
+
+
+def test_applying_a_model_between_feature_samples(rng):
+    t = np.arange(0, 2, 1 / 760.0)
+    q_seg = np.tile([0.0, 0.0, 0.0, 1.0], (len(t), len(SEGMENTS), 1))
+    q_base = Rotation.random(N_J, random_state=6).as_quat()[None].repeat(len(t), axis=0)
+    q_base[1000:1010, 3] = np.nan  # a gap in one joint
+    r0 = np.radians(5.0) * np.array([0.0, 0.0, 1.0])
+    coef = np.zeros((N_J, N_F, 3))
+    coef[:, -1] = r0  # a constant correction (the constant feature standardises to itself)
+    model = CorrectionModel(np.zeros((N_J, N_F)), np.ones((N_J, N_F)), coef, np.full(N_J, 1e-3), {})
+    out = model.apply(t, q_seg, q_base)
+    expected = (Rotation.from_quat(q_base[0]) * Rotation.from_rotvec(np.tile(r0, (N_J, 1)))).as_quat()
+    ok = np.isfinite(out).all(axis=-1)
+    assert np.allclose(np.abs(np.sum(out[ok] * np.broadcast_to(expected, out.shape)[ok], axis=-1)), 1.0)
+    assert not ok[1000:1010, 3].any() and ok[:, [0, 1, 2, 4]].all()

@@ -23,7 +23,15 @@ from eval.alignment import resample_rotations
 from eval.evaluate import compare
 from fusion.estimators import correction_inputs
 from fusion.garment import Garment, load_garment
-from fusion.learned import DEFAULT_ALPHA, fit_correction, joint_features, residual_rotvec, save_model
+from fusion.learned import (
+    DEFAULT_ALPHA,
+    FEATURE_RATE_HZ,
+    feature_stride,
+    fit_correction,
+    joint_features,
+    residual_rotvec,
+    save_model,
+)
 from fusion.samples import GarmentSamples
 from gtcapture import layout
 from gtcapture.body import PAPER_JOINTS
@@ -31,7 +39,6 @@ from gtcapture.cli.evaluate import simulated_ground_truth
 from gtcapture.cli.fuse import orientations_and_calibration
 from gtcapture.errors import InputError
 
-TRAIN_RATE_HZ = 50.0  # training samples per second of trial (consecutive IMU samples are nearly equal)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,15 +55,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def trial_training_data(trial: layout.Trial, garment: Garment) -> tuple[np.ndarray, np.ndarray, dict]:
     """Features (M, 12, F) and residual targets (M, 12, 3) rad of one simulated trial, at
-    TRAIN_RATE_HZ, and a description of the trial (session, trial, motion, subject, seed)."""
+    FEATURE_RATE_HZ, and a description of the trial (session, trial, motion, subject, seed)."""
     samples = GarmentSamples.load(trial.imu_path)
-    q, calib, rate_hz = orientations_and_calibration(samples, garment, source=str(trial.imu_path))
+    q, calib, _ = orientations_and_calibration(samples, garment, source=str(trial.imu_path))
     q_seg_paper, q_base = correction_inputs(samples.t_s, q, calib.q_seg_imu, garment)
     gt = simulated_ground_truth(trial)
     lag_s = compare(gt, samples.t_s, q_base).lag_s
     q_true = resample_rotations(gt.t_s + lag_s, gt.q_joints, samples.t_s)
-    pick = slice(0, None, max(1, int(round(rate_hz / TRAIN_RATE_HZ))))
-    features = joint_features(samples.t_s, q_seg_paper, q_base)[pick]
+    pick = slice(0, None, feature_stride(samples.t_s))  # the grid `CorrectionModel.apply` uses
+    features = joint_features(samples.t_s[pick], q_seg_paper[pick], q_base[pick])
     simulated = trial.session.meta.get("simulated", {})
     info = {"session": trial.session.path.name, "trial": trial.trial_id, "motion": str(trial.meta.get("motion", "")),
             "subject": simulated.get("subject", {}).get("name", trial.meta.get("subject", "")),
@@ -88,14 +95,14 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("no ingested trial to train on", source=", ".join(map(str, args.sessions)))
     motions = sorted({t["motion"] for t in trials})
     seeds = sorted({t["seed"] for t in trials if t["seed"] is not None})
-    summary = (f"{len(trials)} simulated trials, {sum(t['samples'] for t in trials)} samples at {TRAIN_RATE_HZ:g} Hz; "
+    summary = (f"{len(trials)} simulated trials, {sum(t['samples'] for t in trials)} samples at {FEATURE_RATE_HZ:g} Hz; "
                f"motions {', '.join(motions)}; session seeds {', '.join(map(str, seeds))}")
     # cross-validation leaves one simulated subject out at a time (a session's seed draws its
     # subject and the sensors' residual biases, shared by all its trials)
     subject_of = {key: k for k, key in enumerate(dict.fromkeys(_subject_key(t) for t in trials))}
     groups = np.concatenate([np.full(len(x), subject_of[_subject_key(t)]) for x, t in zip(features, trials)])
     model = fit_correction(np.concatenate(features), np.concatenate(targets), groups=groups, alpha=args.alpha,
-                           trained_on={"summary": summary, "trials": trials, "train_rate_hz": TRAIN_RATE_HZ})
+                           trained_on={"summary": summary, "trials": trials, "train_rate_hz": FEATURE_RATE_HZ})
     save_model(args.out, model)
     corrected = [j.child for j, a in zip(PAPER_JOINTS, model.alpha) if np.isfinite(a)]
     print(f"{summary}; corrected joints: {', '.join(corrected) or 'none'} → {args.out} "
