@@ -11,8 +11,8 @@ at each sample the features are (JOINT_FEATURES, 31 with the constant):
   (backlash; paper Sec. IV-A).  For the parent and the child segment, a backlash state per
   segment axis, b ← clip(b + Δθ / P, −1, 1) of the segment's own rotation increments Δθ
   (segment frame, from the paper's segment orientations), for two play widths P in
-  PLAY_WIDTHS_DEG (2 segments × 3 axes × 2 = 12) — priors on the size of a garment's play, not
-  anything read from the simulator;
+  PLAY_WIDTHS_DEG (2 segments × 3 axes × 2 = 12) — fixed priors on the size of a garment's
+  play (the simulator implements the same backlash form; its play values are not read);
 - the products r_paper ⊗ v (9): the error's direction depends on the pose;
 - a constant.
 The target is the residual r = log(q_baseᵀ q_true) (rad, child frame); the corrected joint is
