@@ -30,6 +30,7 @@ loop is one `zlib.crc32` call per packet (the standard library's C implementatio
 
 from __future__ import annotations
 
+import math
 import zlib
 from dataclasses import dataclass
 from functools import lru_cache
@@ -365,30 +366,49 @@ class SequenceTracker:
         self.reordered = 0
         self._lost_forgotten = 0
         self._last: _Boot | None = None
+        # boots by offset bucket (width reboot_jump_s): a match lies in its own or a neighbouring
+        # bucket, so matching looks at a few boots however many (late-packet) boots there are
+        self._buckets: dict[int, list[_Boot]] = {}
+
+    def _bucket(self, offset_s: float) -> int:
+        return math.floor(offset_s / self.reboot_jump_s)
 
     def _boot_for(self, offset_s: float) -> _Boot | None:
         b = self._last
         if b is not None and abs(offset_s - b.off) <= self.reboot_jump_s:
             return b
         best, dist = None, self.reboot_jump_s
-        for b in self.boots:
-            d = abs(offset_s - b.off)
-            if d <= dist:
-                best, dist = b, d
+        k = self._bucket(offset_s)
+        for members in (self._buckets.get(k - 1, ()), self._buckets.get(k, ()), self._buckets.get(k + 1, ())):
+            for b in members:
+                d = abs(offset_s - b.off)
+                if d <= dist:
+                    best, dist = b, d
         return best
+
+    def _move(self, b: _Boot, offset_s: float) -> None:
+        """Set b's offset, keeping the bucket index true."""
+        old, new = self._bucket(b.off), self._bucket(offset_s)
+        b.off = offset_s
+        if old != new:
+            self._buckets[old].remove(b)
+            self._buckets.setdefault(new, []).append(b)
 
     def observe(self, seq: int, offset_s: float) -> tuple[int, str]:
         b = self._boot_for(offset_s)
         if b is None:
             if len(self.boots) == self.max_boots:
-                self._lost_forgotten += self.boots.pop(0).lost
+                gone = self.boots.pop(0)
+                self._buckets[self._bucket(gone.off)].remove(gone)
+                self._lost_forgotten += gone.lost
             b = _Boot(self.boots_seen, offset_s, seq, self.window)
             self.boots.append(b)
+            self._buckets.setdefault(self._bucket(offset_s), []).append(b)
             self.boots_seen += 1
             self._last = b
             return b.id, "new"
         self._last = b
-        b.off = offset_s
+        self._move(b, offset_s)
         seen, w = b.seen, self.window
         if seq > b.max:
             if seq == b.max + 1:  # the common case
@@ -431,7 +451,7 @@ class SequenceTracker:
             np.frombuffer(b.seen, dtype=np.uint8)[seqs % self.window] = 1
             b.max += k
             b.unique += k
-            b.off = float(offsets_s[-1])
+            self._move(b, float(offsets_s[-1]))
             return
         for seq, off in zip(seqs.tolist(), offsets_s.tolist()):
             self.observe(seq, off)

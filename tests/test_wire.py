@@ -169,3 +169,36 @@ def test_bulk_sequence_updates_agree_with_one_at_a_time(rng):
     assert (one.lost, one.duplicates, one.reordered, one.boots_seen) == \
         (bulk.lost, bulk.duplicates, bulk.reordered, bulk.boots_seen) == (150, 40, one.reordered, 2)
     assert one.reordered > 0
+
+
+def test_boot_matching_looks_at_a_few_boots_however_many_late_packets_made_their_own(monkeypatch, rng):
+    """Each packet delayed past reboot_jump_s starts a one-packet "boot"; matching a packet to a
+    boot must not scan them all (that made ingest quadratic in the number of late packets)."""
+    reads = [0]
+
+    class CountingBoot(wire._Boot):
+        __slots__ = ("_off",)
+
+        @property
+        def off(self):
+            reads[0] += 1
+            return self._off
+
+        @off.setter
+        def off(self, v):
+            self._off = v
+
+    monkeypatch.setattr(wire, "_Boot", CountingBoot)
+    tr = wire.SequenceTracker(max_boots=1 << 30)
+    n_late = 3000
+    late_offsets = 100.0 + 1.5 * (1 + rng.permutation(n_late))  # each > 1 s from the others
+    for i, off in enumerate(late_offsets):
+        assert tr.observe(2 * i, 100.0)[0] == 0  # the steady stream, its own boot
+        tr.observe(2 * i + 1, float(off))  # a late packet of it, too late to match
+    assert tr.boots_seen == n_late + 1
+    reads[0] = 0
+    for i in range(1000):  # alternating late/steady: every steady packet misses the last boot
+        tr.observe(10 ** 5 + i, 100.0)
+        tr.observe(10 ** 5 + i, float(late_offsets[i]))  # joins its late boot, a duplicate seq elsewhere
+    assert reads[0] / 2000 < 20
+    assert tr.boots_seen == n_late + 1
