@@ -75,8 +75,8 @@ def resample(t_src_s: np.ndarray, values: np.ndarray, ok: np.ndarray, t_grid_s: 
             continue
         s0, s1 = run_start[r], run_stop[r]
         tr, yr = t[s0:s1], y[s0:s1]
-        if sos is not None and s1 - s0 > 3 * (2 * len(sos) + 1) and np.all(np.isfinite(yr)):
-            yr = signal.sosfiltfilt(sos, yr, axis=0)
+        if sos is not None:
+            yr = _lowpass_finite(yr, sos)
         sel = by_run[a:b]
         if method == "cubic" and s1 - s0 >= 4 and np.all(np.isfinite(yr)):
             out[sel] = interpolate.CubicSpline(tr, yr, axis=0)(t_grid_s[sel])
@@ -85,3 +85,23 @@ def resample(t_src_s: np.ndarray, values: np.ndarray, ok: np.ndarray, t_grid_s: 
             w = ((t_grid_s[sel] - tr[jj]) / (tr[jj + 1] - tr[jj]))[:, None]
             out[sel] = yr[jj] + w * (yr[jj + 1] - yr[jj])
     return out, valid
+
+
+def _lowpass_finite(y: np.ndarray, sos: np.ndarray) -> np.ndarray:
+    """Zero-phase low-pass (scipy sosfiltfilt) of each column of y (S, D) over its finite stretches.
+
+    NaN is a reading ("nothing in range"), not a hole to filter across: it stays NaN and the
+    stretches on either side are filtered on their own; a stretch too short for the filter's
+    padding stays as it is.
+    """
+    pad = 3 * (2 * len(sos) + 1)
+    finite = np.isfinite(y)
+    if finite.all():
+        return signal.sosfiltfilt(sos, y, axis=0) if len(y) > pad else y
+    out = y.copy()
+    for c in range(y.shape[1]):
+        edges = np.flatnonzero(np.diff(np.r_[False, finite[:, c], False].astype(np.int8)))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if b - a > pad:
+                out[a:b, c] = signal.sosfiltfilt(sos, y[a:b, c])
+    return out

@@ -102,6 +102,24 @@ def test_resample_to_30hz_low_passes_first():
     assert np.abs(naive[valid, 0] - np.sin(2 * np.pi * grid[valid])).max() > 0.1
 
 
+def test_resample_to_30hz_low_passes_runs_holding_nan_readings():
+    """A NaN reading (IR: nothing in range) in one channel must not switch the anti-alias filter off
+    for the run: the finite stretches on either side are filtered, the NaN stays NaN."""
+    t = np.arange(0, 4, 1 / 760.0)
+    y = np.sin(2 * np.pi * 1.0 * t) + 0.5 * np.sin(2 * np.pi * 100.0 * t)
+    y = np.column_stack([y, y])
+    y[1400:1500, 1] = np.nan  # 0.13 s of "nothing in range" in channel 1
+    grid = resample.uniform_grid(0, 4, 30.0)
+    out, valid = resample.resample(t, y, np.ones(len(t), bool), grid, max_gap_s=0.05, method="linear",
+                                   source_rate_hz=760.0)
+    want = np.sin(2 * np.pi * grid)
+    inner = valid & (grid > 0.2) & (grid < 3.8)
+    assert np.abs(out[inner, 0] - want[inner]).max() < 0.01
+    away = inner & np.isfinite(out[:, 1]) & (np.abs(grid - 1.97) > 0.3)  # the stretches' own filter edges aside
+    assert np.abs(out[away, 1] - want[away]).max() < 0.01
+    assert np.isnan(out[(grid > t[1401]) & (grid < t[1498]), 1]).all()
+
+
 # -- end to end (emulator → capture log → ingest) ----------------------------------------------------
 def _host_true_s(seg, cpu_s):
     clk = emulator.CpuClock(seg["offset_s"], seg["drift_ppm"], seg["t_ref_s"])
