@@ -10,6 +10,10 @@ exactly by a hull instead of an LP solver.  Robustness: points far below a robus
 per-window minima cannot be real (a packet cannot arrive before it was sent) and are rejected
 before the hull; points far above the envelope are flagged as late.  The constant part of the
 delay is not observable one way and stays in the offset.
+
+The host clock may also step (NTP setting the base station's clock during a trial): then the
+floor of host − cpu jumps and stays, and no single line fits; find_clock_steps finds where, so
+that each side is fitted on its own.
 """
 
 from __future__ import annotations
@@ -123,3 +127,42 @@ def fit_lower_envelope(cpu_s: np.ndarray, host_s: np.ndarray, *, early_tol_s: fl
     c = float(np.min(ys - k * xs))  # the highest line of slope k below every kept point
     residual = r - (c + k * x)
     return ClockFit(cpu_ref, cpu_ref + r0 + c, 1.0 + k, residual, early, ~early & (residual > late_s))
+
+
+STEP_WINDOW = 16  # packets per window whose minimum offset is the floor (0.15–0.6 s of one CPU)
+STEP_PERSIST = 3  # windows on each side whose median floor must differ: a step stays, a burst of delay does not
+
+
+def find_clock_steps(offset_s: np.ndarray, *, step_min_s: float, window: int = STEP_WINDOW,
+                     persist: int = STEP_PERSIST) -> np.ndarray:
+    """Arrival indices at which the host clock stepped by at least step_min_s (either way).
+
+    offset_s : (P,) float64 s, host − cpu per packet in arrival order (one CPU boot).  The floor of
+    the offsets (each window's minimum: its fastest packet) moves only by drift from one window to
+    the next (µs); a step moves it by the step and it stays moved.  A window is taken to hold a
+    step when the median floors of the `persist` windows before and after it differ by at least
+    step_min_s; the step's packet is the split that best
+    separates the two levels (packets received before it below the middle level, after it above,
+    for a forward step) among the windows those medians came from.  Returns (K,) int64 sorted indices: packet i ≥ index is after the step.
+    """
+    offset_s = np.asarray(offset_s, dtype=np.float64)
+    n_win = len(offset_s) // window
+    if n_win < 2 * persist + 1:
+        return np.zeros(0, dtype=np.int64)
+    floors = offset_s[:n_win * window].reshape(n_win, window).min(axis=1)
+    cuts: list[int] = []
+    w = persist
+    while w < n_win - persist:
+        lo = float(np.median(floors[w - persist:w]))
+        hi = float(np.median(floors[w + 1:w + 1 + persist]))
+        if abs(hi - lo) < step_min_s:
+            w += 1
+            continue
+        a, b = (w - persist) * window, (w + 1 + persist) * window  # the step is among these windows
+        mid = 0.5 * (lo + hi)
+        above = offset_s[a:b] >= mid if hi > lo else offset_s[a:b] <= mid
+        # packets before a split k that are on the old side + packets from k on that are on the new side
+        score = np.r_[0, np.cumsum(~above)] + np.r_[np.cumsum(above[::-1])[::-1], 0]
+        cuts.append(a + int(np.argmax(score)))
+        w = cuts[-1] // window + persist + 1  # the next step needs its own windows on both sides
+    return np.array(cuts, dtype=np.int64)

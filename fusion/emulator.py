@@ -93,6 +93,7 @@ def wire_fields(samples: GarmentSamples, layout: wire.CpuLayout, mag_rate_hz: fl
     imu = np.stack([samples.acc_mps2[:, ids], samples.mag_uT[:, ids], samples.gyr_radps[:, ids]], axis=2)
     imu = imu.astype(np.float32)
     imu[~samples.valid[:, ids]] = np.nan
+    imu[:, :, 1][~samples.mag_valid[:, ids]] = np.nan
     mag = samples.mag_uT[:, ids]
     changed = np.ones((len(t), len(ids)), dtype=bool)
     changed[1:] = np.any(mag[1:] != mag[:-1], axis=2)

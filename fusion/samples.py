@@ -24,10 +24,14 @@ class GarmentSamples:
     acc_mps2 : (N, I, 3) float64, m/s², frame imu<k> (specific force, reads +g upward at rest).
     gyr_radps : (N, I, 3) float64, rad/s, frame imu<k>.
     mag_uT : (N, I, 3) float64, µT, frame imu<k> (held between the 100 Hz magnetometer updates).
-    valid : (N, I) bool; False where a sample is missing (a gap) and the values are not data.
+    valid : (N, I) bool; False where the accelerometer and gyroscope sample is missing (a gap)
+        and their values are not data.
     ir_t_s : (M,) float64, s, IR sample times (250 Hz), same clock as t_s.
     ir_mm : (M, R) float64, mm, IR proximity distance (1–200 mm; NaN = nothing in range).
     ir_valid : (M, R) bool.
+    mag_valid : (N, I) bool; the magnetometer's own validity (a magnetometer outage leaves the
+        accelerometer and gyroscope valid).  Default (and in files written before it existed):
+        equal to `valid`.
     """
 
     t_s: np.ndarray
@@ -38,15 +42,20 @@ class GarmentSamples:
     ir_t_s: np.ndarray
     ir_mm: np.ndarray
     ir_valid: np.ndarray
+    mag_valid: np.ndarray | None = None
 
     def __post_init__(self):
         n = len(self.t_s)
+        if self.mag_valid is None:
+            self.mag_valid = self.valid.copy()
         for name in ("acc_mps2", "gyr_radps", "mag_uT"):
             a = getattr(self, name)
             if a.ndim != 3 or a.shape[0] != n or a.shape[2] != 3:
                 raise InputError(f"{name} must be (N={n}, I, 3), got {a.shape}")
         if self.valid.shape != self.acc_mps2.shape[:2]:
             raise InputError(f"valid must be {self.acc_mps2.shape[:2]}, got {self.valid.shape}")
+        if self.mag_valid.shape != self.valid.shape:
+            raise InputError(f"mag_valid must be {self.valid.shape}, got {self.mag_valid.shape}")
         if self.ir_mm.shape[:1] != self.ir_t_s.shape or self.ir_valid.shape != self.ir_mm.shape:
             raise InputError(f"ir_mm {self.ir_mm.shape}, ir_valid {self.ir_valid.shape} and "
                              f"ir_t_s {self.ir_t_s.shape} disagree")
@@ -66,7 +75,7 @@ class GarmentSamples:
         if not path.is_file():
             raise InputError("missing garment samples file", source=str(path))
         with np.load(path) as z:
-            missing = [f.name for f in fields(cls) if f.name not in z.files]
+            missing = [f.name for f in fields(cls) if f.name not in z.files and f.name != "mag_valid"]
             if missing:
                 raise FormatError(f"missing arrays {missing}", source=str(path))
-            return cls(**{f.name: z[f.name] for f in fields(cls)})
+            return cls(**{f.name: z[f.name] for f in fields(cls) if f.name in z.files})

@@ -272,3 +272,65 @@ def test_a_packet_delayed_by_seconds_is_an_outlier_not_a_reboot(tmp_path):
     assert got["clock_fits"][1] == {"packets": 1, "fitted": False}
     assert got["samples_recovered"] == len(s.t_s) - LAYOUTS[1].samples_per_packet
     assert got["gaps"]["count"] == 1 and not got["gaps"]["invalid_spans"]  # 7 samples: interpolated over
+
+
+def test_a_magnetometer_outage_leaves_accelerometer_and_gyroscope_valid(tmp_path):
+    s = synthetic_samples(3.0)
+    k = 3  # one IMU's magnetometer reads nothing for 1 s
+    out_of = (s.t_s > s.t_s[0] + 1.0) & (s.t_s < s.t_s[0] + 2.0)
+    s.mag_valid[out_of, k] = False
+    _, res = _run(tmp_path, s)
+    got, t = res.samples, res.samples.t_s - HOST_OFFSET_S
+    during = (t > s.t_s[0] + 1.1) & (t < s.t_s[0] + 1.9)
+    assert got.valid[during, k].all() and not got.mag_valid[during, k].any()
+    assert np.isnan(got.mag_uT[during, k]).all() and np.isfinite(got.acc_mps2[during, k]).all()
+    assert got.mag_valid[during][:, [i for i in range(got.n_imus) if i != k]].all()
+    assert res.report["mag_valid_fraction"] < res.report["valid_fraction"]
+    # and the file round trip keeps the two apart
+    back = GarmentSamples.load(got.save(tmp_path / "imu.npz"))
+    np.testing.assert_array_equal(back.mag_valid, got.mag_valid)
+
+
+def _capture_with_host_step(tmp_path, samples, step_s, at_s, seed=2):
+    """A capture whose host clock steps by step_s at true time at_s (s after the first sample)."""
+    rng = np.random.default_rng(seed)
+    events, truth = emulator.cpu_packets(samples, GARMENT, rng=rng)
+    arrive = emulator.network_arrivals(np.array([e[0] for e in events]), (0.0002, 0.001), rng)
+    order = np.argsort(arrive, kind="stable")  # arrival order: the log's order, whatever the clock says
+    arrive = arrive[order]
+    stamped = arrive + HOST_OFFSET_S + np.where(arrive >= samples.t_s[0] + at_s, step_s, 0.0)
+    path = capture_log.write_capture_log(tmp_path / "p.bin", stamped, [events[i][1] for i in order])
+    return truth, ingest.ingest(capture_log.read_capture_log(path), GARMENT)
+
+
+@pytest.mark.parametrize("step_s", [0.3, -0.3, 4.0, -4.0])
+def test_a_host_clock_step_is_found_reported_and_kept_out_of_the_clock_fit(tmp_path, step_s):
+    s = synthetic_samples(8.0)
+    truth, res = _capture_with_host_step(tmp_path, s, step_s, at_s=4.0)
+    rep = res.report
+    assert len(rep["host_clock_steps"]) == len(LAYOUTS)  # every CPU sees it
+    for st in rep["host_clock_steps"]:
+        assert st["step_s"] == pytest.approx(step_s, abs=2e-3)
+        assert st["host_s"] - HOST_OFFSET_S == pytest.approx(s.t_s[0] + 4.0, abs=0.05)  # within a packet
+    for cpu in LAYOUTS:
+        got = rep["cpus"][str(cpu)]
+        assert got["boots"] == 1 and got["outliers_rejected"] == 0 and got["lost"] == 0
+        assert [f["residual_ms"]["max"] < 20 for f in got["clock_fits"]] == [True, True]
+        assert got["samples_recovered"] == truth["cpus"][str(cpu)][0]["samples_delivered"]
+    # the samples stay on the clock as it ran at the start: continuous, and true to < 2 ms
+    out = res.samples
+    assert out.valid.mean() > 0.99
+    ids = list(LAYOUTS[0].imu_ids)
+    v = out.valid[:, ids].all(axis=1)
+    want = interpolate.CubicSpline(s.t_s, s.gyr_radps[:, ids], axis=0)(out.t_s[v] - HOST_OFFSET_S)
+    max_rate = np.abs(np.diff(s.gyr_radps[:, ids], axis=0)).max() / np.diff(s.t_s).min()
+    assert np.abs(out.gyr_radps[v][:, ids] - want).max() < 2e-3 * max_rate
+
+
+def test_no_step_is_found_in_a_steady_or_merely_congested_link(rng):
+    t = np.arange(20000) / 108.0
+    offset = 5.0 + 30e-6 * t + 0.0003 + rng.exponential(0.002, len(t))
+    offset[8000:8300] += rng.uniform(0.0, 0.2, 300)  # 3 s of congestion: delays up to 200 ms
+    assert len(clock_sync.find_clock_steps(offset, step_min_s=ingest.STEP_MIN_S)) == 0
+    offset[12345:] -= 0.08
+    np.testing.assert_array_equal(clock_sync.find_clock_steps(offset, step_min_s=ingest.STEP_MIN_S), [12345])

@@ -73,8 +73,10 @@ def run_fuse(args: argparse.Namespace) -> int:
         raise InputError(f"samples are not on a uniform grid (steps {dt.min():.6f}–{dt.max():.6f} s); "
                          f"run `gtcapture ingest` first", source=str(trial.imu_path))
     rate_hz = 1.0 / dt.mean()
+    # 6-axis mode needs only the accelerometer and gyroscope: a magnetometer outage does not count
+    valid = samples.valid if args.imu_only else samples.valid & samples.mag_valid
     q = estimate_orientations(samples.acc_mps2, samples.gyr_radps, None if args.imu_only else samples.mag_uT,
-                              rate_hz, filter=args.filter, beta=args.beta, zeta=args.zeta, valid=samples.valid)
+                              rate_hz, filter=args.filter, beta=args.beta, zeta=args.zeta, valid=valid)
     window = detect_tpose_window(samples.t_s, samples.gyr_radps, samples.acc_mps2, valid=samples.valid,
                                  source=str(trial.imu_path))
     facing = _facing(args.facing)
