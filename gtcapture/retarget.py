@@ -2,10 +2,10 @@
 
 Method (docs/bvh.md has the details):
 
-1. Joint-name mapping: each body-model joint takes its orientation from one source joint, and
-   its bone (the vector to its child, or to its chain end) corresponds to a source bone between
-   two source points (joints or End Sites).  Names are matched after removing a namespace
-   prefix (``mixamorig:Hips`` → ``Hips``); the skeleton kind is detected from the names.
+1. Joint mapping (gtcapture/skeleton_maps.py): each body-model joint takes its orientation from
+   one source joint, and its bone (the vector to its child, or to its chain end) corresponds to
+   a source bone between two source points (joints or End Sites).  Limbs are matched by their
+   studio's names, the trunk by the hierarchy; fingers, toes and extra spine links are optional.
 2. Reference pose: the source's rest pose (all channels zero, OFFSETs) if it stands — trunk
    and leg bones within 50° of the body model's T-pose, in the source's own body frame (CMU
    01: a T-pose with the legs 20° apart; CMU 131: arms hanging; Mixamo: T-pose) — otherwise
@@ -26,7 +26,7 @@ Method (docs/bvh.md has the details):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -34,9 +34,10 @@ from scipy.spatial.transform import Rotation
 from gtcapture.body import END_SITES, JOINT_NAMES, PARENT_INDEX, BodyDimensions, tpose_offsets, tpose_positions
 from gtcapture.bvh import POSITION_CHANNELS, UNITS_M, Bvh, end_site_positions, forward_kinematics, guess_unit
 from gtcapture.errors import InputError
+from gtcapture.skeleton_maps import END as _END
+from gtcapture.skeleton_maps import SkeletonMap, custom_map, match_skeleton, strip
 
 _J = len(JOINT_NAMES)
-_END = ".end"  # suffix naming a joint's End Site as a bone end
 
 
 def _children(j: int) -> list[int]:
@@ -73,96 +74,6 @@ SECONDARY_AXIS: dict[str, np.ndarray] = {
 # T-pose in the source's body frame (arms may hang or spread: both are neutral in twist).
 _STANDING_CHECK = ("LowerSpine", "MiddleSpine", "Chest", "Neck", "LThigh", "LShin", "RThigh", "RShin")
 _STANDING_MAX_DEG = 50.0
-
-
-@dataclass(frozen=True)
-class SkeletonMap:
-    """How a source skeleton maps onto the body model.
-
-    joints : {body joint: source joint} giving each body joint's orientation (and, by default,
-        its bone ends).  tips : {body joint: source point or None} overriding the source end of
-        a bone ("Name" or "Name.end"; None = no usable bone, orientation only).
-    landmarks : body joints at the same anatomical point as their source joint (shoulders,
-        elbows, wrists, hips, knees, ankles, balls of the feet) — where positions are compared.
-    """
-
-    kind: str
-    joints: dict[str, str]
-    tips: dict[str, str | None] = field(default_factory=dict)
-    landmarks: tuple[str, ...] = ()
-
-
-def _mirror(left: dict[str, str], l2r) -> dict[str, str]:
-    """Complete a map given for the trunk and the left side with the right side."""
-    out = dict(left)
-    for k, v in left.items():
-        if k.startswith("L") and k[1:] in _LIMBS + ("Foot", "Toe"):
-            out["R" + k[1:]] = l2r(v)
-    return out
-
-
-_LIMB_LANDMARKS = tuple(s + j for s in "LR" for j in ("Shoulder", "Forearm", "Hand", "Thigh", "Shin", "Foot", "Toe"))
-
-
-def _lr(pairs):
-    def swap(name: str) -> str:
-        for a, b in pairs:
-            if a in name:
-                return name.replace(a, b)
-        raise KeyError(name)
-    return swap
-
-
-# CMU, 31 joints (as in fairmotion's 01_01.bvh): LowerBack sits on Hips, Neck on Spine1.
-_CMU = SkeletonMap(
-    "cmu",
-    _mirror({
-        "Hip": "Hips", "LowerSpine": "LowerBack", "MiddleSpine": "Spine", "Chest": "Spine1",
-        "Neck": "Neck1", "Head": "Head",
-        "LClavicle": "LeftShoulder", "LShoulder": "LeftArm", "LForearm": "LeftForeArm", "LHand": "LeftHand",
-        "LThigh": "LeftUpLeg", "LShin": "LeftLeg", "LFoot": "LeftFoot", "LToe": "LeftToeBase",
-    }, _lr([("Left", "Right")])),
-    tips={"LHand": "LFingers", "RHand": "RFingers"},
-    landmarks=_LIMB_LANDMARKS,
-)
-# CMU as converted with anatomical names (bvh11's 131_*.bvh): the same 31-joint layout.
-_CMU_ANATOMICAL = SkeletonMap(
-    "cmu_anatomical",
-    _mirror({
-        "Hip": "Hips", "LowerSpine": "lowerback", "MiddleSpine": "Chest", "Chest": "Chest2",
-        "Neck": "Neck", "Head": "Head",
-        "LClavicle": "LeftCollar", "LShoulder": "LeftShoulder", "LForearm": "LeftElbow", "LHand": "LeftWrist",
-        "LThigh": "LeftHip", "LShin": "LeftKnee", "LFoot": "LeftAnkle", "LToe": "LeftToe",
-    }, _lr([("Left", "Right")])),
-    tips={"LHand": "LFingers", "RHand": "RFingers"},
-    landmarks=_LIMB_LANDMARKS,
-)
-# Bandai Namco (22 joints, 6 channels each): no lower-spine joint, zero-length End Sites.
-_BANDAI = SkeletonMap(
-    "bandai_namco",
-    _mirror({
-        "Hip": "Hips", "LowerSpine": "Hips", "MiddleSpine": "Spine", "Chest": "Chest", "Neck": "Neck",
-        "Head": "Head",
-        "LClavicle": "Shoulder_L", "LShoulder": "UpperArm_L", "LForearm": "LowerArm_L", "LHand": "Hand_L",
-        "LThigh": "UpperLeg_L", "LShin": "LowerLeg_L", "LFoot": "Foot_L", "LToe": "Toes_L",
-    }, _lr([("_L", "_R")])),
-    landmarks=_LIMB_LANDMARKS,
-)
-# Mixamo (after removing "mixamorig:"); HeadTop_End is a joint, fingers are ignored.
-_MIXAMO = SkeletonMap(
-    "mixamo",
-    _mirror({
-        "Hip": "Hips", "LowerSpine": "Spine", "MiddleSpine": "Spine1", "Chest": "Spine2", "Neck": "Neck",
-        "Head": "Head",
-        "LClavicle": "LeftShoulder", "LShoulder": "LeftArm", "LForearm": "LeftForeArm", "LHand": "LeftHand",
-        "LThigh": "LeftUpLeg", "LShin": "LeftLeg", "LFoot": "LeftFoot", "LToe": "LeftToeBase",
-    }, _lr([("Left", "Right")])),
-    tips={"Head": "HeadTop_End", "LHand": "LeftHandMiddle1", "RHand": "RightHandMiddle1"},
-    landmarks=_LIMB_LANDMARKS,
-)
-# iPi Mocap Studio names: the body model itself.
-_IPI = SkeletonMap("ipi", {j: j for j in JOINT_NAMES}, landmarks=tuple(JOINT_NAMES))
-SKELETON_MAPS: dict[str, SkeletonMap] = {m.kind: m for m in (_IPI, _CMU, _CMU_ANATOMICAL, _BANDAI, _MIXAMO)}
 
 
 @dataclass(frozen=True)
@@ -203,31 +114,11 @@ def body_bvh(dims: BodyDimensions, root_position_m: np.ndarray, R_local: np.ndar
 # ---------------------------------------------------------------------------------------------
 
 
-def _strip(name: str) -> str:
-    return name.rsplit(":", 1)[-1]
-
-
-def detect_map(src: Bvh) -> SkeletonMap:
-    """The SkeletonMap whose joints all exist in `src` (namespace prefixes ignored)."""
-    names = {_strip(n) for n in src.skeleton.names}
-    missing = {}
-    for m in SKELETON_MAPS.values():
-        need = set(m.joints.values()) | {t.removesuffix(_END) for t in m.tips.values() if t}
-        missing[m.kind] = sorted(need - names)
-        if not missing[m.kind]:
-            return m
-    best = min(missing, key=lambda k: len(missing[k]))
-    raise InputError(
-        f"unknown skeleton: no joint map fits; nearest is {best!r}, missing {missing[best][:8]}; "
-        "pass joint_map={body joint: source joint}"
-    )
-
-
 class _Resolved:
     """A SkeletonMap resolved to indices of one source skeleton."""
 
     def __init__(self, src: Bvh, m: SkeletonMap):
-        index = {_strip(n): i for i, n in enumerate(src.skeleton.names)}
+        index = {strip(n): i for i, n in enumerate(src.skeleton.names)}
         ends = src.skeleton.end_sites
 
         def point(p: str):
@@ -328,7 +219,7 @@ def fit_dimensions(src_measures: dict[str, float], *, fit_proportions: bool = Tr
     then makes its (affine) body length equal the source's.
     """
     unit = _measures(tpose_positions(BodyDimensions(1.0)))  # fractions of height
-    keys = list(unit)
+    keys = [k for k in unit if k in src_measures]  # a length the source lacks keeps its default scale
     chain = ("thigh", "shin", "torso")
     height = float(sum(src_measures[k] for k in chain) / sum(unit[k] for k in chain))
     if not fit_proportions:
@@ -364,14 +255,11 @@ def _src_dirs(res: _Resolved, P, E, f: int) -> list[np.ndarray | None]:
 
 def _resolve(src: Bvh, joint_map) -> tuple[SkeletonMap, _Resolved]:
     if joint_map is None:
-        m = detect_map(src)
+        m = match_skeleton(src.skeleton)
     elif isinstance(joint_map, SkeletonMap):
         m = joint_map
     else:
-        missing = sorted(set(JOINT_NAMES) - set(joint_map))
-        if missing:
-            raise InputError(f"joint_map lacks body joints {missing}")
-        m = SkeletonMap("custom", dict(joint_map))
+        m = custom_map(joint_map)
     try:
         return m, _Resolved(src, m)
     except KeyError as e:
@@ -427,7 +315,11 @@ class _Source:
         ref_pos, _, _, fr = self.ref
         # body joint positions ≈ their orientation joints (shoulders, hips, knees … coincide)
         at = np.array([ref_pos[fr, self.res.orient[j]] for j in range(_J)])
-        height, scales = fit_dimensions(_measures(at), fit_proportions=fit_proportions)
+        measures = _measures(at)
+        if any(self.res.orient[JOINT_NAMES.index(s + "Toe")] == self.res.orient[JOINT_NAMES.index(s + "Foot")]
+               for s in "LR"):
+            del measures["foot"]  # no toe joint: the foot keeps the body model's proportion
+        height, scales = fit_dimensions(measures, fit_proportions=fit_proportions)
         try:
             unit = guess_unit(height)[0]
         except InputError:
@@ -518,9 +410,9 @@ def landmark_errors_m(src: Bvh, result: RetargetResult, joint_map: SkeletonMap |
                       ) -> dict[str, np.ndarray]:
     """{body joint: (F,) metres} distance between retargeted body joints and the source joints
     at the same anatomical point (the map's landmarks), source scaled by result.source_unit_m."""
-    m = joint_map or SKELETON_MAPS.get(result.kind)
-    if m is None:
-        raise InputError(f"pass the SkeletonMap used for a {result.kind!r} joint map (with its landmarks)")
+    if joint_map is None and result.kind == "custom":
+        raise InputError("pass the SkeletonMap used for a 'custom' joint map (with its landmarks)")
+    m = joint_map or match_skeleton(src.skeleton)
     res = _Resolved(src, m)
     pos_src, _ = forward_kinematics(src)
     pos_body, _ = forward_kinematics(result.to_bvh())

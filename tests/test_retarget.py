@@ -11,14 +11,8 @@ from scipy.spatial.transform import Rotation
 from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, tpose_offsets
 from gtcapture.bvh import Bvh, forward_kinematics, read_bvh, write_bvh
 from gtcapture.errors import InputError
-from gtcapture.retarget import (
-    SKELETON_MAPS,
-    body_bvh,
-    detect_map,
-    fit_source,
-    landmark_errors_m,
-    retarget_to_body,
-)
+from gtcapture.retarget import body_bvh, fit_source, landmark_errors_m, retarget_to_body
+from gtcapture.skeleton_maps import load_joint_map, match_skeleton
 
 BVH_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bvh"
 _J = len(JOINT_NAMES)
@@ -138,7 +132,7 @@ def test_real_mocap_retargets_within_a_few_cm(rel, kind, reference, unit):
     res = retarget_to_body(src)
     assert 1.4 <= res.dims.height_m <= 1.9
     err = np.stack(list(landmark_errors_m(src, res).values()), axis=1)  # (F, landmarks) m
-    assert err.shape[1] == len(SKELETON_MAPS[kind].landmarks) == 14
+    assert err.shape[1] == len(match_skeleton(src.skeleton).landmarks) == 14
     # Measured (docs/bvh.md): max 6.2 cm (CMU 01_01 left shoulder: CMU's clavicle starts at the
     # sternum, the body model's 9 cm higher), median ≤ 0.4 cm.
     assert np.median(err) < 0.01
@@ -151,8 +145,8 @@ def test_real_mocap_retargets_within_a_few_cm(rel, kind, reference, unit):
 
 def test_unknown_skeleton_is_refused():
     src = _real("format_examples/biovision_spec_example.bvh")
-    with pytest.raises(InputError, match="joint_map"):
-        detect_map(src)
+    with pytest.raises(InputError, match="joint-map"):
+        match_skeleton(src.skeleton)
 
 
 def test_a_custom_joint_map_retargets_renamed_joints(rng):
@@ -164,10 +158,104 @@ def test_a_custom_joint_map_retargets_renamed_joints(rng):
     sk = bvh.skeleton
     renamed = Bvh(BvhSkeleton(tuple("ns:bone_" + n for n in sk.names), sk.parents, sk.offsets, sk.channels,
                               sk.end_sites), bvh.frame_time_s, bvh.motion)
-    with pytest.raises(InputError, match="joint_map"):
+    with pytest.raises(InputError, match="joint-map"):
         retarget_to_body(renamed)
     res = retarget_to_body(renamed, joint_map={j: "bone_" + j for j in JOINT_NAMES})
     assert res.kind == "custom"
     np.testing.assert_allclose(res.R_local, R_local, atol=1e-7)
     with pytest.raises(InputError, match="SkeletonMap"):
         landmark_errors_m(renamed, res)
+
+
+def _drop_leaves(src: Bvh, names) -> Bvh:
+    """src without the leaf joints `names` (dropped children first); a parent left without
+    children gets the dropped joint's OFFSET as its End Site, as an exporter would write it."""
+    from gtcapture.bvh import BvhSkeleton
+
+    sk = src.skeleton
+    drop = {sk.names.index(n) for n in names}
+    ends = dict(sk.end_sites)
+    for j in sorted(drop, reverse=True):
+        assert not [c for c in range(sk.n_joints) if sk.parents[c] == j and c not in drop], sk.names[j]
+        p = int(sk.parents[j])
+        if p not in drop and not any(sk.parents[c] == p and c not in drop for c in range(sk.n_joints)):
+            ends.setdefault(p, sk.offsets[j])
+    keep = [j for j in range(sk.n_joints) if j not in drop]
+    new = {j: i for i, j in enumerate(keep)}
+    starts = sk.channel_starts()
+    cols = [starts[j] + k for j in keep for k in range(len(sk.channels[j]))]
+    skel = BvhSkeleton(tuple(sk.names[j] for j in keep), np.array([new.get(int(sk.parents[j]), -1) for j in keep]),
+                       sk.offsets[keep], tuple(sk.channels[j] for j in keep),
+                       {new[j]: v for j, v in ends.items() if j in new})
+    return Bvh(skel, src.frame_time_s, src.motion[:, cols])
+
+
+_CMU_FINGERS = ("LFingers", "LeftFingerBase", "LThumb", "RFingers", "RightFingerBase", "RThumb")
+
+
+@pytest.mark.parametrize("drop, n_landmarks", [(_CMU_FINGERS, 14), (("LeftToeBase", "RightToeBase"), 12),
+                                               (_CMU_FINGERS + ("LeftToeBase", "RightToeBase"), 12)])
+def test_cmu_clips_without_fingers_or_toes_retarget_as_well(drop, n_landmarks):
+    """Other studios' CMU exports: hands ending at the wrist, feet without toe joints."""
+    full = _real("cmu/01_01.bvh")
+    src = _drop_leaves(full, drop)
+    assert src.skeleton.n_joints == full.skeleton.n_joints - len(drop)
+    m = match_skeleton(src.skeleton)
+    assert m.kind == "cmu" and len(m.landmarks) == n_landmarks
+    res = retarget_to_body(src)
+    err = np.stack(list(landmark_errors_m(src, res).values()), axis=1)
+    assert np.median(err) < 0.01 and err.max() < 0.07
+    # the limbs still follow the full skeleton's retargeting (toes aside: the toe turns with the foot)
+    ref = retarget_to_body(full)
+    p_ref, _ = forward_kinematics(ref.to_bvh())
+    p_got, _ = forward_kinematics(res.to_bvh())
+    body = [j for j, n in enumerate(JOINT_NAMES) if not n.endswith("Toe")]
+    assert np.percentile(np.linalg.norm(p_got[:, body] - p_ref[:, body], axis=-1), 95) < 0.01
+
+
+def test_a_trunk_named_otherwise_is_matched_by_the_hierarchy(rng):
+    """CMU limb names on a trunk without LowerBack, Spine1 or Neck1: the body model in disguise."""
+    from gtcapture.bvh import BvhSkeleton
+
+    dims = BodyDimensions(1.72)
+    root, R_local = _smooth_motion(rng, F=20)
+    bvh = body_bvh(dims, root + [0, 0.9, 0], R_local, 0.02)
+    rename = {"Hip": "Hips", "LowerSpine": "Spine", "MiddleSpine": "Back", "Chest": "UpperChest", "Neck": "Neck",
+              "Head": "Head"}
+    cmu = {"Clavicle": "Shoulder", "Shoulder": "Arm", "Forearm": "ForeArm", "Hand": "Hand", "Thigh": "UpLeg",
+           "Shin": "Leg", "Foot": "Foot", "Toe": "ToeBase"}
+    for s, word in (("L", "Left"), ("R", "Right")):
+        rename.update({s + k: word + v for k, v in cmu.items()})
+    sk = bvh.skeleton
+    src = Bvh(BvhSkeleton(tuple(rename[n] for n in sk.names), sk.parents, sk.offsets, sk.channels, sk.end_sites),
+              bvh.frame_time_s, bvh.motion)
+    m = match_skeleton(src.skeleton)
+    assert (m.joints["LowerSpine"], m.joints["MiddleSpine"], m.joints["Chest"]) == ("Spine", "Back", "UpperChest")
+    res = retarget_to_body(src, source_unit_m=1.0)
+    np.testing.assert_allclose(res.R_local, R_local, atol=1e-7)
+
+
+def test_a_joint_map_file_maps_an_unknown_skeleton_and_bad_ones_are_refused(tmp_path, rng):
+    import json
+
+    from gtcapture.bvh import BvhSkeleton
+
+    root, R_local = _smooth_motion(rng, F=10)
+    bvh = body_bvh(BodyDimensions(1.75), root, R_local, 0.02)
+    sk = bvh.skeleton
+    src = Bvh(BvhSkeleton(tuple("b" + n for n in sk.names), sk.parents, sk.offsets, sk.channels, sk.end_sites),
+              bvh.frame_time_s, bvh.motion)
+    path = tmp_path / "map.json"
+    path.write_text(json.dumps({j: "b" + j for j in JOINT_NAMES}))
+    res = retarget_to_body(src, joint_map=load_joint_map(path))
+    np.testing.assert_allclose(res.R_local, R_local, atol=1e-7)
+    path.write_text(json.dumps({"Hip": "bHip"}))
+    with pytest.raises(InputError, match="lacks body joints") as e:
+        load_joint_map(path)
+    assert str(path) in str(e.value)
+    path.write_text("{not json")
+    with pytest.raises(InputError, match="not valid JSON"):
+        load_joint_map(path)
+    path.write_text(json.dumps({j: "nope" + j for j in JOINT_NAMES}))
+    with pytest.raises(InputError, match="source has no joint"):
+        retarget_to_body(src, joint_map=load_joint_map(path))

@@ -1,6 +1,7 @@
 """The studio simulator and `gtcapture simulate` (IMU-only sessions; depth is benched)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from gtcapture.cli import main
 from gtcapture.errors import InputError
 from gtcapture.layout import Session, read_extrinsics
 from gtcapture.sim.session import SimulationConfig, simulate_session
+
+BVH_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bvh"
 
 N_IMU = len(load_garment().imus)
 
@@ -150,3 +153,41 @@ def test_trial_depth_renders_the_same_in_parallel_and_inline(session, tmp_path):
         out[workers] = [trial.kinect(cam).read_frame(5) for cam in cameras]
     assert all(np.array_equal(a, b) for a, b in zip(out[1], out[2]))
     assert (out[1][0] > 0).mean() > 0.5
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--seconds", "2"], "T-pose hold"),
+    (["--speed", "9"], "speed"),
+    (["--motion", "MISSING"], "no such BVH"),
+    (["--motion", "UNKNOWN"], "no joint map fits"),
+    (["--joint-map", "map.json"], "procedural"),
+])
+def test_simulate_refuses_bad_arguments_before_any_work(tmp_path, argv, match, capsys):
+    """With depth on, the board alone takes minutes: every refusal must come first, and nothing is written."""
+    spec = BVH_DIR / "format_examples" / "biovision_spec_example.bvh"
+    if "UNKNOWN" in argv and not spec.exists():
+        pytest.skip(f"shared BVH file {spec} not found")
+    argv = [str(spec) if a == "UNKNOWN" else str(tmp_path / "none.bvh") if a == "MISSING" else a for a in argv]
+    out = tmp_path / "s"
+    assert main(["simulate", str(out), "--quiet", *argv]) == 2
+    assert match in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_simulate_takes_a_joint_map_for_an_unknown_skeleton(tmp_path):
+    from gtcapture.body import JOINT_NAMES, BodyDimensions
+    from gtcapture.bvh import Bvh, BvhSkeleton, write_bvh
+    from gtcapture.retarget import body_bvh
+
+    F = 60
+    bvh = body_bvh(BodyDimensions(1.7), np.tile([0.0, 0.95, 0.0], (F, 1)),
+                   np.broadcast_to(np.eye(3), (F, len(JOINT_NAMES), 3, 3)), 1 / 30)
+    sk = bvh.skeleton
+    path = write_bvh(tmp_path / "odd.bvh", Bvh(BvhSkeleton(tuple("q_" + n for n in sk.names), sk.parents, sk.offsets,
+                                                           sk.channels, sk.end_sites), bvh.frame_time_s, bvh.motion))
+    jm = tmp_path / "map.json"
+    jm.write_text(json.dumps({j: "q_" + j for j in JOINT_NAMES}))
+    common = ["--motion", str(path), "--no-depth", "--quiet"]
+    assert main(["simulate", str(tmp_path / "refused"), *common]) == 2
+    assert main(["simulate", str(tmp_path / "s"), *common, "--joint-map", str(jm)]) == 0
+    assert Session(tmp_path / "s").trial_ids() == ["odd-01"]

@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+from pathlib import Path
 
 from gtcapture import atomic
 from gtcapture.bvh import UNITS_M, Bvh, forward_kinematics, guess_unit, read_bvh, vertical_extent
 from gtcapture.errors import InputError
 from gtcapture.retarget import fit_source
+from gtcapture.skeleton_maps import SkeletonMap, load_joint_map
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,14 +20,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--positions", metavar="OUT.csv",
                    help="write world joint positions, one row per frame, columns <joint>_x/_y/_z (file units)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT.csv if it exists")
+    p.add_argument("--joint-map", metavar="FILE.json",
+                   help="{body joint: source joint} for a skeleton no built-in map fits (docs/bvh.md)")
     p.set_defaults(func=run)
 
 
-def summary(bvh: Bvh) -> str:
+def summary(bvh: Bvh, joint_map: SkeletonMap | None = None) -> str:
     """Human-readable summary: joints, frames, frame rate, channel orders, units guess, height.
 
     The units guess uses the stature fitted by retargeting when the skeleton is recognised
-    (CMU, Bandai Namco, Mixamo, iPi), otherwise the joint extent (which lacks the head top)."""
+    (CMU, Bandai Namco, Mixamo, iPi, or by `joint_map`), otherwise the joint extent (which lacks
+    the head top)."""
     sk = bvh.skeleton
     lines = [
         f"joints: {sk.n_joints} ({sk.n_channels} channels, {len(sk.end_sites)} end sites)",
@@ -42,7 +47,7 @@ def summary(bvh: Bvh) -> str:
     extent = vertical_extent(bvh)
     lines.append(f"body height (joint extent along +y, median over frames): {extent:.4g} file units")
     try:
-        fit = fit_source(bvh)
+        fit = fit_source(bvh, joint_map=joint_map)
     except InputError:
         fit = None
         height, how = extent, "joint extent"
@@ -71,9 +76,12 @@ def positions_csv(bvh: Bvh) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    joint_map = load_joint_map(args.joint_map) if args.joint_map else None
+    if args.positions and not args.overwrite and Path(args.positions).exists():
+        raise InputError("exists already; pass --overwrite to replace it", source=args.positions)
     bvh = read_bvh(args.file)
     print(f"{args.file}")
-    print(summary(bvh))
+    print(summary(bvh, joint_map))
     if args.positions:
         atomic.write_text(args.positions, positions_csv(bvh), overwrite=args.overwrite)
         print(f"wrote {bvh.n_frames} frames x {bvh.skeleton.n_joints} joints to {args.positions}")

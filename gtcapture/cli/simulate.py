@@ -15,6 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("out", help="new session directory")
     p.add_argument("--motion", default="upper-arms", metavar="{" + ",".join(MOTION_TYPES) + ",FILE.bvh}",
                    help="procedural motion type or a BVH file to retarget (default: upper-arms)")
+    p.add_argument("--joint-map", metavar="FILE.json",
+                   help="{body joint: source joint} for a BVH skeleton no built-in map fits (docs/bvh.md)")
     p.add_argument("--seconds", type=float, default=None, help="trial length, s (default: the motion's own)")
     p.add_argument("--speed", type=float, default=1.0, help="speed factor (default 1)")
     p.add_argument("--trials", type=int, default=1, help="number of trials (default 1)")
@@ -33,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = SimulationConfig(motion=args.motion, seconds=args.seconds, speed=args.speed, trials=args.trials,
                               kinect=args.kinect, seed=args.seed, depth=not args.no_depth,
-                              repetitions=args.repetitions, workers=args.workers)
+                              repetitions=args.repetitions, workers=args.workers, joint_map=args.joint_map)
     session = simulate_session(args.out, config, progress=not args.quiet)
     print(f"wrote {session.path} ({len(session.trial_ids())} trials: {', '.join(session.trial_ids())})")
     return 0

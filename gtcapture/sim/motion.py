@@ -451,21 +451,24 @@ BVH_LEAD_IN_S = 1.5  # min-jerk blend from the held T-pose into the file's first
 
 
 def bvh_motion(path: str | Path, *, dims: BodyDimensions | None = None, seconds: float | None = None,
-               speed: float = 1.0, calibration_pose: bool = True) -> SplineMotion:
+               speed: float = 1.0, calibration_pose: bool = True, joint_map=None) -> SplineMotion:
     """A BVH file retargeted onto the body model (gtcapture.retarget) and splined in time.
 
     speed : plays the file `speed` times faster; seconds : keeps the first `seconds` of the result.
     calibration_pose : as in the studio, the subject first holds the T-pose facing north for
     TPOSE_HOLD_S, then blends (min-jerk, BVH_LEAD_IN_S) into the file's first frame; the file's
     motion is turned about the vertical so that it starts facing north (+z) too.  False keeps
-    the file as it is (start pose and heading).
+    the file as it is (start pose and heading).  joint_map : as gtcapture.retarget.retarget_to_body
+    (default: matched by role).
     """
     if not 0.2 <= speed <= 3.0:
         raise InputError(f"speed factor must be within 0.2–3, got {speed}")
+    if calibration_pose and seconds is not None and seconds <= TPOSE_HOLD_S:
+        raise InputError(f"seconds must exceed the {TPOSE_HOLD_S} s T-pose hold, got {seconds}")
     from gtcapture.bvh import read_bvh
     from gtcapture.retarget import retarget_to_body
 
-    res = retarget_to_body(read_bvh(path), dims=dims)
+    res = retarget_to_body(read_bvh(path), dims=dims, joint_map=joint_map)
     dt = res.frame_time_s / speed
     root, R = res.root_position_m, res.R_local
     if calibration_pose:

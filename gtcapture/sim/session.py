@@ -40,7 +40,8 @@ from gtcapture.errors import InputError
 from gtcapture.layout import Session, extrinsics_to_json
 from gtcapture.sim.body_surface import BodySurface, IrRayCaster
 from gtcapture.sim.garment import DisplacementModel, GarmentTruth, simulate_garment
-from gtcapture.sim.motion import MOTION_TYPES, Motion, bvh_motion, procedural_motion
+from gtcapture.sim.motion import MOTION_TYPES, TPOSE_HOLD_S, Motion, bvh_motion, procedural_motion
+from gtcapture.skeleton_maps import load_joint_map
 
 TRUTH_RATE_HZ = 100.0
 PAUSE_BETWEEN_RECORDINGS_S = 20.0
@@ -56,6 +57,7 @@ class SimulationConfig:
     (False = skip board, background and trial depth: fast runs for tests and fusion work).
     repetitions : per trial (None = as many as fit in `seconds`, else 3).
     workers : processes rendering the trial depth (one camera each); 1 = in this process.
+    joint_map : a JSON file {body joint: source joint} for a BVH skeleton no built-in map fits.
     """
 
     motion: str = "upper-arms"
@@ -69,13 +71,24 @@ class SimulationConfig:
     board_poses: int = 24
     background_frames: int = 10
     workers: int = 2
+    joint_map: str | None = None
     displacement: DisplacementModel = field(default_factory=DisplacementModel)
 
     def validate(self) -> None:
+        """Cheap checks of the settings (the motions themselves are made, and so checked, before
+        simulate_session writes or renders anything)."""
         if self.motion not in MOTION_TYPES and not str(self.motion).lower().endswith(".bvh"):
             raise InputError(f"--motion must be one of {list(MOTION_TYPES)} or a .bvh file, got {self.motion!r}")
         if self.motion not in MOTION_TYPES and not Path(self.motion).is_file():
             raise InputError("no such BVH file", source=str(self.motion))
+        if self.joint_map is not None and self.motion in MOTION_TYPES:
+            raise InputError(f"a joint map retargets a BVH file; motion {self.motion!r} is procedural")
+        if self.seconds is not None and not self.seconds > TPOSE_HOLD_S:
+            raise InputError(f"seconds must exceed the {TPOSE_HOLD_S} s T-pose hold, got {self.seconds}")
+        if not 0.2 <= self.speed <= 3.0:
+            raise InputError(f"speed factor must be within 0.2–3, got {self.speed}")
+        if self.repetitions is not None and self.repetitions < 1:
+            raise InputError(f"repetitions must be ≥ 1, got {self.repetitions}")
         if self.trials < 1:
             raise InputError(f"trials must be ≥ 1, got {self.trials}")
         if self.workers < 1:
@@ -123,7 +136,8 @@ def make_motion(config: SimulationConfig, dims: BodyDimensions, rng: np.random.G
         start = (0.0, -1.0) if config.motion == "walking" else (0.0, 0.0)
         return procedural_motion(config.motion, dims=dims, repetitions=config.repetitions, speed=config.speed,
                                  seconds=config.seconds, rng=rng, start_world_m=start)
-    return bvh_motion(config.motion, dims=dims, seconds=config.seconds, speed=config.speed)
+    joint_map = load_joint_map(config.joint_map) if config.joint_map else None
+    return bvh_motion(config.motion, dims=dims, seconds=config.seconds, speed=config.speed, joint_map=joint_map)
 
 
 def write_truth(trial_truth_dir: Path, motion: Motion, truth: GarmentTruth) -> None:
@@ -185,9 +199,15 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
     from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
 
     config.validate()
+    if (Path(out) / "session.json").exists():
+        raise InputError("already holds a session; choose a new directory", source=str(out))
     seeds = np.random.SeedSequence(config.seed)
     s_subject, s_cameras, s_board, s_trials = seeds.spawn(4)
     subject = Subject.random(np.random.default_rng(s_subject))
+    # every trial's motion first: a motion that cannot be made (a BVH no joint map fits, a trial
+    # too short) is refused before anything is written or rendered
+    trial_seeds = [s_trial.spawn(4) for s_trial in s_trials.spawn(config.trials)]
+    motions = [make_motion(config, subject.dims, np.random.default_rng(s_motion)) for s_motion, *_ in trial_seeds]
     rng_cam = np.random.default_rng(s_cameras)
     intr = kinect_intrinsics(config.kinect)
     T_world_cam = place_cameras(2, rng=rng_cam)
@@ -232,14 +252,12 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
         timeline_s += config.background_frames / 30.0 + PAUSE_BETWEEN_RECORDINGS_S
 
     motion_name = config.motion if config.motion in MOTION_TYPES else Path(config.motion).stem
-    for i, s_trial in enumerate(s_trials.spawn(config.trials)):
-        s_motion, s_garment, s_packets, s_render = s_trial.spawn(4)
-        r_motion, r_garment, r_packets = (np.random.default_rng(s) for s in (s_motion, s_garment, s_packets))
+    for i, ((_, s_garment, s_packets, s_render), motion) in enumerate(zip(trial_seeds, motions)):
+        r_garment, r_packets = (np.random.default_rng(s) for s in (s_garment, s_packets))
         trial_id = f"{motion_name}-{i + 1:02d}"
-        bar.set_description(f"{trial_id} motion+IMU")
+        bar.set_description(f"{trial_id} IMU")
         t0 = time.perf_counter()
         timing = {}
-        motion = make_motion(config, subject.dims, r_motion)
         truth = simulate_garment(motion, garment, r_garment, displacement=config.displacement,
                                  truth_rate_hz=TRUTH_RATE_HZ, ir_distance=ir)
         timing["motion_imu"] = time.perf_counter() - t0
