@@ -27,7 +27,8 @@ from scipy.spatial.transform import Rotation
 
 from eval.metrics import joint_errors
 from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, body_pose_world, paper_joint_rotations
-from gtcapture.bvh import forward_kinematics, read_bvh
+from gtcapture.bvh import forward_kinematics
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.cli import main as gtcapture_main
 from gtcapture.cli.fit import fit_trial, write_ground_truth
 from gtcapture.layout import Trial

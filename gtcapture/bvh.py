@@ -1,4 +1,5 @@
-"""BVH motion files: read, write, and forward kinematics for all frames at once.
+"""BVH motion files: the data model, writing, and forward kinematics for all frames at once
+(reading: gtcapture/bvh_parse.py).
 
 Format (Biovision, as used by CMU, Bandai Namco, Mixamo, iPi; details and traps in docs/bvh.md):
 
@@ -16,9 +17,7 @@ Format (Biovision, as used by CMU, Bandai Namco, Mixamo, iPi; details and traps 
   translation in the parent's frame.
 - World: ``R_world_j = R_world_parent R_local_j``, ``p_j = p_parent + R_world_parent t_j``.
 
-The parser is hand-written (line based) because no maintained library reads names with spaces,
-position channels on every joint and reports the file line of an error; bvhio is used in the
-tests as the independent reference for forward kinematics.
+bvhio is used in the tests as the independent reference for forward kinematics.
 """
 
 from __future__ import annotations
@@ -32,7 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gtcapture import atomic
-from gtcapture.errors import FormatError, InputError
+from gtcapture.errors import InputError
 
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -307,199 +306,6 @@ def guess_unit(height: float) -> tuple[str, float]:
     if best is None:
         raise InputError(f"body height {height:.4g} file units is implausible in any of {list(UNITS_M)}")
     return best[1], best[2]
-
-
-# ---------------------------------------------------------------------------------------------
-# Reading
-
-
-class _Lines:
-    """Non-blank lines with their 1-based numbers; names the file in errors."""
-
-    def __init__(self, text: str, source: str):
-        self.source = source
-        raw = text.splitlines()  # handles LF, CRLF and lone CR line ends
-        self.items = [(i + 1, s.strip()) for i, s in enumerate(raw) if s.strip()]
-        self.pos = 0
-        self.last_line = len(raw)
-
-    def error(self, message: str, line: int | None = None) -> FormatError:
-        return FormatError(message, source=self.source, line=line)
-
-    def next(self, expecting: str) -> tuple[int, str]:
-        if self.pos >= len(self.items):
-            raise self.error(f"unexpected end of file, expected {expecting}", self.last_line)
-        item = self.items[self.pos]
-        self.pos += 1
-        return item
-
-
-def _floats(tokens: list[str], lines: _Lines, line: int, what: str) -> np.ndarray:
-    try:
-        values = np.array([float(t) for t in tokens], dtype=np.float64)
-    except ValueError:
-        bad = next(t for t in tokens if not _is_float(t))
-        raise lines.error(f"{what}: {bad!r} is not a number", line) from None
-    if not np.all(np.isfinite(values)):
-        raise lines.error(f"{what}: NaN or infinite value", line)
-    return values
-
-
-def _is_float(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
-
-
-def _split_header(text: str, keyword: str) -> tuple[str, bool]:
-    """'JOINT name {' → ('name', True): the name is the rest of the line, maybe with spaces."""
-    rest = text[len(keyword):].strip()
-    opens = rest.endswith("{")
-    if opens:
-        rest = rest[:-1].rstrip()
-    return rest, opens
-
-
-def read_bvh(path: str | os.PathLike) -> Bvh:
-    """Read a BVH file.  Raises FormatError naming the file and line for a malformed file."""
-    path = Path(path)
-    text = path.read_text(encoding="utf-8", errors="replace")
-    return parse_bvh(text, source=str(path))
-
-
-def parse_bvh(text: str, source: str = "<string>") -> Bvh:
-    """Parse BVH text (see read_bvh); `source` names it in errors."""
-    lines = _Lines(text, source)
-    line, s = lines.next("HIERARCHY")
-    if s != "HIERARCHY":
-        raise lines.error(f"expected HIERARCHY, found {s[:40]!r}", line)
-
-    names: list[str] = []
-    parents: list[int] = []
-    offsets: list[np.ndarray] = []
-    channels: list[tuple[str, ...]] = []
-    end_sites: dict[int, np.ndarray] = {}
-    opened_at: dict[int, int] = {}
-
-    def expect_open(has_open: bool, what: str):
-        if has_open:
-            return
-        ln, tok = lines.next(f"'{{' after {what}")
-        if tok != "{":
-            raise lines.error(f"expected '{{' after {what}, found {tok[:40]!r}", ln)
-
-    def parse_joint(name: str, parent: int, header_line: int, has_open: bool):
-        expect_open(has_open, f"joint {name!r}")
-        j = len(names)
-        names.append(name)
-        parents.append(parent)
-        offsets.append(None)
-        channels.append(())
-        opened_at[j] = header_line
-        while True:
-            ln, tok = lines.next(f"'}}' closing joint {name!r} opened on line {header_line}")
-            words = tok.split()
-            key = words[0]
-            if key == "OFFSET":
-                if len(words) != 4:
-                    raise lines.error(f"OFFSET of {name!r} needs 3 numbers, got {len(words) - 1}", ln)
-                offsets[j] = _floats(words[1:], lines, ln, f"OFFSET of {name!r}")
-            elif key == "CHANNELS":
-                if len(words) < 2 or not words[1].isdigit():
-                    raise lines.error(f"CHANNELS of {name!r} must start with a count", ln)
-                n = int(words[1])
-                chans = tuple(words[2:])
-                if len(chans) != n:
-                    raise lines.error(f"CHANNELS of {name!r} says {n} but lists {len(chans)}", ln)
-                for c in chans:
-                    if c not in POSITION_CHANNELS + ROTATION_CHANNELS:
-                        raise lines.error(
-                            f"unknown channel {c!r} on {name!r}; known: "
-                            f"{', '.join(POSITION_CHANNELS + ROTATION_CHANNELS)}", ln)
-                if len(set(chans)) != n:
-                    raise lines.error(f"repeated channel in CHANNELS of {name!r}", ln)
-                channels[j] = chans
-            elif key == "JOINT":
-                child, child_open = _split_header(tok, "JOINT")
-                if not child:
-                    raise lines.error("JOINT without a name", ln)
-                if child in names:
-                    raise lines.error(f"duplicate joint name {child!r}", ln)
-                parse_joint(child, j, ln, child_open)
-            elif key == "End":
-                rest, end_open = _split_header(tok, "End")
-                if rest != "Site":
-                    raise lines.error(f"expected 'End Site', found {tok[:40]!r}", ln)
-                if j in end_sites:
-                    raise lines.error(f"second End Site in joint {name!r}", ln)
-                expect_open(end_open, "End Site")
-                ln2, tok2 = lines.next("OFFSET of End Site")
-                w2 = tok2.split()
-                if w2[0] != "OFFSET" or len(w2) != 4:
-                    raise lines.error(f"End Site of {name!r} needs 'OFFSET x y z', found {tok2[:40]!r}", ln2)
-                end_sites[j] = _floats(w2[1:], lines, ln2, f"End Site OFFSET of {name!r}")
-                ln3, tok3 = lines.next(f"'}}' closing End Site of {name!r}")
-                if tok3 != "}":
-                    raise lines.error(f"expected '}}' closing End Site of {name!r}, found {tok3[:40]!r}", ln3)
-            elif tok == "}":
-                if offsets[j] is None:
-                    raise lines.error(f"joint {name!r} (line {header_line}) has no OFFSET", ln)
-                return
-            elif key in ("MOTION", "ROOT"):
-                raise lines.error(
-                    f"unbalanced braces: {key} inside joint {name!r} opened on line {header_line}", ln)
-            else:
-                raise lines.error(f"unexpected {tok[:40]!r} in joint {name!r}", ln)
-
-    line, s = lines.next("ROOT")
-    while True:
-        if s.split()[0] == "ROOT":
-            root, root_open = _split_header(s, "ROOT")
-            if not root:
-                raise lines.error("ROOT without a name", line)
-            if root in names:
-                raise lines.error(f"duplicate joint name {root!r}", line)
-            parse_joint(root, -1, line, root_open)
-        elif s == "MOTION":
-            break
-        elif s == "}":
-            raise lines.error("unbalanced braces: '}' with no open joint", line)
-        else:
-            raise lines.error(f"expected ROOT or MOTION, found {s[:40]!r}", line)
-        line, s = lines.next("MOTION")
-    if not names:
-        raise lines.error("no ROOT joint before MOTION", line)
-
-    line, s = lines.next("'Frames: N'")
-    key, _, value = s.partition(":")
-    if key.strip() != "Frames" or not value.strip().isdigit():
-        raise lines.error(f"expected 'Frames: <count>', found {s[:40]!r}", line)
-    n_frames = int(value)
-    line, s = lines.next("'Frame Time: dt'")
-    key, _, value = s.partition(":")
-    if key.split() != ["Frame", "Time"]:
-        raise lines.error(f"expected 'Frame Time: <seconds>', found {s[:40]!r}", line)
-    frame_time = _floats(value.split(), lines, line, "Frame Time")
-    if frame_time.shape != (1,) or frame_time[0] <= 0:
-        raise lines.error(f"Frame Time must be one positive number of seconds, found {value.strip()!r}", line)
-
-    n_channels = sum(len(c) for c in channels)
-    data = lines.items[lines.pos:]
-    if len(data) != n_frames:
-        where = data[n_frames][0] if len(data) > n_frames else lines.last_line
-        raise lines.error(
-            f"'Frames: {n_frames}' but the file has {len(data)} motion lines"
-            + (" (truncated MOTION section?)" if len(data) < n_frames else ""), where)
-    motion = np.empty((n_frames, n_channels), dtype=np.float64)
-    for f, (ln, row) in enumerate(data):
-        tokens = row.split()
-        if len(tokens) != n_channels:
-            raise lines.error(f"frame {f} has {len(tokens)} values, the hierarchy has {n_channels} channels", ln)
-        motion[f] = _floats(tokens, lines, ln, f"frame {f}")
-    skeleton = BvhSkeleton(tuple(names), np.array(parents), np.array(offsets), tuple(channels), end_sites)
-    return Bvh(skeleton, float(frame_time[0]), motion)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,11 +17,10 @@ from gtcapture.bvh import (
     format_bvh,
     forward_kinematics,
     guess_unit,
-    parse_bvh,
-    read_bvh,
     vertical_extent,
     write_bvh,
 )
+from gtcapture.bvh_parse import parse_bvh, read_bvh
 from gtcapture.errors import FormatError, InputError
 
 BVH_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bvh"

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gtcapture.bvh import end_site_positions, forward_kinematics, read_bvh
+from gtcapture.bvh import end_site_positions, forward_kinematics
+from gtcapture.bvh_parse import read_bvh
 
 CMU = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bvh" / "cmu"
 N_FRAMES = 400  # the AMC has 2752 frames; 400 keep the test quick and span jumps and a turn

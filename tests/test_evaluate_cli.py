@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gtcapture.bvh import Bvh, read_bvh, write_bvh
+from gtcapture.bvh import Bvh, write_bvh
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.cli import main
 from gtcapture.cli.evaluate import read_joint_angles_csv
 from gtcapture.cli.fuse import joint_angles_csv

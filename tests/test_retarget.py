@@ -9,7 +9,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, tpose_offsets
-from gtcapture.bvh import Bvh, forward_kinematics, read_bvh, write_bvh
+from gtcapture.bvh import Bvh, forward_kinematics, write_bvh
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.errors import InputError
 from gtcapture.retarget import body_bvh, fit_source, landmark_errors_m, retarget_to_body
 from gtcapture.skeleton_maps import load_joint_map, match_skeleton

@@ -61,7 +61,8 @@ def test_truth_bvh_reproduces_the_joint_angles(session):
     from scipy.spatial.transform import Rotation
 
     from gtcapture.body import paper_joint_rotations
-    from gtcapture.bvh import forward_kinematics, read_bvh
+    from gtcapture.bvh import forward_kinematics
+    from gtcapture.bvh_parse import read_bvh
 
     tdir = session.truth_dir / "lower-arms-01"
     bvh = read_bvh(tdir / "motion.bvh")

@@ -95,7 +95,7 @@ def test_pair_frames_picks_the_nearest(tmp_path):
 
 
 def test_ground_truth_files_round_trip(tmp_path, rendered):
-    from gtcapture.bvh import read_bvh
+    from gtcapture.bvh_parse import read_bvh
     from gtcapture.cli.fit import CONFIDENCE_COLUMNS, write_ground_truth
     from gtcapture.fit.skeleton import SequenceFit, tpose_parameters
     from gtcapture.layout import Session

@@ -8,7 +8,8 @@ import io
 from pathlib import Path
 
 from gtcapture import atomic
-from gtcapture.bvh import UNITS_M, Bvh, forward_kinematics, guess_unit, read_bvh, vertical_extent
+from gtcapture.bvh import UNITS_M, Bvh, forward_kinematics, guess_unit, vertical_extent
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.errors import InputError
 from gtcapture.retarget import fit_source
 from gtcapture.skeleton_maps import SkeletonMap, load_joint_map

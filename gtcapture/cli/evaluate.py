@@ -28,7 +28,7 @@ from eval.rerun_log import write_trial_recording
 from fusion.garment import load_garment
 from gtcapture import layout
 from gtcapture.body import PAPER_JOINTS
-from gtcapture.bvh import read_bvh
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.camera import depth_to_points
 from gtcapture.errors import FormatError, InputError
 

@@ -465,7 +465,7 @@ def bvh_motion(path: str | Path, *, dims: BodyDimensions | None = None, seconds:
         raise InputError(f"speed factor must be within 0.2–3, got {speed}")
     if calibration_pose and seconds is not None and seconds <= TPOSE_HOLD_S:
         raise InputError(f"seconds must exceed the {TPOSE_HOLD_S} s T-pose hold, got {seconds}")
-    from gtcapture.bvh import read_bvh
+    from gtcapture.bvh_parse import read_bvh
     from gtcapture.retarget import retarget_to_body
 
     res = retarget_to_body(read_bvh(path), dims=dims, joint_map=joint_map)
