@@ -73,10 +73,10 @@ def main() -> None:
 
 def run(trial: Trial, write: bool) -> None:
     t = time.perf_counter()
-    fit, t_host_s = fit_trial(trial)
+    fit, t_host_s, damaged = fit_trial(trial)
     runtime_s = time.perf_counter() - t
     if write:
-        write_ground_truth(trial, fit, t_host_s, overwrite=True)
+        write_ground_truth(trial, fit, t_host_s, damaged, overwrite=True)
     truth = read_bvh(trial.session.truth_dir / trial.trial_id / "motion.bvh")
     p_true, R_true = _interp_truth(truth, float(trial.meta["t_start_host_s"]), t_host_s)
     p_fit, R_fit = body_pose_world(fit.dims, fit.root_position_m(), fit.R_local())

@@ -171,6 +171,25 @@ def read_depth_png(path: Path, intrinsics: CameraIntrinsics | None = None) -> np
     return img
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the last chunk of every complete PNG (length 0, CRC)
+
+
+def depth_png_complete(path: Path) -> bool:
+    """Whether a depth PNG exists with a PNG signature and ends with its IEND chunk: a cheap check
+    (16 bytes read) that finds missing and truncated frames before any is decoded."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_PNG_SIGNATURE))
+            f.seek(0, 2)
+            if f.tell() < len(_PNG_SIGNATURE) + len(_PNG_IEND):
+                return False
+            f.seek(-len(_PNG_IEND), 2)
+            return head == _PNG_SIGNATURE and f.read() == _PNG_IEND
+    except OSError:
+        return False
+
+
 class Trial:
     """A trial directory inside a session; see the module docstring for its contents."""
 

@@ -115,3 +115,84 @@ def test_ground_truth_files_round_trip(tmp_path, rendered):
     np.testing.assert_allclose(bvh.motion[:, 1], x[:, 1], atol=1e-6)
     with pytest.raises(FileExistsError):
         write_ground_truth(trial, fit, t_host_s)
+
+
+def _trial_with_depth(tmp_path, rendered, repeat=4):
+    """A session on disk: calibration, empty-room background and one trial of the rendered poses
+    (each held for `repeat` frames)."""
+    from gtcapture import atomic
+    from gtcapture.layout import Session, extrinsics_to_json
+
+    cameras, empty, depth, _ = rendered
+    session = Session.create(tmp_path / "s", {c: cam.intrinsics for c, cam in cameras.items()})
+    atomic.write_json(session.calibration_path, {"cameras": extrinsics_to_json({c: cam.T_world_cam
+                                                                               for c, cam in cameras.items()})})
+    for c in cameras:
+        bg = session.background(c)
+        for i, img in enumerate(empty[c]):
+            bg.write_frame(i, img, i / 30, 100 + i / 30)
+        bg.close()
+    trial = session.create_trial("t1")
+    for c in cameras:
+        stream = trial.kinect(c)
+        for i in range(len(depth) * repeat):
+            stream.write_frame(i, depth[i // repeat][c], i / 30, 200 + i / 30)
+        stream.close()
+    return trial
+
+
+def _held_fit(clouds, *, height_m=None, progress=None):
+    """A stand-in for fit_sequence (the fit itself is tested above, and costs seconds a frame):
+    the T-pose at the cloud's centre, held like fit_sequence holds it where a frame has no person."""
+    from gtcapture.fit.skeleton import MIN_POINTS, SequenceFit, tpose_parameters
+
+    xs, n = [], []
+    for c in clouds:
+        if len(c) >= MIN_POINTS or not xs:
+            x = tpose_parameters(c.mean(axis=0) if len(c) else np.zeros(3))
+        xs.append(x)
+        n.append(len(c))
+        progress()
+    k = len(xs)
+    return SequenceFit(DIMS, np.array(xs), np.array(n), np.full(k, 0.01), np.ones(k))
+
+
+def test_a_damaged_depth_frame_is_skipped_and_flagged_not_fatal(tmp_path, rendered, capsys, monkeypatch):
+    from gtcapture.cli import fit as fit_cli
+    from gtcapture.cli import main
+    from gtcapture.cli.fit import CONFIDENCE_COLUMNS
+
+    from gtcapture.bvh_parse import read_bvh
+
+    monkeypatch.setattr(fit_cli, "fit_sequence", _held_fit)
+    trial = _trial_with_depth(tmp_path, rendered)
+    n = len(trial.kinect("cam0").frames())
+    victim = trial.kinect("cam1").frame_path(7)
+    victim.write_bytes(victim.read_bytes()[:2000])  # truncated mid-file
+    assert main(["fit", str(trial.path), "--quiet"]) == 0
+    assert "(1 damaged, skipped)" in capsys.readouterr().out
+    table = np.genfromtxt(trial.gt_dir / "confidence.csv", delimiter=",", names=True)
+    assert table.dtype.names == CONFIDENCE_COLUMNS and len(table) == n
+    assert table["damaged"].tolist() == [1.0 if i == 7 else 0.0 for i in range(n)]
+    assert table["n_points"][7] == 0 and table["n_points"][8] > 1000  # the fit goes on after it
+    assert trial.meta["provenance"]["gt/skeleton.bvh"]["settings"]["damaged_frames"] == 1
+    # a damaged first frame: the fit starts at the first readable one, which the frames before take
+    first = trial.kinect("cam0").frame_path(0)
+    first.write_bytes(first.read_bytes()[:-1])
+    assert main(["fit", str(trial.path), "--quiet", "--force"]) == 0
+    table = np.genfromtxt(trial.gt_dir / "confidence.csv", delimiter=",", names=True)
+    assert np.flatnonzero(table["damaged"]).tolist() == [0, 7] and table["n_points"][0] == 0
+    motion = read_bvh(trial.gt_dir / "skeleton.bvh").motion
+    np.testing.assert_array_equal(motion[0], motion[1])
+
+
+def test_too_many_damaged_frames_are_refused_before_the_fit(tmp_path, rendered, capsys):
+    from gtcapture.cli import main
+
+    trial = _trial_with_depth(tmp_path, rendered)
+    for i in (2, 9, 13):
+        trial.kinect("cam0").frame_path(i).write_bytes(b"\x89PNG\r\n\x1a\n")
+    assert main(["fit", str(trial.path), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "3 of 24 frame pairs" in err and "000002.png" in err
+    assert not (trial.gt_dir / "skeleton.bvh").exists()

@@ -2,8 +2,14 @@
 
 Writes TRIAL/gt/skeleton.bvh (the body model, metres; frame i is the i-th cam0 frame paired with
 its nearest cam1 frame) and TRIAL/gt/confidence.csv (frame, t_host_s, mean_residual_mm,
-inlier_fraction, n_points), whose t_host_s column gives every BVH frame's host time; the BVH's
-Frame Time is the median spacing of those times.
+inlier_fraction, n_points, damaged), whose t_host_s column gives every BVH frame's host time; the
+BVH's Frame Time is the median spacing of those times.
+
+A damaged depth frame (missing, truncated or undecodable PNG in either camera) is skipped: the
+pose is held from the frame before it (leading damaged frames take the first fitted pose), the
+row is flagged damaged = 1 and the count is printed.  Only a trial with more than
+MAX_DAMAGED_FRACTION of its frames damaged (or none readable) is refused; truncated and missing
+PNGs are found before the fit starts (their last bytes are checked), undecodable ones when read.
 """
 
 from __future__ import annotations
@@ -19,13 +25,14 @@ from tqdm import tqdm
 
 from gtcapture import atomic
 from gtcapture.bvh import format_bvh
-from gtcapture.errors import InputError
+from gtcapture.errors import FormatError, InputError
 from gtcapture.fit.person import PersonSegmenter, pair_frames
 from gtcapture.fit.skeleton import SequenceFit, fit_sequence
-from gtcapture.layout import Trial
+from gtcapture.layout import Trial, depth_png_complete
 from gtcapture.retarget import body_bvh
 
-CONFIDENCE_COLUMNS = ("frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points")
+CONFIDENCE_COLUMNS = ("frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points", "damaged")
+MAX_DAMAGED_FRACTION = 0.10  # more damaged frames than this is a broken recording, not a glitch
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,30 +45,65 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = False) -> tuple[SequenceFit, np.ndarray]:
-    """Segment and fit every paired frame of a trial; returns the fit and t_host_s (F,) of its frames."""
+def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = False
+              ) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
+    """Segment and fit every paired frame of a trial, skipping damaged ones (module docstring).
+
+    Returns the fit, t_host_s (F,) of its frames and damaged (F,) bool.
+    """
     seg = PersonSegmenter.for_trial(trial)
     pairs = pair_frames(seg.streams)
     cams = pairs.cameras
-    bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
+    paths = {c: [seg.streams[c].frame_path(int(i)) for i in pairs.frames[c]] for c in cams}
+    damaged = np.array([not all(depth_png_complete(paths[c][i]) for c in cams) for i in range(len(pairs))])
+    _check_damaged(damaged, paths)
+    start = int(np.argmin(damaged))  # the fit starts at the first readable frame (the held T-pose)
+
+    def cloud(i: int) -> np.ndarray:
+        if not damaged[i]:
+            try:
+                return seg.segment_frames({c: pairs.frames[c][i] for c in cams})
+            except FormatError:  # complete on disk but not decodable
+                damaged[i] = True
+        return np.zeros((0, 3))
+
+    bar = tqdm(total=len(pairs), initial=start, unit="frame", desc="fitting", disable=not progress)
     # Segmentation (PNG decoding, open3d) runs in a thread ahead of the fit.
     with ThreadPoolExecutor(max_workers=1) as pool:
-        clouds = pool.map(lambda i: seg.segment_frames({c: pairs.frames[c][i] for c in cams}), range(len(pairs)))
-        fit = fit_sequence(clouds, height_m=height_m, progress=bar.update)
+        fit = fit_sequence(pool.map(cloud, range(start, len(pairs))), height_m=height_m, progress=bar.update)
     bar.close()
-    return fit, pairs.t_host_s
+    _check_damaged(damaged, paths)
+    if start:
+        fit = SequenceFit(fit.dims, np.concatenate([np.repeat(fit.x[:1], start, axis=0), fit.x]),
+                          np.r_[np.zeros(start, dtype=fit.n_points.dtype), fit.n_points],
+                          np.r_[np.full(start, np.nan), fit.mean_residual_m], np.r_[np.zeros(start), fit.inlier_fraction])
+    return fit, pairs.t_host_s, damaged
 
 
-def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, *, overwrite: bool = False) -> Path:
-    """Write gt/skeleton.bvh and gt/confidence.csv atomically; returns the BVH path."""
+def _check_damaged(damaged: np.ndarray, paths: dict[str, list[Path]]) -> None:
+    """Refuse a trial with no readable frame or more than MAX_DAMAGED_FRACTION damaged."""
+    if damaged.all() or damaged.mean() > MAX_DAMAGED_FRACTION:
+        first = int(np.argmax(damaged))
+        where = next((paths[c][first] for c in paths if not depth_png_complete(paths[c][first])),
+                     paths[next(iter(paths))][first])
+        raise InputError(f"{int(damaged.sum())} of {len(damaged)} frame pairs have a damaged depth PNG (more than "
+                         f"{MAX_DAMAGED_FRACTION:.0%} is not a glitch); the first is", source=str(where))
+
+
+def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, damaged: np.ndarray | None = None, *,
+                       overwrite: bool = False) -> Path:
+    """Write gt/skeleton.bvh and gt/confidence.csv atomically; returns the BVH path.
+    damaged : (F,) bool frames skipped as damaged (default none)."""
     if len(t_host_s) != len(fit.x):
         raise InputError(f"{len(fit.x)} fitted frames but {len(t_host_s)} frame times")
+    damaged = np.zeros(len(t_host_s), dtype=bool) if damaged is None else damaged
     frame_time_s = float(np.median(np.diff(t_host_s))) if len(t_host_s) > 1 else 1.0 / 30.0
     bvh = body_bvh(fit.dims, fit.root_position_m(), fit.R_local(), frame_time_s)
     buf = io.StringIO()
     buf.write(",".join(CONFIDENCE_COLUMNS) + "\n")
     for i, t in enumerate(t_host_s):
-        buf.write(f"{i},{float(t)!r},{1000 * fit.mean_residual_m[i]:.2f},{fit.inlier_fraction[i]:.4f},{fit.n_points[i]}\n")
+        buf.write(f"{i},{float(t)!r},{1000 * fit.mean_residual_m[i]:.2f},{fit.inlier_fraction[i]:.4f},"
+                  f"{fit.n_points[i]},{int(damaged[i])}\n")
     atomic.write_text(trial.gt_dir / "confidence.csv", buf.getvalue(), overwrite=overwrite)
     return atomic.write_text(trial.gt_dir / "skeleton.bvh", format_bvh(bvh), overwrite=overwrite)
 
@@ -71,10 +113,13 @@ def run(args: argparse.Namespace) -> int:
     out = trial.gt_dir / "skeleton.bvh"
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists (use --force to replace it)")
-    fit, t_host_s = fit_trial(trial, height_m=args.height, progress=not args.quiet)
-    write_ground_truth(trial, fit, t_host_s, overwrite=args.force)
-    trial.record_outputs("fit", [out, trial.gt_dir / "confidence.csv"], height_m=fit.dims.height_m)
-    print(f"wrote {out}: {len(t_host_s)} frames, height {fit.dims.height_m:.3f} m, "
-          f"mean residual {np.nanmean(fit.mean_residual_m) * 1000:.1f} mm, "
+    if args.height is not None and not 0.5 < args.height < 2.8:
+        raise InputError(f"--height is the subject's height in metres (0.5–2.8), got {args.height}")
+    fit, t_host_s, damaged = fit_trial(trial, height_m=args.height, progress=not args.quiet)
+    write_ground_truth(trial, fit, t_host_s, damaged, overwrite=args.force)
+    trial.record_outputs("fit", [out, trial.gt_dir / "confidence.csv"], height_m=fit.dims.height_m,
+                         damaged_frames=int(damaged.sum()))
+    print(f"wrote {out}: {len(t_host_s)} frames ({int(damaged.sum())} damaged, skipped), height "
+          f"{fit.dims.height_m:.3f} m, mean residual {np.nanmean(fit.mean_residual_m) * 1000:.1f} mm, "
           f"inliers {np.mean(fit.inlier_fraction):.1%}", file=sys.stdout)
     return 0
