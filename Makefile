@@ -10,8 +10,11 @@ $(STAMP): pyproject.toml
 	@# open3d imports libusb-1.0.so.0 (Debian package libusb-1.0-0)
 	@ldconfig -p | grep -q libusb-1.0.so.0 || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	@# -qq: errors only. pip's -q still prints a WARNING for every package a configured index
+	@# lacks (a machine's pip.conf may list local mirrors: "Location ... is ignored") and
+	@# setuptools' notes on editable installs; none of them is the user's to act on.
+	$(BIN)/pip install -qq --upgrade pip
+	$(BIN)/pip install -qq -e '.[test]'
 	touch $(STAMP)
 
 setup: $(STAMP)

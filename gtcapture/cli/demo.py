@@ -63,14 +63,14 @@ def run(args: argparse.Namespace) -> int:
 
     out = str(args.out)
     stage("simulate", ["simulate", out, "--motion", args.motion, "--seconds", str(args.seconds),
-                       "--seed", str(args.seed), "--quiet"])
+                       "--seed", str(args.seed)])
     session = Session.open(args.out)
     stage("calibrate", ["calibrate", out])
     rot_deg, trans_mm = extrinsics_error(session)
     trial_dir = session.trial(session.trial_ids()[0]).path
     stage("ingest", ["ingest", str(trial_dir)])
     stage("fuse", ["fuse", str(trial_dir)])
-    stage("fit", ["fit", str(trial_dir), "--quiet"])
+    stage("fit", ["fit", str(trial_dir)])  # minutes: its progress bar shows them
     stage("evaluate", ["evaluate", str(trial_dir)])
     print(f"\nDemo finished in {time.perf_counter() - started:.0f} s.", file=sys.stdout)
     print(f"Calibration against the simulator's truth: T_cam0_cam1 off by {rot_deg:.3f}° and {trans_mm:.2f} mm.")
