@@ -39,6 +39,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (InputError, FileExistsError, FileNotFoundError) as e:
+    except (InputError, OSError) as e:  # OSError: a missing or existing file, a full or read-only disk
         print(f"gtcapture {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -42,15 +42,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    session = Session.open(args.session)
     if args.trial and not args.check:
         raise InputError("--trial only goes with --check")
+    if args.stride < 1 or args.frame_step < 1:
+        raise InputError("--stride and --frame-step must be ≥ 1")
+    session = Session.open(args.session)
     if args.check:
         drifts = check_session(session, trial_id=args.trial)
         print(json.dumps(drift_dict(drifts), indent=2) if args.json else drift_summary(drifts))
         return 1 if any(d.moved for d in drifts) else 0
-    if args.stride < 1 or args.frame_step < 1:
-        raise InputError("--stride and --frame-step must be ≥ 1")
     n_frames = sum(-(-len(session.board(c).frames()) // args.frame_step) for c in session.camera_names
                    if (session.board(c).path / "frames.csv").is_file())
     with tqdm(total=n_frames, desc="detecting the board", unit="frame", disable=args.json) as bar:

@@ -109,12 +109,12 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, dam
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.height is not None and not 0.5 < args.height < 2.8:
+        raise InputError(f"--height is the subject's height in metres (0.5–2.8), got {args.height}")
     trial = Trial.open(args.trial)
     out = trial.gt_dir / "skeleton.bvh"
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists (use --force to replace it)")
-    if args.height is not None and not 0.5 < args.height < 2.8:
-        raise InputError(f"--height is the subject's height in metres (0.5–2.8), got {args.height}")
     fit, t_host_s, damaged = fit_trial(trial, height_m=args.height, progress=not args.quiet)
     write_ground_truth(trial, fit, t_host_s, damaged, overwrite=args.force)
     trial.record_outputs("fit", [out, trial.gt_dir / "confidence.csv"], height_m=fit.dims.height_m,

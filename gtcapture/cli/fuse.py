@@ -60,6 +60,9 @@ def _facing(text: str) -> str | float:
 
 
 def run_fuse(args: argparse.Namespace) -> int:
+    facing = _facing(args.facing)
+    if not args.beta >= 0 or not args.zeta >= 0:
+        raise InputError(f"--beta and --zeta must be ≥ 0, got {args.beta} and {args.zeta}")
     trial = Trial.open(args.trial)
     garment = load_garment()
     samples = GarmentSamples.load(trial.imu_path)
@@ -79,7 +82,6 @@ def run_fuse(args: argparse.Namespace) -> int:
                               rate_hz, filter=args.filter, beta=args.beta, zeta=args.zeta, valid=valid)
     window = detect_tpose_window(samples.t_s, samples.gyr_radps, samples.acc_mps2, valid=samples.valid,
                                  source=str(trial.imu_path))
-    facing = _facing(args.facing)
     calib = calibrate_segments(q, window, facing=facing, garment=garment)
     heading = calib.facing_heading_rad
     uncalibrated = np.flatnonzero(~np.isfinite(calib.q_seg_imu).all(axis=1))

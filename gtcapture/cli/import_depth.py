@@ -32,20 +32,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _target_stream(session: Session, camera: str, into: str) -> DepthStream:
-    if into == "board":
-        return session.board(camera)
-    if into == "background":
-        return session.background(camera)
+def _target(into: str) -> tuple[str, str | None]:
+    """--into → ("board" | "background" | "trial", trial id or None)."""
+    if into in ("board", "background"):
+        return into, None
     if into.startswith("trial:") and len(into) > len("trial:"):
-        trial_id = into.split(":", 1)[1]
-        trial = session.trial(trial_id) if trial_id in session.trial_ids() else \
-            session.create_trial(trial_id, source="import-depth")
-        return trial.kinect(camera)
+        return "trial", into.split(":", 1)[1]
     raise InputError(f"--into must be board, background or trial:ID, got {into!r}")
 
 
+def _target_stream(session: Session, camera: str, kind: str, trial_id: str | None) -> DepthStream:
+    if kind == "board":
+        return session.board(camera)
+    if kind == "background":
+        return session.background(camera)
+    trial = session.trial(trial_id) if trial_id in session.trial_ids() else \
+        session.create_trial(trial_id, source="import-depth")
+    return trial.kinect(camera)
+
+
 def run(args: argparse.Namespace) -> int:
+    kind, trial_id = _target(args.into)
+    if not args.rate > 0:
+        raise InputError(f"--rate must be > 0 Hz, got {args.rate}")
+    missing = [str(f) for f in args.files if not Path(f).is_file()]
+    if missing:
+        raise InputError(f"{len(missing)} of the {len(args.files)} files do not exist (first: {missing[0]})")
     first = read_depth(args.files[0], args.format)
     if first.intrinsics is None:
         raise InputError("no intrinsics for this format; write cameras/<cam>.json into an existing session first",
@@ -56,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         session = Session.create(args.session, {args.camera: first.intrinsics})
         intrinsics = first.intrinsics
-    stream = _target_stream(session, args.camera, args.into)
+    stream = _target_stream(session, args.camera, kind, trial_id)
     if (stream.path / "frames.csv").exists() or (stream.depth_dir.is_dir() and any(stream.depth_dir.iterdir())):
         raise FileExistsError(f"{stream.path} already holds frames; import into a new recording")
     stream.intrinsics = intrinsics

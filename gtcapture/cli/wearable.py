@@ -86,11 +86,16 @@ def _host_port(text: str) -> tuple[str, int]:
 
 
 def run_emulate(args: argparse.Namespace) -> int:
+    address = _host_port(args.to)
+    if not args.speed > 0:
+        raise InputError(f"--speed must be > 0, got {args.speed}")
+    faults = emulator.Faults(args.loss, args.duplicate, args.reorder, args.corrupt, args.truncate,
+                             args.reboot_cpu, args.reboot_at, args.reboot_downtime)
+    if args.truth_out and Path(args.truth_out).exists():
+        raise InputError("exists already; the truth of an earlier run is not replaced", source=str(args.truth_out))
     trial = Trial.open(args.trial)
     path = args.samples or trial.session.truth_dir / trial.trial_id / "imu_samples.npz"
     samples = GarmentSamples.load(path)
-    faults = emulator.Faults(args.loss, args.duplicate, args.reorder, args.corrupt, args.truncate,
-                             args.reboot_cpu, args.reboot_at, args.reboot_downtime)
     events, truth = emulator.cpu_packets(samples, load_garment(), rng=np.random.default_rng(args.seed),
                                          faults=faults)
     if not events:
@@ -98,7 +103,7 @@ def run_emulate(args: argparse.Namespace) -> int:
     duration = (events[-1][0] - events[0][0]) / args.speed
     print(f"sending {len(events)} datagrams over {duration:.1f} s to {args.to}", file=sys.stderr)
     host_offset = emulator.stream_events(
-        events, _host_port(args.to), speed=args.speed,
+        events, address, speed=args.speed,
         status=lambda i, n: print(f"\r{i}/{n} datagrams", end="", file=sys.stderr, flush=True))
     print(file=sys.stderr)
     truth.update(host_offset_s=host_offset, speed=args.speed)
@@ -108,6 +113,10 @@ def run_emulate(args: argparse.Namespace) -> int:
 
 
 def run_receive(args: argparse.Namespace) -> int:
+    if args.duration is not None and not args.duration > 0:
+        raise InputError(f"--duration must be > 0 s, got {args.duration}")
+    if not 0 <= args.port <= 65535:
+        raise InputError(f"--port must be 0–65535, got {args.port}")
     rx = receiver.Receiver(args.out, port=args.port, bind=args.bind, allow=args.allow, rcvbuf_bytes=args.rcvbuf)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: rx.stop())
@@ -119,6 +128,10 @@ def run_receive(args: argparse.Namespace) -> int:
 
 
 def run_ingest(args: argparse.Namespace) -> int:
+    if args.rate is not None and not args.rate > 0:
+        raise InputError(f"--rate must be > 0 Hz, got {args.rate}")
+    if not args.max_gap_s > 0:
+        raise InputError(f"--max-gap-s must be > 0 s, got {args.max_gap_s}")
     trial = Trial.open(args.trial)
     log = capture_log.read_capture_log(trial.packets_path)
     result = ingest.ingest(log, load_garment(), rate_hz=args.rate, max_gap_s=args.max_gap_s, method=args.method)
