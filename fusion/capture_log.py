@@ -13,6 +13,7 @@ complete record (a torn tail is cut off first: those bytes were never a record).
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import mmap
 import os
@@ -158,14 +159,21 @@ class CaptureLogWriter:
             except BlockingIOError:
                 raise InputError("another process is writing this capture log", source=str(self.path)) from None
             size = os.fstat(fd).st_size
+            start_records = 0
             if size == 0:
-                os.write(fd, file_header())
+                try:
+                    if os.write(fd, file_header()) != FILE_HEADER.size:
+                        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                except OSError:  # a new log that cannot even hold its header does not stay behind
+                    os.unlink(self.path)
+                    raise
             else:
                 if size < FILE_HEADER.size:
                     _check_file_header(os.pread(fd, size, 0), str(self.path))
                 with mmap.mmap(fd, 0, access=mmap.ACCESS_READ) as buf:
                     log = parse_capture_log(buf, str(self.path))
                     end = log.end_of_records
+                    start_records = len(log)
                     tail = bytes(buf[end:size])
                 if end < size:
                     self._set_aside_tail(tail, end, log.torn_reason, size)
@@ -177,6 +185,9 @@ class CaptureLogWriter:
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
         self.records = 0
         self.bytes = 0
+        # what the log held when opened (after a torn tail was set aside)
+        self._start_bytes = os.fstat(self._fd).st_size - FILE_HEADER.size
+        self._start_records = start_records
 
     def _set_aside_tail(self, tail: bytes, end: int, reason: str | None, size: int) -> None:
         """Before appending after a torn tail, keep its bytes beside the log: nothing recorded is
@@ -195,30 +206,56 @@ class CaptureLogWriter:
     def write_batch(self, records: bytes | memoryview, n_records: int) -> None:
         """Write already-encoded whole records (RECORD_HEADER + datagram each)."""
         view = memoryview(records)
-        while len(view):
-            written = os.write(self._fd, view)
-            view = view[written:]
+        done = 0
+        try:
+            while done < len(view):
+                done += os.write(self._fd, view[done:])
+        except OSError as e:
+            self._cut_back(view, done, e)
         self.records += n_records
-        self.bytes += len(records)
+        self.bytes += len(view)
 
     def write_vectors(self, records: list) -> None:
         """Write whole records given as separate buffers (one each) with writev(2)."""
-        n = len(records)
         total = sum(len(r) for r in records)
-        done = os.writev(self._fd, records) if records else 0
-        if done < total:  # a partial writev (rare on files): finish the rest in order
-            rest = memoryview(b"".join(records))[done:]
-            while len(rest):
-                rest = rest[os.write(self._fd, rest):]
-        self.records += n
+        done = 0
+        try:
+            done = os.writev(self._fd, records) if records else 0
+            if done < total:  # a partial writev (a file nearly full): finish the rest in order
+                rest = memoryview(b"".join(records))
+                while done < total:
+                    done += os.write(self._fd, rest[done:])
+        except OSError as e:
+            self._cut_back(memoryview(b"".join(records)), done, e)
+        self.records += len(records)
         self.bytes += total
+
+    def _cut_back(self, batch: memoryview, done: int, error: OSError):
+        """A write that failed part way (disk full, quota, I/O error) after `done` bytes of `batch`:
+        keep the whole records among them, cut the log back to the last one (so it always ends
+        with a whole record) and raise the error saying what the log keeps."""
+        pos = kept = 0
+        while pos + RECORD_HEADER.size <= done:
+            n = RECORD_HEADER.unpack_from(batch, pos)[0]
+            if pos + RECORD_HEADER.size + n > done:
+                break
+            pos += RECORD_HEADER.size + n
+            kept += 1
+        self.records += kept
+        self.bytes += pos
+        end = FILE_HEADER.size + self._start_bytes + self.bytes
+        os.ftruncate(self._fd, end)
+        raise OSError(error.errno, f"{error.strerror}; the capture log keeps its {self._start_records + self.records} "
+                                   f"whole records ({end} bytes)", str(self.path)) from error
 
     def close(self) -> None:
         if self._fd >= 0:
-            os.fsync(self._fd)
-            os.close(self._fd)
-            os.close(self._lock_fd)
-            self._fd = -1
+            try:
+                os.fsync(self._fd)
+            finally:
+                os.close(self._fd)
+                os.close(self._lock_fd)
+                self._fd = -1
 
     def __enter__(self) -> "CaptureLogWriter":
         return self

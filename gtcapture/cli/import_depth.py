@@ -59,12 +59,12 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         raise InputError(f"{len(missing)} of the {len(args.files)} files do not exist (first: {missing[0]})")
     first = read_depth(args.files[0], args.format)
-    if first.intrinsics is None:
-        raise InputError("no intrinsics for this format; write cameras/<cam>.json into an existing session first",
-                         source=str(args.files[0]))
     if (args.session / "session.json").is_file():
         session = Session.open(args.session)
         intrinsics = session.intrinsics(args.camera)
+    elif first.intrinsics is None:
+        raise InputError("no intrinsics for this format; write cameras/<cam>.json into an existing session first",
+                         source=str(args.files[0]))
     else:
         session = Session.create(args.session, {args.camera: first.intrinsics})
         intrinsics = first.intrinsics
