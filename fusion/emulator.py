@@ -122,6 +122,30 @@ def wire_fields(samples: GarmentSamples, layout: wire.CpuLayout, mag_rate_hz: fl
     return imu, ir, fresh
 
 
+def sine_pattern(garment, seconds: float = 2.0, *, t0_s: float = 10.0, seed: int = 0,
+                 constant_mag: bool = False) -> GarmentSamples:
+    """GarmentSamples of smooth sinusoids on the garment's rates, `seconds` long from t0_s: acc/gyr
+    every 760 Hz poll, mag updated at 100 Hz and held (as the simulator does), IR at 250 Hz on its
+    own times (with some NaN readings).  A signal whose every sample can be checked after a trip
+    through the wire, the receiver and ingest (tests, bench/soak_studio.py)."""
+    rates = garment.rates_hz
+    n_imu, n_ir = len(garment.imus), len(garment.ir_sensors)
+    rng = np.random.default_rng(seed)
+    t = t0_s + np.arange(int(seconds * rates["gyr"])) / rates["gyr"]
+    f = rng.uniform(0.5, 3.0, (1, n_imu, 3))
+    ph = rng.uniform(0, 2 * np.pi, (1, n_imu, 3))
+    arg = 2 * np.pi * f * (t[:, None, None] - t0_s) + ph
+    acc = 9.81 * np.sin(arg)
+    gyr = 2.0 * np.cos(arg)
+    t_mag = t0_s + np.floor((t - t0_s) * rates["mag"] + 1e-9) / rates["mag"]
+    mag = np.broadcast_to(40.0 * np.sin(ph), acc.shape).copy() if constant_mag else \
+        40.0 * np.sin(np.pi * f * (t_mag[:, None, None] - t0_s) + ph)
+    t_ir = t0_s + np.arange(int(seconds * rates["ir"])) / rates["ir"]
+    ir = 100.0 + 50.0 * np.sin(2 * np.pi * 1.0 * (t_ir[:, None] - t0_s) + np.arange(n_ir))
+    ir[::97, 0] = np.nan  # nothing in range now and then
+    return GarmentSamples(t, acc, gyr, mag, np.ones((len(t), n_imu), bool), t_ir, ir, np.ones(ir.shape, bool))
+
+
 def cpu_packets(samples: GarmentSamples, garment, *, cpu_clocks: dict[int, CpuClock] | None = None,
                 rng: np.random.Generator, faults: Faults | None = None):
     """Everything the garment's CPUs send while `samples` are read.
@@ -237,11 +261,14 @@ def write_capture(samples: GarmentSamples, garment, path, *, rng: np.random.Gene
     return truth
 
 
-def stream_events(events, address: tuple[str, int], *, speed: float = 1.0, status=None) -> float:
+def stream_events(events, address: tuple[str, int], *, speed: float = 1.0, status=None,
+                  sent_at: np.ndarray | None = None) -> float:
     """Send events [(t_s, bytes)] to a UDP address, event i at wall time start + (t_i − t_0)/speed.
 
     Returns the host offset of the stream: wall time of t_s = 0 is (returned value) when speed = 1
     (for speed ≠ 1 host time is compressed by `speed`).  `status(i, n)` is called every second.
+    sent_at : (len(events),) float64 array filled with the wall time each datagram was handed to
+    the socket (a sender on a busy machine falls behind its schedule).
     """
     if speed <= 0:
         raise InputError(f"speed must be > 0, got {speed}")
@@ -257,6 +284,8 @@ def stream_events(events, address: tuple[str, int], *, speed: float = 1.0, statu
             wait = due - time.time()
             if wait > 0:
                 time.sleep(wait)
+            if sent_at is not None:
+                sent_at[i] = time.time()
             sock.sendto(data, address)
             if status is not None and time.time() >= next_status:
                 status(i + 1, len(events))

@@ -11,25 +11,8 @@ from gtcapture.errors import InputError
 GARMENT = load_garment()
 
 
-def synthetic_samples(seconds=2.0, *, t0_s=10.0, seed=0, constant_mag=False) -> GarmentSamples:
-    """Smooth sinusoids on the garment's rates: acc/gyr every 760 Hz poll, mag updated at 100 Hz
-    and held (as the simulator does), IR at 250 Hz on its own times (with some NaN readings)."""
-    rates = GARMENT.rates_hz
-    n_imu, n_ir = len(GARMENT.imus), len(GARMENT.ir_sensors)
-    rng = np.random.default_rng(seed)
-    t = t0_s + np.arange(int(seconds * rates["gyr"])) / rates["gyr"]
-    f = rng.uniform(0.5, 3.0, (1, n_imu, 3))
-    ph = rng.uniform(0, 2 * np.pi, (1, n_imu, 3))
-    arg = 2 * np.pi * f * (t[:, None, None] - t0_s) + ph
-    acc = 9.81 * np.sin(arg)
-    gyr = 2.0 * np.cos(arg)
-    t_mag = t0_s + np.floor((t - t0_s) * rates["mag"] + 1e-9) / rates["mag"]
-    mag = np.broadcast_to(40.0 * np.sin(ph), acc.shape).copy() if constant_mag else \
-        40.0 * np.sin(np.pi * f * (t_mag[:, None, None] - t0_s) + ph)
-    t_ir = t0_s + np.arange(int(seconds * rates["ir"])) / rates["ir"]
-    ir = 100.0 + 50.0 * np.sin(2 * np.pi * 1.0 * (t_ir[:, None] - t0_s) + np.arange(n_ir))
-    ir[::97, 0] = np.nan  # nothing in range now and then
-    return GarmentSamples(t, acc, gyr, mag, np.ones((len(t), n_imu), bool), t_ir, ir, np.ones(ir.shape, bool))
+def synthetic_samples(seconds=2.0, **kw) -> GarmentSamples:
+    return emulator.sine_pattern(GARMENT, seconds, **kw)
 
 
 def _decode(events):
