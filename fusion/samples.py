@@ -74,8 +74,17 @@ class GarmentSamples:
         path = Path(path)
         if not path.is_file():
             raise InputError("missing garment samples file", source=str(path))
-        with np.load(path) as z:
-            missing = [f.name for f in fields(cls) if f.name not in z.files and f.name != "mag_valid"]
-            if missing:
-                raise FormatError(f"missing arrays {missing}", source=str(path))
-            return cls(**{f.name: z[f.name] for f in fields(cls) if f.name in z.files})
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [f.name for f in fields(cls) if f.name not in z.files and f.name != "mag_valid"]
+                if missing:
+                    raise FormatError(f"missing arrays {missing}", source=str(path))
+                arrays = {f.name: z[f.name] for f in fields(cls) if f.name in z.files}
+        except InputError:
+            raise
+        except (ValueError, OSError, EOFError):  # numpy: not a zip of .npy members, or a damaged one
+            raise FormatError("not a .npz archive of garment samples (or a damaged one)", source=str(path)) from None
+        try:
+            return cls(**arrays)
+        except InputError as e:
+            raise FormatError(str(e), source=str(path)) from None
