@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import io
 import json
-import struct
 import sys
 import tempfile
 from pathlib import Path
@@ -106,13 +105,13 @@ def _capture(data: bytes):
 
 def _joint_angles(transform):
     def make(d: Path) -> Path:
-        from gtcapture.cli.fuse import joint_angles_csv
+        from gtcapture.stage_files import write_joint_angles_csv
 
         q = np.zeros((3, 12, 4))
         q[..., 3] = 1.0
-        text = transform(joint_angles_csv(np.array([0.0, 0.01, 0.02]), q))
-        (d / "joint_angles.csv").write_text(text)
-        return d / "joint_angles.csv"
+        path = write_joint_angles_csv(d / "joint_angles.csv", np.array([0.0, 0.01, 0.02]), q)
+        path.write_text(transform(path.read_text()))
+        return path
     return make
 
 
@@ -121,7 +120,7 @@ def _read_frames(d: Path):
 
 
 def _read_joint_angles(p: Path):
-    from gtcapture.cli.evaluate import read_joint_angles_csv
+    from gtcapture.stage_files import read_joint_angles_csv
 
     return read_joint_angles_csv(p)
 
@@ -199,12 +198,12 @@ CASES = [  # (file, case, make input in a directory → path, read it, a fragmen
     ("imu.npz", "time going back", _npz(t_s=np.array([0.0, 0.02, 0.01, 0.03])), GarmentSamples.load,
      "t_s must be strictly increasing"),
     ("joint_angles.csv", "missing", lambda d: d / "joint_angles.csv", _read_joint_angles, "missing joint angles"),
-    ("joint_angles.csv", "first column not t_s", _joint_angles(lambda t: "time" + t[3:]), _read_joint_angles,
-     "first column must be t_s"),
+    ("joint_angles.csv", "no t_s column", _joint_angles(lambda t: "time" + t[3:]), _read_joint_angles,
+     "header lacks the columns ['t_s']"),
     ("joint_angles.csv", "a joint's column missing", _joint_angles(lambda t: t.replace("_qw", "_w", 1)),
-     _read_joint_angles, "missing column"),
+     _read_joint_angles, "header lacks the columns ['MiddleSpine_qw']"),
     ("joint_angles.csv", "a row cut short", _joint_angles(lambda t: t.rstrip("\n").rsplit(",", 3)[0] + "\n"),
-     _read_joint_angles, "rows do not match the header"),
+     _read_joint_angles, "82 cells under a header of 85 columns"),
     ("joint_angles.csv", "time going back", _joint_angles(lambda t: t.replace("\n0.010000000,", "\n-0.01,")),
      _read_joint_angles, "t_s must be ≥ 2 finite, strictly increasing times"),
 ]

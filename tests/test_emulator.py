@@ -5,14 +5,10 @@ import pytest
 
 from fusion import capture_log, emulator, wire
 from fusion.garment import load_garment
-from fusion.samples import GarmentSamples
 from gtcapture.errors import InputError
+from tests.synthetic import synthetic_samples
 
 GARMENT = load_garment()
-
-
-def synthetic_samples(seconds=2.0, **kw) -> GarmentSamples:
-    return emulator.sine_pattern(GARMENT, seconds, **kw)
 
 
 def _decode(events):

@@ -96,9 +96,10 @@ def test_pair_frames_picks_the_nearest(tmp_path):
 
 def test_ground_truth_files_round_trip(tmp_path, rendered):
     from gtcapture.bvh_parse import read_bvh
-    from gtcapture.cli.fit import CONFIDENCE_COLUMNS, write_ground_truth
+    from gtcapture.cli.fit import write_ground_truth
     from gtcapture.fit.skeleton import SequenceFit, tpose_parameters
     from gtcapture.layout import Session
+    from gtcapture.stage_files import read_confidence_csv
 
     cameras, _, _, _ = rendered
     trial = Session.create(tmp_path / "s", {c: cam.intrinsics for c, cam in cameras.items()}).create_trial("t1")
@@ -106,8 +107,9 @@ def test_ground_truth_files_round_trip(tmp_path, rendered):
     fit = SequenceFit(DIMS, x, np.array([500, 40, 600]), np.array([0.008, np.nan, 0.009]), np.array([0.9, 0.0, 0.95]))
     t_host_s = np.float64(30434.1) + np.array([0.0, 0.0334, 0.0667])
     write_ground_truth(trial, fit, t_host_s)
-    table = np.genfromtxt(trial.gt_dir / "confidence.csv", delimiter=",", names=True)
-    assert table.dtype.names == CONFIDENCE_COLUMNS
+    table = read_confidence_csv(trial.confidence_path)
+    assert list(table) == ["frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points"]
+    np.testing.assert_array_equal(table["frame"], [0, 1, 2])
     np.testing.assert_array_equal(table["t_host_s"], t_host_s)
     assert np.isnan(table["mean_residual_mm"][1]) and table["inlier_fraction"][1] == 0.0
     bvh = read_bvh(trial.gt_dir / "skeleton.bvh")
@@ -158,11 +160,10 @@ def _held_fit(clouds, *, height_m=None, progress=None):
 
 
 def test_a_damaged_depth_frame_is_skipped_and_flagged_not_fatal(tmp_path, rendered, capsys, monkeypatch):
+    from gtcapture.bvh_parse import read_bvh
     from gtcapture.cli import fit as fit_cli
     from gtcapture.cli import main
-    from gtcapture.cli.fit import CONFIDENCE_COLUMNS
-
-    from gtcapture.bvh_parse import read_bvh
+    from gtcapture.stage_files import read_confidence_csv
 
     monkeypatch.setattr(fit_cli, "fit_sequence", _held_fit)
     trial = _trial_with_depth(tmp_path, rendered)
@@ -171,8 +172,9 @@ def test_a_damaged_depth_frame_is_skipped_and_flagged_not_fatal(tmp_path, render
     victim.write_bytes(victim.read_bytes()[:2000])  # truncated mid-file
     assert main(["fit", str(trial.path), "--quiet"]) == 0
     assert "(1 damaged, skipped)" in capsys.readouterr().out
-    table = np.genfromtxt(trial.gt_dir / "confidence.csv", delimiter=",", names=True)
-    assert table.dtype.names == CONFIDENCE_COLUMNS and len(table) == n
+    table = read_confidence_csv(trial.confidence_path)
+    assert set(table) == {"frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points", "damaged"}
+    assert len(table["frame"]) == n
     assert table["damaged"].tolist() == [1.0 if i == 7 else 0.0 for i in range(n)]
     assert table["n_points"][7] == 0 and table["n_points"][8] > 1000  # the fit goes on after it
     assert trial.meta["provenance"]["gt/skeleton.bvh"]["settings"]["damaged_frames"] == 1
@@ -180,7 +182,7 @@ def test_a_damaged_depth_frame_is_skipped_and_flagged_not_fatal(tmp_path, render
     first = trial.kinect("cam0").frame_path(0)
     first.write_bytes(first.read_bytes()[:-1])
     assert main(["fit", str(trial.path), "--quiet", "--force"]) == 0
-    table = np.genfromtxt(trial.gt_dir / "confidence.csv", delimiter=",", names=True)
+    table = read_confidence_csv(trial.confidence_path)
     assert np.flatnonzero(table["damaged"]).tolist() == [0, 7] and table["n_points"][0] == 0
     motion = read_bvh(trial.gt_dir / "skeleton.bvh").motion
     np.testing.assert_array_equal(motion[0], motion[1])

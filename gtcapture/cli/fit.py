@@ -15,7 +15,6 @@ PNGs are found before the fit starts (their last bytes are checked), undecodable
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -30,8 +29,8 @@ from gtcapture.fit.person import PersonSegmenter, pair_frames
 from gtcapture.fit.skeleton import SequenceFit, fit_sequence
 from gtcapture.layout import Trial, depth_png_complete
 from gtcapture.retarget import body_bvh
+from gtcapture.stage_files import write_confidence_csv
 
-CONFIDENCE_COLUMNS = ("frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points", "damaged")
 MAX_DAMAGED_FRACTION = 0.10  # more damaged frames than this is a broken recording, not a glitch
 
 
@@ -99,25 +98,22 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, dam
     damaged = np.zeros(len(t_host_s), dtype=bool) if damaged is None else damaged
     frame_time_s = float(np.median(np.diff(t_host_s))) if len(t_host_s) > 1 else 1.0 / 30.0
     bvh = body_bvh(fit.dims, fit.root_position_m(), fit.R_local(), frame_time_s)
-    buf = io.StringIO()
-    buf.write(",".join(CONFIDENCE_COLUMNS) + "\n")
-    for i, t in enumerate(t_host_s):
-        buf.write(f"{i},{float(t)!r},{1000 * fit.mean_residual_m[i]:.2f},{fit.inlier_fraction[i]:.4f},"
-                  f"{fit.n_points[i]},{int(damaged[i])}\n")
-    atomic.write_text(trial.gt_dir / "confidence.csv", buf.getvalue(), overwrite=overwrite)
-    return atomic.write_text(trial.gt_dir / "skeleton.bvh", format_bvh(bvh), overwrite=overwrite)
+    write_confidence_csv(trial.confidence_path, t_host_s, {
+        "mean_residual_mm": 1000 * np.asarray(fit.mean_residual_m), "inlier_fraction": np.asarray(fit.inlier_fraction),
+        "n_points": np.asarray(fit.n_points), "damaged": damaged.astype(np.int64)}, overwrite=overwrite)
+    return atomic.write_text(trial.skeleton_path, format_bvh(bvh), overwrite=overwrite)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.height is not None and not 0.5 < args.height < 2.8:
         raise InputError(f"--height is the subject's height in metres (0.5–2.8), got {args.height}")
     trial = Trial.open(args.trial)
-    out = trial.gt_dir / "skeleton.bvh"
+    out = trial.skeleton_path
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists (use --force to replace it)")
     fit, t_host_s, damaged = fit_trial(trial, height_m=args.height, progress=not args.quiet)
     write_ground_truth(trial, fit, t_host_s, damaged, overwrite=args.force)
-    trial.record_outputs("fit", [out, trial.gt_dir / "confidence.csv"], height_m=fit.dims.height_m,
+    trial.record_outputs("fit", [out, trial.confidence_path], height_m=fit.dims.height_m,
                          damaged_frames=int(damaged.sum()))
     print(f"wrote {out}: {len(t_host_s)} frames ({int(damaged.sum())} damaged, skipped), height "
           f"{fit.dims.height_m:.3f} m, mean residual {np.nanmean(fit.mean_residual_m) * 1000:.1f} mm, "
