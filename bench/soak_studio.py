@@ -6,7 +6,8 @@ garment's real rate (default 25×: ≈ 18,600 packets/s, ≈ 28 MB/s) to one lon
 process (`gtcapture receive`), each trial with its own random faults: loss, duplication,
 reordering, corruption, truncation, and a CPU reboot; in the middle trial the receiver is
 restarted (SIGTERM, then a new process appending to the same log).  The next trial's packets
-are made in a worker process while the current one is sent.
+are made in a worker process while the current one is sent, and made again (deterministically,
+from the seed) for the check, so that memory does not grow with the soak's length.
 
 Then every trial's records (by their receive times) are ingested and checked against what was
 sent: each intact datagram (its CPU, sequence number and CPU time) sent while a receiver was
@@ -132,11 +133,12 @@ def soak(minutes: float, speed: float, trial_s: float, seed: int, log_path: Path
                 restart.join()
                 windows.append((receivers[-2].t_stop_asked, receivers[-1].t_listening))
             t_end = time.time()
-            trials.append({"index": k, "t_start": t_start, "t_end": t_end, "truth": trial["truth"],
-                           "events": events, "sent_at": sent_at})
+            # only what the check cannot remake (make_trial is deterministic): memory stays flat here too
+            trials.append({"index": k, "t_start": t_start, "t_end": t_end, "sent_at": sent_at})
+            del trial, events
             time.sleep(PAUSE_S)
     summaries.append(receivers[-1].stop())
-    return check(trials, log_path, layouts, garment, windows, receivers, summaries, speed, trial_s)
+    return check(trials, log_path, layouts, garment, windows, receivers, summaries, speed, trial_s, seed)
 
 
 def _send(events, address, speed: float) -> np.ndarray:
@@ -162,7 +164,7 @@ def _garment_time_log(part: capture_log.CaptureLog, events, sent_at: np.ndarray,
     return capture_log.CaptureLog(part.path, part.buffer, part.offsets, part.lengths, t_host, 0, None)
 
 
-def check(trials, log_path, layouts, garment, windows, receivers, summaries, speed, trial_s) -> dict:
+def check(trials, log_path, layouts, garment, windows, receivers, summaries, speed, trial_s, seed) -> dict:
     log = capture_log.read_capture_log(log_path)
     totals = {k: 0 for k in ("datagrams_sent", "datagrams_logged", "intact_sent", "intact_lost_to_restart",
                              "intact_lost", "samples_intact_logged", "samples_recovered", "lost", "duplicates",
@@ -170,6 +172,7 @@ def check(trials, log_path, layouts, garment, windows, receivers, summaries, spe
     mismatches, unrecovered, per_trial = [], [], []
     applied = {k: 0 for k in ("lost", "corrupted", "truncated", "duplicated", "reordered", "reboots")}
     for tr in trials:
+        tr.update(make_trial(tr["index"], trial_s, seed))  # the same datagrams and truth, made again
         sel = np.flatnonzero((log.t_host_s >= tr["t_start"]) & (log.t_host_s <= tr["t_end"] + PAUSE_S / 2))
         part = capture_log.CaptureLog(log.path, log.buffer, log.offsets[sel], log.lengths[sel], log.t_host_s[sel], 0,
                                       None)
@@ -221,7 +224,7 @@ def check(trials, log_path, layouts, garment, windows, receivers, summaries, spe
             totals["truncated"] += got["truncated"]
             totals["reboots"] += got["boots"] - 1
             totals["host_clock_steps"] += len(got["clock_steps"])
-        tr.pop("events")
+        del tr["events"], tr["truth"]
     wall = trials[-1]["t_end"] - trials[0]["t_start"]
     garment_pps = totals["datagrams_sent"] / (len(trials) * trial_s)
     rss = [{"start_kB": r.rss_kb[0], "end_kB": r.rss_kb[-1], "growth": r.rss_kb[-1] / r.rss_kb[0] - 1.0}
