@@ -12,8 +12,9 @@ from the seed) for the check, so that memory does not grow with the soak's lengt
 Then every trial's records (by their receive times) are ingested and checked against what was
 sent: each intact datagram (its CPU, sequence number and CPU time) sent while a receiver was
 listening must be in the log, ingest must recover every sample of the intact datagrams logged,
-and its fault counts must equal the faults applied.  The receiver's resident memory (VmRSS) is
-read after its first second of traffic and at its end, per receiver process.
+and its fault counts must equal the faults applied (in trials that lost no datagram on the way).
+The receiver's resident memory (VmRSS) is read after its first trial of traffic and at its end,
+per receiver process.
 
 Reference in the same run: the garment's own packet rate (speed 1) and the rate achieved.
 
@@ -166,7 +167,8 @@ def _garment_time_log(part: capture_log.CaptureLog, events, sent_at: np.ndarray,
 
 def check(trials, log_path, layouts, garment, windows, receivers, summaries, speed, trial_s, seed) -> dict:
     log = capture_log.read_capture_log(log_path)
-    totals = {k: 0 for k in ("datagrams_sent", "datagrams_logged", "intact_sent", "intact_lost_to_restart",
+    totals = {k: 0 for k in ("datagrams_sent", "datagrams_logged", "intact_sent", "intact_logged",
+                             "intact_lost_to_restart",
                              "intact_lost", "samples_intact_logged", "samples_recovered", "lost", "duplicates",
                              "reordered", "crc", "truncated", "reboots", "host_clock_steps", "sender_lag_max_s")}
     mismatches, unrecovered, per_trial = [], [], []
@@ -187,6 +189,7 @@ def check(trials, log_path, layouts, garment, windows, receivers, summaries, spe
         totals["datagrams_sent"] += len(datagrams)
         totals["datagrams_logged"] += len(part)
         totals["intact_sent"] += len(sent)
+        totals["intact_logged"] += len(logged)
         totals["intact_lost_to_restart"] += len(in_restart)
         totals["intact_lost"] += len(missing - in_restart)
         totals["samples_intact_logged"] += sum(logged.values())
