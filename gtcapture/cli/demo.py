@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--motion", default="upper-arms", help="motion type of the trial (default upper-arms)")
     p.add_argument("--seconds", type=float, default=20.0, help="trial length, s (default 20)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--joint-map", metavar="FILE.json", help="with --motion FILE.bvh: its joint map (docs/bvh.md)")
     p.set_defaults(func=run)
 
 
@@ -63,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = str(args.out)
     stage("simulate", ["simulate", out, "--motion", args.motion, "--seconds", str(args.seconds),
-                       "--seed", str(args.seed)])
+                       "--seed", str(args.seed), *(["--joint-map", args.joint_map] if args.joint_map else [])])
     session = Session.open(args.out)
     stage("calibrate", ["calibrate", out])
     rot_deg, trans_mm = extrinsics_error(session)
