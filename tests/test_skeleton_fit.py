@@ -108,7 +108,7 @@ def test_ground_truth_files_round_trip(tmp_path, rendered):
     t_host_s = np.float64(30434.1) + np.array([0.0, 0.0334, 0.0667])
     write_ground_truth(trial, fit, t_host_s)
     table = read_confidence_csv(trial.confidence_path)
-    assert list(table) == ["frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points"]
+    assert list(table) == ["frame", "t_host_s", "mean_residual_mm", "inlier_fraction", "n_points", "damaged"]
     np.testing.assert_array_equal(table["frame"], [0, 1, 2])
     np.testing.assert_array_equal(table["t_host_s"], t_host_s)
     assert np.isnan(table["mean_residual_mm"][1]) and table["inlier_fraction"][1] == 0.0
