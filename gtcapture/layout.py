@@ -115,6 +115,11 @@ class DepthStream:
         if not ok:
             raise OSError(f"could not encode frame {frame} of {self.path}")
         atomic.write_bytes(self.frame_path(frame), png.tobytes(), overwrite=False)
+        self.note_frame(frame, t_device_s, t_host_s)
+
+    def note_frame(self, frame: int, t_device_s: float, t_host_s: float) -> None:
+        """List a frame whose PNG is already on disk (written by `write_frame`, or found by a
+        recovery of a killed recording) in the frames.csv that `close` writes."""
         self._rows.append((int(frame), float(t_device_s), float(t_host_s)))
 
     def close(self) -> None:
@@ -165,6 +170,16 @@ class DepthStream:
         if len(table):
             self.read_frame(int(table.frame[0]))
         return table
+
+
+def recording_name(into: str) -> tuple[str, str | None]:
+    """A recording's name → ("board" | "background" | "trial", the trial id or None); checked
+    before anything is opened or created."""
+    if into in ("board", "background"):
+        return into, None
+    if into.startswith("trial:") and len(into) > len("trial:"):
+        return "trial", into.split(":", 1)[1]
+    raise InputError(f"the recording must be board, background or trial:ID, got {into!r}")
 
 
 def read_depth_png(path: Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
@@ -363,6 +378,17 @@ class Session:
 
     def background(self, camera: str) -> DepthStream:
         return DepthStream(self.path / "background" / camera, self.intrinsics(camera))
+
+    def recording(self, camera: str, into: str, *, source: str) -> DepthStream:
+        """The stream `into` names for one camera: "board", "background" or "trial:ID" (a trial's
+        kinect stream; the trial is created, noting `source` in trial.json, if it does not exist)."""
+        kind, trial_id = recording_name(into)
+        if kind == "board":
+            return self.board(camera)
+        if kind == "background":
+            return self.background(camera)
+        trial = self.trial(trial_id) if trial_id in self.trial_ids() else self.create_trial(trial_id, source=source)
+        return trial.kinect(camera)
 
     @property
     def truth_dir(self) -> Path:

@@ -24,7 +24,7 @@ def _forbid(monkeypatch, target, name):
     (["receive", "--port", "0", "--out", "{out}", "--duration", "0"], "--duration"),
     (["receive", "--port", "70000", "--out", "{out}"], "--port"),
     (["calibrate", "{session}", "--check", "--stride", "0"], "--stride"),
-    (["import-depth", "{session}", "--into", "garage", "{file}"], "--into"),
+    (["import-depth", "{session}", "--into", "garage", "{file}"], "board, background or trial:ID"),
     (["import-depth", "{session}", "--into", "board", "--rate", "0", "{file}"], "--rate"),
     (["import-depth", "{session}", "--into", "board", "{file}"], "do not exist"),
 ])
