@@ -20,7 +20,8 @@ Reference in the same run: the garment's own packet rate (speed 1) and the rate 
 
     .venv/bin/python bench/soak_studio.py [--minutes 10] [--speed 25] [--trial-s 20] [--keep DIR]
 
-Prints one JSON object; exit status 1 when an intact sample was lost or the RSS grew > 5 %.
+Prints one JSON object; exit status 1 when an intact sample was lost (`socket_drops` tells how
+many datagrams the kernel dropped because the receiver fell behind) or the RSS grew > 5 %.
 The log is deleted unless --keep (10 minutes at 25× is ≈ 17 GB).
 """
 
@@ -39,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion import capture_log, emulator, ingest, wire
+from fusion import capture_log, emulator, ingest, receiver, wire
 from fusion.garment import load_garment
 
 REPO = Path(__file__).resolve().parents[1]
@@ -77,8 +78,9 @@ def _intact(datagrams: list[bytes], layouts) -> dict[tuple[int, int, int], int]:
 class ReceiverProcess:
     """`gtcapture receive` in a subprocess; its RSS and its summary at the end."""
 
-    def __init__(self, out: Path, port: int = 0):
-        self.proc = subprocess.Popen(RECEIVER + ["receive", "--port", str(port), "--out", str(out), "--quiet"],
+    def __init__(self, out: Path, port: int = 0, rcvbuf: int = receiver.DEFAULT_RCVBUF_BYTES):
+        self.proc = subprocess.Popen(RECEIVER + ["receive", "--port", str(port), "--out", str(out), "--quiet",
+                                                 "--rcvbuf", str(rcvbuf)],
                                      cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         line = self.proc.stderr.readline()  # "receiving on 127.0.0.1:PORT into …"
         if not line.startswith("receiving on"):
@@ -102,13 +104,13 @@ class ReceiverProcess:
         return json.loads(out)
 
 
-def soak(minutes: float, speed: float, trial_s: float, seed: int, log_path: Path) -> dict:
+def soak(minutes: float, speed: float, trial_s: float, seed: int, log_path: Path, rcvbuf: int) -> dict:
     garment = load_garment()
     layouts = wire.cpu_layouts(garment)
     wall_per_trial = trial_s / speed + PAUSE_S
     n_trials = max(3, int(round(minutes * 60.0 / wall_per_trial)))
     restart_trial = n_trials // 2
-    rx = ReceiverProcess(log_path)
+    rx = ReceiverProcess(log_path, rcvbuf=rcvbuf)
     receivers, summaries, windows, trials = [rx], [], [], []
     with ProcessPoolExecutor(max_workers=1) as pool:
         nxt = pool.submit(make_trial, 0, trial_s, seed)
@@ -122,7 +124,7 @@ def soak(minutes: float, speed: float, trial_s: float, seed: int, log_path: Path
                 def restart_receiver():
                     time.sleep(0.4 * trial_s / speed)
                     summaries.append(receivers[-1].stop())
-                    receivers.append(ReceiverProcess(log_path, port=receivers[-1].address[1]))
+                    receivers.append(ReceiverProcess(log_path, port=receivers[-1].address[1], rcvbuf=rcvbuf))
                 restart = threading.Thread(target=restart_receiver)
             t_start = time.time()
             if k == 1 or (k == restart_trial + 1):
@@ -170,7 +172,8 @@ def check(trials, log_path, layouts, garment, windows, receivers, summaries, spe
     totals = {k: 0 for k in ("datagrams_sent", "datagrams_logged", "intact_sent", "intact_logged",
                              "intact_lost_to_restart",
                              "intact_lost", "samples_intact_logged", "samples_recovered", "lost", "duplicates",
-                             "reordered", "crc", "truncated", "reboots", "host_clock_steps", "sender_lag_max_s")}
+                             "reordered", "crc", "truncated", "reboots", "host_clock_steps", "sender_lag_max_s",
+                             "cut_to_malformed")}
     mismatches, unrecovered, per_trial = [], [], []
     applied = {k: 0 for k in ("lost", "corrupted", "truncated", "duplicated", "reordered", "reboots")}
     for tr in trials:
@@ -205,6 +208,12 @@ def check(trials, log_path, layouts, garment, windows, receivers, summaries, spe
                                 **{c: {k: got.get(k) for k in ("outliers_rejected", "overlapping_samples_dropped",
                                                                "late_flagged", "boots", "clock_steps")}
                                    for c, got in rep["cpus"].items()}})
+        # a datagram cut within its header and CRC cannot be told apart from junk: it counts as malformed
+        cut = sum(len(g["truncated_seqs"]) for segs in truth.values() for g in segs)
+        if exact and rep["datagrams"]["truncated"] + rep["datagrams"]["malformed"] != cut:
+            mismatches.append({"trial": tr["index"], "truncated+malformed": rep["datagrams"]["truncated"]
+                               + rep["datagrams"]["malformed"], "applied": cut})
+        totals["cut_to_malformed"] += rep["datagrams"]["malformed"]
         for cpu, got in rep["cpus"].items():
             segs = truth[cpu]
             for g in segs:
@@ -215,8 +224,7 @@ def check(trials, log_path, layouts, garment, windows, receivers, summaries, spe
             applied["reboots"] += len(segs) - 1
             totals["samples_recovered"] += got.get("samples_recovered", 0)
             want = {"duplicates": sum(g["duplicated"] for g in segs), "reordered": sum(g["reordered"] for g in segs),
-                    "crc_failures": sum(len(g["corrupted_seqs"]) for g in segs),
-                    "truncated": sum(len(g["truncated_seqs"]) for g in segs)}
+                    "crc_failures": sum(len(g["corrupted_seqs"]) for g in segs)}
             for key, v in want.items():
                 if got[key] != v and exact:
                     mismatches.append({"trial": tr["index"], "cpu": cpu, key: got[key], "applied": v})
@@ -241,6 +249,8 @@ def check(trials, log_path, layouts, garment, windows, receivers, summaries, spe
                                                          "reboots")},
         **totals,
         "samples_unrecovered": totals["samples_intact_logged"] - totals["samples_recovered"],
+        # the kernel's count of datagrams it dropped because the receiver's socket buffer was full
+        "socket_drops": sum(s["socket_drops"] for s in summaries),
         "fault_count_mismatches": mismatches, "unrecovered": unrecovered,
         "lost_per_trial": [t for t in per_trial if t["intact_missing"]], "receiver_restart_windows_s": [[a, b] for a, b in windows],
         "receiver_rss": rss, "receiver_summaries": [{k: s[k] for k in ("packets_logged", "crc_failures", "truncated",
@@ -255,15 +265,17 @@ def main() -> int:
     ap.add_argument("--trial-s", type=float, default=20.0, help="garment seconds per trial (default 20)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", type=Path, help="keep the capture log in this new directory")
+    ap.add_argument("--rcvbuf", type=int, default=receiver.DEFAULT_RCVBUF_BYTES, metavar="BYTES",
+                    help="the receiver's socket buffer (default its own, 64 MiB)")
     args = ap.parse_args()
     if not args.minutes > 0 or not args.speed > 0 or not args.trial_s > 2:
         ap.error("--minutes and --speed must be > 0, --trial-s > 2")
     if args.keep is not None:
         args.keep.mkdir(parents=True, exist_ok=False)
-        out = soak(args.minutes, args.speed, args.trial_s, args.seed, args.keep / "packets.bin")
+        out = soak(args.minutes, args.speed, args.trial_s, args.seed, args.keep / "packets.bin", args.rcvbuf)
     else:
         with tempfile.TemporaryDirectory(prefix="soak-") as d:
-            out = soak(args.minutes, args.speed, args.trial_s, args.seed, Path(d) / "packets.bin")
+            out = soak(args.minutes, args.speed, args.trial_s, args.seed, Path(d) / "packets.bin", args.rcvbuf)
     out["ok"] = (out["intact_lost"] == 0 and out["samples_unrecovered"] == 0
                  and all(r["growth"] <= RSS_GROWTH_MAX for r in out["receiver_rss"]))
     print(json.dumps(out, indent=1))
