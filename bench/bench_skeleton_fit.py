@@ -27,7 +27,8 @@ from scipy.spatial.transform import Rotation
 
 from eval.metrics import joint_errors
 from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, body_pose_world, paper_joint_rotations
-from gtcapture.bvh import forward_kinematics, read_bvh
+from gtcapture.bvh import forward_kinematics
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.cli import main as gtcapture_main
 from gtcapture.cli.fit import fit_trial, write_ground_truth
 from gtcapture.layout import Trial
@@ -72,10 +73,10 @@ def main() -> None:
 
 def run(trial: Trial, write: bool) -> None:
     t = time.perf_counter()
-    fit, t_host_s = fit_trial(trial)
+    fit, t_host_s, damaged = fit_trial(trial)
     runtime_s = time.perf_counter() - t
     if write:
-        write_ground_truth(trial, fit, t_host_s, overwrite=True)
+        write_ground_truth(trial, fit, t_host_s, damaged, overwrite=True)
     truth = read_bvh(trial.session.truth_dir / trial.trial_id / "motion.bvh")
     p_true, R_true = _interp_truth(truth, float(trial.meta["t_start_host_s"]), t_host_s)
     p_fit, R_fit = body_pose_world(fit.dims, fit.root_position_m(), fit.R_local())

@@ -38,7 +38,7 @@ from eval.rerun_log import write_trial_recording
 from fusion.estimators import METHODS
 from fusion.garment import load_garment
 from gtcapture import layout
-from gtcapture.bvh import read_bvh
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.camera import depth_to_points
 from gtcapture.errors import FormatError, InputError
 from gtcapture.stage_files import joint_angle_methods, joint_angles_path, read_confidence_csv, read_joint_angles_csv

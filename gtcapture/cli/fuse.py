@@ -84,24 +84,27 @@ def orientations_and_calibration(samples: GarmentSamples, garment: Garment, *, s
         raise InputError(f"samples are not on a uniform grid (steps {dt.min():.6f}–{dt.max():.6f} s); "
                          f"run `gtcapture ingest` first", source=source)
     rate_hz = 1.0 / dt.mean()
+    # 6-axis mode needs only the accelerometer and gyroscope: a magnetometer outage does not count
+    valid = samples.valid if imu_only else samples.valid & samples.mag_valid
     q = estimate_orientations(samples.acc_mps2, samples.gyr_radps, None if imu_only else samples.mag_uT,
-                              rate_hz, filter=filter, beta=beta, zeta=zeta, valid=samples.valid)
+                              rate_hz, filter=filter, beta=beta, zeta=zeta, valid=valid)
     window = detect_tpose_window(samples.t_s, samples.gyr_radps, samples.acc_mps2, valid=samples.valid,
                                  source=source)
     return q, calibrate_segments(q, window, facing=_facing(facing), garment=garment), rate_hz
 
 
 def run_fuse(args: argparse.Namespace) -> int:
+    _facing(args.facing)  # arguments are checked before any file is opened
+    if not args.beta >= 0 or not args.zeta >= 0:
+        raise InputError(f"--beta and --zeta must be ≥ 0, got {args.beta} and {args.zeta}")
+    methods = list(dict.fromkeys(args.method))
+    if "learned" in methods and args.model is None:
+        raise InputError("--method learned needs --model MODEL (from `gtcapture train`)")
+    if "learned" not in methods and args.model is not None:
+        raise InputError("--model is only used by --method learned")
     trial = Trial.open(args.trial)
     garment = load_garment()
-    methods = list(dict.fromkeys(args.method))
-    model = None
-    if "learned" in methods:
-        if args.model is None:
-            raise InputError("--method learned needs --model MODEL (from `gtcapture train`)")
-        model = load_model(args.model)
-    elif args.model is not None:
-        raise InputError("--model is only used by --method learned")
+    model = load_model(args.model) if "learned" in methods else None
     samples = GarmentSamples.load(trial.imu_path)
     q, calib, rate_hz = orientations_and_calibration(
         samples, garment, source=str(trial.imu_path), filter=args.filter, beta=args.beta, zeta=args.zeta,
