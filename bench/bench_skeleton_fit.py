@@ -30,7 +30,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, BodyDimensions, body_pose_world, paper_joint_rotations, segment_bones_m
-from gtcapture.bvh import forward_kinematics, read_bvh
+from gtcapture.bvh import forward_kinematics
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.cli import main as gtcapture_main
 from gtcapture.cli.fit import fit_trial, fit_trial_v2
 from gtcapture.fit.skeleton import SequenceFit
@@ -98,7 +99,7 @@ def bench_trial(trial: Trial) -> dict:
     held = None
     for model in ("capsules-v2", "capsules-v1"):
         t = time.perf_counter()
-        fit, t_s = fit_trial_v2(trial) if model == "capsules-v2" else fit_trial(trial)
+        fit, t_s, _ = fit_trial_v2(trial) if model == "capsules-v2" else fit_trial(trial)
         runtime_s = time.perf_counter() - t
         p_fit, R_fit = body_pose_world(fit.dims, fit.root_position_m(), fit.R_local())
         fps = len(t_s) / runtime_s

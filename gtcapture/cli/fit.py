@@ -8,6 +8,13 @@ Models: capsules-v2 (default; gtcapture.fit.tracking: hinge elbows and knees, th
 shape stored in SESSION/subjects/<subject>.json, a lag-free smoothing pass; frame times are
 exposure times, the host times less each camera's latency) and capsules-v1 (the first fitter,
 gtcapture.fit.skeleton, kept as the baseline; frame times are host times).
+
+A damaged depth frame (missing, truncated or undecodable PNG in either camera) is skipped: v1
+holds the pose from the frame before it (leading damaged frames take the first fitted pose), v2
+keeps its prediction; the row is flagged damaged = 1 and the count is printed.  Only a trial
+with more than MAX_DAMAGED_FRACTION of its frames damaged (or none readable) is refused;
+truncated and missing PNGs are found before the fit starts (their last bytes are checked),
+undecodable ones when read.
 """
 
 from __future__ import annotations
@@ -23,15 +30,16 @@ from tqdm import tqdm
 from gtcapture import atomic
 from gtcapture.body import BodyDimensions
 from gtcapture.bvh import format_bvh
-from gtcapture.errors import InputError
+from gtcapture.errors import FormatError, InputError
 from gtcapture.fit.person import ForegroundFrames, PersonSegmenter, pair_frames
 from gtcapture.fit.skeleton import SequenceFit, fit_sequence
 from gtcapture.fit.tracking import SubjectShape, TrackResult, track
-from gtcapture.layout import Trial, read_subject_shape, write_subject_shape
+from gtcapture.layout import Trial, depth_png_complete, read_subject_shape, write_subject_shape
 from gtcapture.retarget import body_bvh
 from gtcapture.stage_files import write_confidence_csv
 
 MODELS = ("capsules-v2", "capsules-v1")
+MAX_DAMAGED_FRACTION = 0.10  # more damaged frames than this is a broken recording, not a glitch
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -51,18 +59,55 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = False) -> tuple[SequenceFit, np.ndarray]:
-    """capsules-v1: segment and fit every paired frame of a trial; returns the fit and t_host_s (F,) of its frames."""
+def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = False
+              ) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
+    """capsules-v1: segment and fit every paired frame of a trial, skipping damaged ones (module docstring).
+
+    Returns the fit, t_host_s (F,) of its frames and damaged (F,) bool.
+    """
     seg = PersonSegmenter.for_trial(trial)
     pairs = pair_frames(seg.streams)
     cams = pairs.cameras
-    bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
+    paths, damaged = _damaged_frames(seg, pairs)
+    start = int(np.argmin(damaged))  # the fit starts at the first readable frame (the held T-pose)
+
+    def cloud(i: int) -> np.ndarray:
+        if not damaged[i]:
+            try:
+                return seg.segment_frames({c: pairs.frames[c][i] for c in cams})
+            except FormatError:  # complete on disk but not decodable
+                damaged[i] = True
+        return np.zeros((0, 3))
+
+    bar = tqdm(total=len(pairs), initial=start, unit="frame", desc="fitting", disable=not progress)
     # Segmentation (PNG decoding, open3d) runs in a thread ahead of the fit.
     with ThreadPoolExecutor(max_workers=1) as pool:
-        clouds = pool.map(lambda i: seg.segment_frames({c: pairs.frames[c][i] for c in cams}), range(len(pairs)))
-        fit = fit_sequence(clouds, height_m=height_m, progress=bar.update)
+        fit = fit_sequence(pool.map(cloud, range(start, len(pairs))), height_m=height_m, progress=bar.update)
     bar.close()
-    return fit, pairs.t_host_s
+    _check_damaged(damaged, paths)
+    if start:
+        fit = SequenceFit(fit.dims, np.concatenate([np.repeat(fit.x[:1], start, axis=0), fit.x]),
+                          np.r_[np.zeros(start, dtype=fit.n_points.dtype), fit.n_points],
+                          np.r_[np.full(start, np.nan), fit.mean_residual_m], np.r_[np.zeros(start), fit.inlier_fraction])
+    return fit, pairs.t_host_s, damaged
+
+
+def _damaged_frames(seg: PersonSegmenter, pairs) -> tuple[dict[str, list[Path]], np.ndarray]:
+    """Every pair's PNG paths per camera and damaged (F,) bool (a PNG missing or truncated); refused by _check_damaged."""
+    paths = {c: [seg.streams[c].frame_path(int(i)) for i in pairs.frames[c]] for c in pairs.cameras}
+    damaged = np.array([not all(depth_png_complete(paths[c][i]) for c in pairs.cameras) for i in range(len(pairs))])
+    _check_damaged(damaged, paths)
+    return paths, damaged
+
+
+def _check_damaged(damaged: np.ndarray, paths: dict[str, list[Path]]) -> None:
+    """Refuse a trial with no readable frame or more than MAX_DAMAGED_FRACTION damaged."""
+    if damaged.all() or damaged.mean() > MAX_DAMAGED_FRACTION:
+        first = int(np.argmax(damaged))
+        where = next((paths[c][first] for c in paths if not depth_png_complete(paths[c][first])),
+                     paths[next(iter(paths))][first])
+        raise InputError(f"{int(damaged.sum())} of {len(damaged)} frame pairs have a damaged depth PNG (more than "
+                         f"{MAX_DAMAGED_FRACTION:.0%} is not a glitch); the first is", source=str(where))
 
 
 def parse_latencies(items: list[str], cameras: list[str]) -> dict[str, float]:
@@ -89,14 +134,16 @@ def stored_shape(trial: Trial) -> SubjectShape | None:
 
 
 def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, shape: SubjectShape | None = None,
-                 progress: bool = False) -> tuple[TrackResult, np.ndarray]:
-    """capsules-v2 fit of every paired frame; returns the fit and t_s (F,) the frames' exposure
-    times on the host clock.  latency_s overrides the session's per-camera latencies."""
+                 progress: bool = False) -> tuple[TrackResult, np.ndarray, np.ndarray]:
+    """capsules-v2 fit of every paired frame; returns the fit, t_s (F,) the frames' exposure
+    times on the host clock and damaged (F,) bool.  latency_s overrides the session's per-camera
+    latencies."""
     seg = PersonSegmenter.for_trial(trial)
     latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
     latency.update(latency_s or {})
     pairs = pair_frames(seg.streams, latency)
-    frames = ForegroundFrames(seg, pairs)
+    paths, damaged = _damaged_frames(seg, pairs)
+    frames = ForegroundFrames(seg, pairs, damaged=damaged)
     bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
     try:
         fit = track(frames, pairs.t_host_s, shape=shape, largest_cluster=seg.largest_cluster, cameras=pairs.cameras,
@@ -106,20 +153,25 @@ def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, sha
     finally:
         bar.close()
         frames.close()
-    return fit, pairs.t_host_s
+    _check_damaged(damaged, paths)
+    return fit, pairs.t_host_s, damaged
 
 
-def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, *, overwrite: bool = False) -> Path:
-    """Write gt/skeleton.bvh and gt/confidence.csv atomically; returns the BVH path.  A v2 fit
+def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, damaged: np.ndarray | None = None, *,
+                       overwrite: bool = False) -> Path:
+    """Write gt/skeleton.bvh and gt/confidence.csv atomically; returns the BVH path.
+    damaged : (F,) bool frames skipped as damaged (default none).  A v2 fit
     (TrackResult) adds the columns predicted (1: too few points, the frame kept the
     constant-velocity prediction) and, per segment, <Segment>_residual_mm and
     <Segment>_points_<cam> (points within 3 cm of that segment's surface, per camera)."""
     if len(t_host_s) != len(fit.x):
         raise InputError(f"{len(fit.x)} fitted frames but {len(t_host_s)} frame times")
+    damaged = np.zeros(len(t_host_s), dtype=bool) if damaged is None else damaged
     frame_time_s = float(np.median(np.diff(t_host_s))) if len(t_host_s) > 1 else 1.0 / 30.0
     bvh = body_bvh(fit.dims, fit.root_position_m(), fit.R_local(), frame_time_s)
     columns = {"mean_residual_mm": 1000 * np.asarray(fit.mean_residual_m),
-               "inlier_fraction": np.asarray(fit.inlier_fraction), "n_points": np.asarray(fit.n_points)}
+               "inlier_fraction": np.asarray(fit.inlier_fraction), "n_points": np.asarray(fit.n_points),
+               "damaged": damaged.astype(np.int64)}
     if isinstance(fit, TrackResult):
         columns["predicted"] = fit.held.astype(int)
         columns.update(fit.per_segment)
@@ -128,21 +180,23 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, *, 
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.height is not None and not 0.5 < args.height < 2.8:
+        raise InputError(f"--height is the subject's height in metres (0.5–2.8), got {args.height}")
     trial = Trial.open(args.trial)
     out = trial.skeleton_path
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists (use --force to replace it)")
     outputs = [out, trial.confidence_path]
     if args.model == "capsules-v1":
-        fit, t_s = fit_trial(trial, height_m=args.height, progress=not args.quiet)
+        fit, t_s, damaged = fit_trial(trial, height_m=args.height, progress=not args.quiet)
         settings = {"model": args.model, "height_m": fit.dims.height_m}
     else:
         shape = None if args.refit_shape else stored_shape(trial)
         latency = parse_latencies(args.latency, trial.session.camera_names)
-        fit, t_s = fit_trial_v2(trial, latency_s=latency, shape=shape, progress=not args.quiet)
+        fit, t_s, damaged = fit_trial_v2(trial, latency_s=latency, shape=shape, progress=not args.quiet)
         settings = {"model": args.model, "height_m": fit.dims.height_m, "start_pose": fit.start_pose,
                     "latency_overrides_s": latency, "shape": "stored" if shape is not None else "fitted"}
-    write_ground_truth(trial, fit, t_s, overwrite=args.force)
+    write_ground_truth(trial, fit, t_s, damaged, overwrite=args.force)
     if args.model == "capsules-v2" and (args.refit_shape or shape is None) and trial.meta.get("subject"):
         path = write_subject_shape(trial.session.subject_path(trial.meta["subject"]), fit.dims.height_m,
                                    fit.dims.scale, fit.shape.girth, source={"trial": trial.trial_id},
@@ -150,8 +204,8 @@ def run(args: argparse.Namespace) -> int:
         outputs_note = f", subject shape → {path}"
     else:
         outputs_note = ""
-    trial.record_outputs("fit", outputs, **settings)
-    print(f"wrote {out}: {len(t_s)} frames, height {fit.dims.height_m:.3f} m, "
+    trial.record_outputs("fit", outputs, damaged_frames=int(damaged.sum()), **settings)
+    print(f"wrote {out}: {len(t_s)} frames ({int(damaged.sum())} damaged, skipped), height {fit.dims.height_m:.3f} m, "
           f"mean residual {np.nanmean(fit.mean_residual_m) * 1000:.1f} mm, "
           f"inliers {np.mean(fit.inlier_fraction):.1%}{outputs_note}", file=sys.stdout)
     return 0

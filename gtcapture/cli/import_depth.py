@@ -29,7 +29,7 @@ from gtcapture.depth_recording import DepthRecording, import_recording
 from gtcapture.errors import InputError
 from gtcapture.k4a_recording import read_k4a_recording
 from gtcapture.kinect_v2_dump import TIMESTAMPS, read_kinect_v2_dump
-from gtcapture.layout import DepthStream, Session
+from gtcapture.layout import DepthStream, Session, recording_name
 from gtcapture.realsense_bag import read_realsense_bag
 
 # The cameras' own recording formats: one file or directory holds a whole timed stream.
@@ -91,6 +91,12 @@ def _open_stream(args: argparse.Namespace, intrinsics, source: Path, *, calibrat
 
 
 def run(args: argparse.Namespace) -> int:
+    recording_name(args.into)
+    if not args.rate > 0:
+        raise InputError(f"--rate must be > 0 Hz, got {args.rate}")
+    missing = [str(f) for f in args.files if not Path(f).exists()]
+    if missing:
+        raise InputError(f"{len(missing)} of the {len(args.files)} files do not exist (first: {missing[0]})")
     fmt = args.format or recording_format(args.files[0])
     if fmt in RECORDING_READERS:
         if len(args.files) != 1:

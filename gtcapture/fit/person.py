@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 
 from calibration.background import BackgroundModel, foreground_mask, stream_background
-from gtcapture.errors import InputError
+from gtcapture.errors import FormatError, InputError
 from gtcapture.layout import DepthStream, Trial
 
 FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its depth noise)
@@ -151,12 +151,14 @@ class ForegroundFrames:
 
     frames[i] → (points (N, 3) world m, camera (N,) int8 index into segmenter.streams' order);
     the points of a camera whose paired frame is more than max_gap_s from the first camera's
-    are left out (it dropped frames: the fit goes on with the others).
+    are left out (it dropped frames: the fit goes on with the others).  A frame flagged in
+    damaged (F,) bool, or whose PNG does not decode (then flagged), has no points.
     """
 
     def __init__(self, segmenter: PersonSegmenter, pairs: FramePairs, *, ahead: int = 6, workers: int = 2,
-                 max_gap_s: float = 0.020):
+                 max_gap_s: float = 0.020, damaged: np.ndarray | None = None):
         self.segmenter, self.pairs, self.ahead, self.max_gap_s = segmenter, pairs, ahead, max_gap_s
+        self.damaged = np.zeros(len(pairs), bool) if damaged is None else damaged
         self._pool = ThreadPoolExecutor(max_workers=workers)
         self._futures: dict[int, Future] = {}
 
@@ -165,7 +167,14 @@ class ForegroundFrames:
 
     def _load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         cams = self.pairs.cameras
-        points, camera = self.segmenter.foreground(self.segmenter.read({c: self.pairs.frames[c][i] for c in cams}))
+        nothing = (np.zeros((0, 3)), np.zeros(0, np.int8))
+        if self.damaged[i]:
+            return nothing
+        try:
+            points, camera = self.segmenter.foreground(self.segmenter.read({c: self.pairs.frames[c][i] for c in cams}))
+        except FormatError:  # complete on disk but not decodable
+            self.damaged[i] = True
+            return nothing
         # a camera whose nearest frame is over 0.6 frame periods away (30 Hz: cameras out of step
         # are at most half a period apart, + 2 ms jitter) dropped this one: its
         # points show another moment, so they are left out
