@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibration.planes import depth_sigma_m
+from calibration.planes import WEIGHT_NOISE_MODEL
 from gtcapture.camera import CameraIntrinsics
+from gtcapture.depth_model import axial_sigma_m
 from gtcapture.errors import InputError
 from gtcapture.layout import DepthStream
 
@@ -91,7 +92,7 @@ def background_from_frames(depth_raw: np.ndarray, intrinsics: CameraIntrinsics, 
     if moving:
         level = metres(order_statistic(raw, np.full(n_valid.shape, max(k - 2, 0))),
                        known & (k - n_valid <= max_missing_fraction * k))
-        return BackgroundModel(level, metres(median), np.where(level > 0, depth_sigma_m(level), 0.0).astype(np.float32),
+        return BackgroundModel(level, metres(median), np.where(level > 0, axial_sigma_m(WEIGHT_NOISE_MODEL, level), 0.0).astype(np.float32),
                                source, int(k))
     dev = np.where(raw > 0, np.abs(raw.astype(np.float32) - median), np.inf)
     dev.sort(axis=0)

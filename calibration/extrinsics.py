@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from calibration.planes import Plane, depth_sigma_m, plane_basis
+from calibration.planes import WEIGHT_NOISE_MODEL, Plane, plane_basis
+from gtcapture.depth_model import axial_sigma_m
 from gtcapture.errors import InputError
 from gtcapture.frames import make_transform
 
@@ -132,9 +133,9 @@ def refine(T_a_b: np.ndarray, points_a: list[np.ndarray], points_b: list[np.ndar
 
     pa = [subset(p) for p in points_a]
     pb = [subset(p) for p in points_b]
-    sigma_ref = depth_sigma_m(2.0)
-    wa = [sigma_ref / depth_sigma_m(p[:, 2]) for p in pa]
-    wb = [sigma_ref / depth_sigma_m(p[:, 2]) for p in pb]
+    sigma_ref = axial_sigma_m(WEIGHT_NOISE_MODEL, 2.0)
+    wa = [sigma_ref / axial_sigma_m(WEIGHT_NOISE_MODEL, p[:, 2]) for p in pa]
+    wb = [sigma_ref / axial_sigma_m(WEIGHT_NOISE_MODEL, p[:, 2]) for p in pb]
     R, t = T_a_b[:3, :3].copy(), T_a_b[:3, 3].copy()
     normals = [p.normal.copy() for p in planes_a]
     offsets = [float(p.offset_m) for p in planes_a]

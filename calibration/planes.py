@@ -15,7 +15,12 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from gtcapture.depth_model import axial_sigma_m, noise_model
+
 _O3D_RANDOM = threading.Lock()
+# Points are weighted by the depth noise of a Kinect v2 (Fankhauser 2015) at normal incidence:
+# only the relative weights over depth matter, and v1's grow the same way.
+WEIGHT_NOISE_MODEL = noise_model("v2")
 
 
 @dataclass(frozen=True)
@@ -42,16 +47,6 @@ def oriented(normal: np.ndarray, offset_m: float) -> Plane:
     if offset_m < 0.0:
         normal, offset_m = -normal, -offset_m
     return Plane(normal, offset_m)
-
-
-def depth_sigma_m(z_m: np.ndarray) -> np.ndarray:
-    """Axial depth noise σ (m) of a Kinect v2 at depth z (m), used only to weight points.
-
-    Fankhauser et al., "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling",
-    ICAR 2015, indoor fit at normal incidence: σ_z = 1.5 − 0.5 z + 0.3 z² mm.
-    """
-    z = np.asarray(z_m)
-    return 1e-3 * (1.5 - 0.5 * z + 0.3 * z ** 2)
 
 
 def segment_plane(points: np.ndarray, threshold_m: float, *, iterations: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -88,11 +83,11 @@ def weighted_pca_plane(points: np.ndarray, weights: np.ndarray | None = None) ->
 
 def robust_plane(points: np.ndarray, initial: Plane, *, huber_m: float = 0.004, iterations: int = 3) -> tuple[Plane, np.ndarray]:
     """Refit a plane by iteratively reweighted weighted PCA (Huber weights on the residual,
-    times 1/σ² of the depth noise model).  Returns the plane and the residuals (N,) m.
+    times 1/σ² of the Kinect v2 depth noise model at normal incidence, gtcapture.depth_model).  Returns the plane and the residuals (N,) m.
 
     Hand-written because it is a few lines of numpy; open3d offers no weighted plane fit.
     """
-    base = 1.0 / depth_sigma_m(points[:, 2]) ** 2
+    base = 1.0 / axial_sigma_m(WEIGHT_NOISE_MODEL, points[:, 2]) ** 2
     plane = initial
     for _ in range(iterations):
         r = np.abs(plane.distance_m(points))

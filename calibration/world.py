@@ -87,7 +87,7 @@ def world_from_floor(T_ref_cam: dict[str, np.ndarray], floors: dict[str, FloorOb
     plane, _ = robust_plane(pts, floors[reference].plane)
     up = -plane.normal
     centres = np.stack([T[:3, 3] for T in T_ref_cam.values()])
-    look_at = _closest_to_axes(centres, np.stack([T[:3, 2] for T in T_ref_cam.values()]))
+    look_at = closest_point_to_axes(centres, np.stack([T[:3, 2] for T in T_ref_cam.values()]))
     origin = board_centers_ref.mean(axis=0) if look_at is None else look_at
     origin = origin - plane.distance_m(origin[None])[0] * plane.normal
     towards = centres - origin
@@ -105,9 +105,11 @@ def world_from_floor(T_ref_cam: dict[str, np.ndarray], floors: dict[str, FloorOb
     return {cam: T_world_ref @ T for cam, T in T_ref_cam.items()}, plane
 
 
-def _closest_to_axes(centres: np.ndarray, axes: np.ndarray, *, min_angle_deg: float = 10.0) -> np.ndarray | None:
-    """Least-squares point (3,) closest to the lines centre_i + s·axis_i (unit axes, (N, 3)),
-    or None when the axes are within min_angle_deg of parallel (the point is ill-defined)."""
+def closest_point_to_axes(centres: np.ndarray, axes: np.ndarray, *, min_angle_deg: float = 10.0) -> np.ndarray | None:
+    """Least-squares point (3,) closest to the lines centre_i + s·axis_i (centres (N, 3) m, unit
+    axes (N, 3)), or None when the axes are within min_angle_deg of parallel (the point is
+    ill-defined).  The simulator places its cameras and board around the same point, so the
+    two agree on the world frame."""
     A = np.zeros((3, 3))
     b = np.zeros(3)
     for c, z in zip(centres, axes):

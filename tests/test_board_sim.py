@@ -91,13 +91,13 @@ def test_held_board_is_where_the_truth_says(recorded):
             inner = (np.abs(p_b[:, 0]) < 0.4 * w) & (np.abs(p_b[:, 1]) < 0.4 * h) & (np.abs(p_b[:, 2]) < 0.05)
             assert inner.sum() > 500
             fit = measure_plane_noise(apply_transform(invert_transform(dc.T_world_cam), points_world[inner]))
-            n_cam = fit.plane_cam[:3]
+            n_cam = fit.plane_cam.normal
             n_true_cam = dc.T_world_cam[:3, :3].T @ n_w
             assert np.rad2deg(np.arccos(min(abs(n_cam @ n_true_cam), 1.0))) < 1.0
             # Front face: the fitted plane passes within 1 cm of the true one.
             c_world = np.array(pose["T_world_board"])[:3, 3]
             c_cam = apply_transform(invert_transform(dc.T_world_cam), c_world[None])[0]
-            assert abs(n_cam @ c_cam + fit.plane_cam[3]) < 0.01
+            assert abs(fit.plane_cam.distance_m(c_cam[None])[0]) < 0.01
             assert n_w @ c_world + d_w == pytest.approx(0.0, abs=1e-9)
 
 
@@ -156,3 +156,14 @@ def test_holder_stands_on_the_floor_behind_the_board():
     for hand in (hands_l, hands_r):  # over a side edge, in front of the face
         c_b = apply_transform(invert_transform(T_wb), hand.bounds.mean(axis=0)[None])[0]
         assert abs(abs(c_b[0]) - 0.6) < 0.05 and c_b[2] > 0
+
+
+def test_board_needs_cameras_with_a_common_view_point(tmp_path):
+    """Parallel optical axes have no common view point (calibration.world's world origin)."""
+    intr = kinect_intrinsics("v2")
+    T0 = make_transform(np.eye(3), (0.0, 1.5, 3.0))
+    T1 = make_transform(np.eye(3), (1.0, 1.5, 3.0))
+    cameras = {"cam0": DepthCamera(intr, T0, "v2"), "cam1": DepthCamera(intr, T1, "v2")}
+    session = Session.create(tmp_path / "s", {c: intr for c in cameras})
+    with pytest.raises(InputError, match="parallel"):
+        simulate_board_recording(session, cameras, np.random.default_rng(0), n_poses=3)

@@ -184,7 +184,11 @@ def test_refine_agrees_with_scipy_least_squares_on_the_same_objective():
     plane, planes parameterised by (normal, offset) in frame a."""
     from scipy.optimize import least_squares
 
-    from calibration.planes import depth_sigma_m
+    from calibration.planes import WEIGHT_NOISE_MODEL
+    from gtcapture.depth_model import axial_sigma_m
+
+    def depth_sigma_m(z_m):
+        return axial_sigma_m(WEIGHT_NOISE_MODEL, z_m)
 
     rng = np.random.default_rng(7)
     T = _random_transform(rng)

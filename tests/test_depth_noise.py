@@ -1,21 +1,23 @@
-"""The Kinect noise model (gtcapture.sim.depth_noise): published formulas, noise statistics, dropouts."""
+"""The Kinect noise model (gtcapture.depth_model, gtcapture.sim.depth_noise): published formulas, noise statistics, dropouts."""
 
 import numpy as np
 import pytest
 
-from gtcapture.errors import InputError
-from gtcapture.sim.depth_noise import (
+from gtcapture.depth_model import (
     NOISE_MODELS,
-    apply_depth_noise,
     axial_sigma_m,
-    depth_edges,
-    dropout_probability,
     fankhauser_axial_sigma_m,
-    gaussian_sigma_m,
     lateral_sigma_px,
-    measure_plane_noise,
     nguyen_axial_sigma_m,
     noise_model,
+)
+from gtcapture.errors import InputError
+from gtcapture.sim.depth_noise import (
+    apply_depth_noise,
+    depth_edges,
+    dropout_probability,
+    gaussian_sigma_m,
+    measure_plane_noise,
     quantisation_step_m,
     v1_depth_from_disparity,
     v1_disparity_from_depth,
@@ -136,7 +138,8 @@ def test_measure_plane_noise_recovers_plane_and_sigma():
     z_noisy = z + rng.normal(0, 0.004, z.shape)
     pn = measure_plane_noise(rays * z_noisy[:, None])
     assert pn.sigma_m == pytest.approx(0.004, rel=0.08)
-    assert np.allclose(pn.plane_cam[:3], n, atol=0.01) and pn.plane_cam[3] == pytest.approx(d, abs=0.01)
+    # calibration.planes' convention: the normal points away from the camera, offset = distance.
+    assert np.allclose(pn.plane_cam.normal, -n, atol=0.01) and pn.plane_cam.offset_m == pytest.approx(d, abs=0.01)
     with pytest.raises(InputError):
         measure_plane_noise(np.zeros((10, 3)))
 

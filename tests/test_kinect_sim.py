@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import trimesh
 
+from calibration.planes import oriented
 from gtcapture.depth_formats import read_depth
+from gtcapture.depth_model import axial_sigma_m, noise_model
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.layout import Session
-from gtcapture.sim.depth_noise import axial_sigma_m, noise_model
 from gtcapture.sim.kinect import (
     CameraClock,
     DepthCamera,
@@ -85,11 +86,11 @@ def test_render_clean_plane_depth_and_incidence():
     tilt = np.deg2rad(35.0)
     n = np.array([np.sin(tilt), 0.0, -np.cos(tilt)])
     d = 2.0 * np.cos(tilt)  # passes through (0, 0, 2)
-    depth = cam.render_clean([plane_mesh(np.append(n, d), [0, 0, 2.0])])
+    depth = cam.render_clean([plane_mesh(oriented(n, -d), [0, 0, 2.0])])
     rays = intr.pixel_rays()
     expected = -d / (rays @ n)
     assert np.nanmax(np.abs(depth - expected)) < 1e-5
-    theta = cam.incidence_clean([plane_mesh(np.append(n, d), [0, 0, 2.0])])
+    theta = cam.incidence_clean([plane_mesh(oriented(n, -d), [0, 0, 2.0])])
     assert theta[intr.height // 2, int(intr.cx)] == pytest.approx(tilt, abs=2e-3)
 
 
@@ -166,7 +167,7 @@ def test_realism_against_real_kinect_planes(relpath, rect):
 
 def test_v1_projector_shadow_falls_left_of_objects():
     intr = kinect_intrinsics("v1")
-    cam = DepthCamera(intr, np.eye(4), "v1", static_world=[plane_mesh(np.array([0, 0, -1.0, 3.0]), [0, 0, 3.0])])
+    cam = DepthCamera(intr, np.eye(4), "v1", static_world=[plane_mesh(oriented(np.array([0, 0, 1.0]), 3.0), [0, 0, 3.0])])
     box = trimesh.creation.box(extents=(0.4, 0.4, 0.1), transform=make_transform(np.eye(3), [0, 0, 1.5]))
     depth = cam.render_m([box], np.random.default_rng(0))
     clean = cam.render_clean([box])

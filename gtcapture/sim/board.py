@@ -21,6 +21,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation, Slerp
 
+from calibration.world import closest_point_to_axes
 from gtcapture import atomic
 from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform, make_transform
@@ -59,14 +60,13 @@ def board_corners_board(board_size_m) -> np.ndarray:
 
 
 def _common_view_point(cameras: dict[str, DepthCamera]) -> np.ndarray:
-    """The point closest (least squares) to every camera's optical axis (needs ≥ 2 cameras)."""
-    A, b = np.zeros((3, 3)), np.zeros(3)
-    for cam in cameras.values():
-        c, z = cam.T_world_cam[:3, 3], cam.T_world_cam[:3, 2]
-        P = np.eye(3) - np.outer(z, z)
-        A += P
-        b += P @ c
-    return np.linalg.solve(A, b)
+    """The point closest to every camera's optical axis (calibration.world's world origin)."""
+    view = closest_point_to_axes(np.stack([c.T_world_cam[:3, 3] for c in cameras.values()]),
+                                 np.stack([c.T_world_cam[:3, 2] for c in cameras.values()]))
+    if view is None:
+        raise InputError("the cameras' optical axes are (nearly) parallel: they share no view point "
+                         "to hold the board at; turn them towards a common target")
+    return view
 
 
 def _visible(cameras: dict[str, DepthCamera], T_world_board: np.ndarray, board_size_m) -> bool:

@@ -6,25 +6,14 @@ The simulator (gtcapture.sim.kinect) ray-casts a clean depth image and hands eac
 depth z (metres, along the optical axis), incidence angle θ (between the surface normal and
 the viewing ray) and, at depth edges, the depth behind the edge to `apply_depth_noise`.
 
-Published models used (docs/kinect-sim.md has the whole story):
+The sensor's σ models (Nguyen 2012 for v1, Fankhauser 2015 for v2) are a camera property and
+live in gtcapture.depth_model; this module turns them into noisy pixels.  It adds:
 
-- Kinect v1 (PrimeSense structured light) axial noise, C. V. Nguyen, S. Izadi, D. Lovell,
-  "Modeling Kinect Sensor Noise for Improved 3D Reconstruction and Tracking", 3DIMPVT 2012,
-  Eq. (the fitted models of Sec. 4):
-      σ_z(z, θ) = 0.0012 + 0.0019 (z − 0.4)²  m                 for θ ≤ 60°
-                  + 0.0001 θ² / (√z (π/2 − θ)²)  m               added beyond 60°
-  and lateral noise σ_L(θ) = 0.8 + 0.035 θ / (π/2 − θ) px.
 - Kinect v1 disparity quantisation: the sensor measures an 11-bit disparity; depth follows
   z = 351.3 / (1092.5 − d) m (NYU Depth v2 toolbox, the conversion used for its raw frames),
   so one disparity step is Δz ≈ z² / 351.3 (≈ 3 mm at 1 m, ≈ 7 cm at 5 m, the resolution
   reported by K. Khoshelham, S. Oude Elberink, "Accuracy and Resolution of Kinect Depth Data
   for Indoor Mapping Applications", Sensors 12(2):1437, 2012).
-- Kinect v2 (time of flight) axial noise, P. Fankhauser, M. Bloesch, D. Rodriguez, R. Kaestner,
-  M. Hutter, R. Siegwart, "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling",
-  ICAR 2015 (indoor model):
-      σ_z(z, θ) = 1.5 − 0.5 z + 0.3 z² + 0.1 z^{3/2} θ² / (π/2 − θ)²  mm,
-  i.e. ≈ 1.3 mm at 1 m and ≈ 2.7 mm at 3 m, growing at grazing angles.  Its lateral noise is
-  about one pixel and does not grow with distance; we reuse Nguyen's σ_L(θ) form for it.
 - Flying (mixed) pixels at depth discontinuities are characteristic of time of flight, missing
   data at edges and in projector shadows of structured light: H. Sarbolandi, D. Lefloch,
   A. Kolb, "Kinect Range Sensing: Structured-Light versus Time-of-Flight Kinect", CVIU 139,
@@ -37,130 +26,34 @@ the published variance (`gaussian_sigma_m`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
+from calibration.planes import Plane, segment_plane, weighted_pca_plane
+from gtcapture.depth_model import HALF_PI, DepthNoiseModel, as_float, axial_sigma_m
 from gtcapture.errors import InputError
 
-# Constants are Python floats: a numpy float64 scalar would promote the renderer's float32 arrays.
-HALF_PI = math.pi / 2.0
 # Output unit of the layout's PNGs: rounding to 1 mm adds 1/12 mm² of variance.
 OUTPUT_STEP_M = 0.001
-# Nguyen et al. 2012: the hyperbolic angle term applies beyond 60°.
-NGUYEN_ANGLE_TERM_FROM_RAD = math.radians(60.0)
 # NYU Depth v2 toolbox raw-disparity conversion: z = NYU_DEPTH_NUM_M / (NYU_DISPARITY_OFFSET − d).
 NYU_DEPTH_NUM_M = 351.3
 NYU_DISPARITY_OFFSET = 1092.5
 
 
-@dataclass(frozen=True)
-class DepthNoiseModel:
-    """Parameters of one sensor's noise model.
-
-    z_min_m, z_max_m : working range; outside it the sensor reports no reading.
-    grazing_start_rad, grazing_full_rad : the dropout probability ramps from 0 to 1 between
-        these incidence angles (both sensors return almost nothing beyond ≈ 80°, Nguyen 2012
-        Fig. 6 / Fankhauser 2015 Fig. 9).
-    random_dropout : probability of a missing pixel anywhere (speckle, low IR return).
-    flying_pixel_prob : probability that a pixel on a depth edge reads a mix of the foreground
-        and background depths (time of flight) instead of either.
-    edge_dropout_prob : probability that an edge pixel reports nothing.
-    disparity_quantised : v1's depth comes from a quantised disparity (Khoshelham 2012).
-    projector_baseline_m : position of the IR projector on the camera's +x axis (the emitter
-        is at the sensor's right end, 7.5 cm from the IR camera, Khoshelham 2012); points the
-        projector cannot see are missing, so shadows fall on the left of foreground objects.
-        0 disables shadowing (v2: the illuminator sits beside the lens).
-    """
-
-    name: str
-    z_min_m: float
-    z_max_m: float
-    grazing_start_rad: float
-    grazing_full_rad: float
-    random_dropout: float
-    flying_pixel_prob: float
-    edge_dropout_prob: float
-    disparity_quantised: bool
-    projector_baseline_m: float
-
-
-NOISE_MODELS: dict[str, DepthNoiseModel] = {
-    # Kinect v1 through OpenNI returns ≈ 0.5–5 m (Khoshelham 2012 measured 0.5–5 m; Microsoft's
-    # SDK clamps to 0.8–4 m); beyond 4.5 m a disparity step exceeds 5 cm, so we stop there.
-    "v1": DepthNoiseModel("v1", z_min_m=0.5, z_max_m=4.5,
-                          grazing_start_rad=math.radians(70.0), grazing_full_rad=math.radians(84.0),
-                          random_dropout=0.002, flying_pixel_prob=0.1, edge_dropout_prob=0.3,
-                          disparity_quantised=True, projector_baseline_m=0.075),
-    # Kinect v2: 0.5–4.5 m (Microsoft Kinect for Windows v2 specification; Fankhauser 2015).
-    "v2": DepthNoiseModel("v2", z_min_m=0.5, z_max_m=4.5,
-                          grazing_start_rad=math.radians(70.0), grazing_full_rad=math.radians(85.0),
-                          random_dropout=0.001, flying_pixel_prob=0.5, edge_dropout_prob=0.1,
-                          disparity_quantised=False, projector_baseline_m=0.0),
-}
-
-
-def noise_model(model: str) -> DepthNoiseModel:
-    """The DepthNoiseModel of "v1" or "v2"; raises InputError for anything else."""
-    if model not in NOISE_MODELS:
-        raise InputError(f"unknown Kinect model {model!r}; expected one of {sorted(NOISE_MODELS)}")
-    return NOISE_MODELS[model]
-
-
-def _float(x) -> np.ndarray:
-    """An array in float32 or float64 (kept: the renderer works in float32), else float64."""
-    x = np.asarray(x)
-    return x if x.dtype in (np.float32, np.float64) else x.astype(np.float64)
-
-
-def _angle_ratio(theta_rad: np.ndarray) -> np.ndarray:
-    """θ / (π/2 − θ), kept finite at θ → 90° (those pixels drop out anyway)."""
-    theta = np.clip(theta_rad, 0.0, HALF_PI - 1e-3)
-    return theta / (HALF_PI - theta)
-
-
-def nguyen_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
-    """Kinect v1 axial σ_z (m) at depth z (m) and incidence θ (rad), Nguyen et al. 2012."""
-    z, theta = _float(z_m), _float(theta_rad)
-    base = 0.0012 + 0.0019 * (z - 0.4) ** 2
-    angle = 0.0001 * _angle_ratio(theta) ** 2 / np.sqrt(np.maximum(z, 1e-6))
-    return base + np.where(theta > NGUYEN_ANGLE_TERM_FROM_RAD, angle, 0.0)
-
-
-def fankhauser_axial_sigma_m(z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
-    """Kinect v2 axial σ_z (m) at depth z (m) and incidence θ (rad), Fankhauser et al. 2015."""
-    z = _float(z_m)
-    sigma_mm = 1.5 - 0.5 * z + 0.3 * z * z + 0.1 * z * np.sqrt(z) * _angle_ratio(_float(theta_rad)) ** 2
-    return sigma_mm * 1e-3
-
-
-def axial_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
-    """The published axial σ_z (m) of the sensor: what a plane-fit depth residual shows."""
-    if model.name == "v1":
-        return nguyen_axial_sigma_m(z_m, theta_rad)
-    return fankhauser_axial_sigma_m(z_m, theta_rad)
-
-
-def lateral_sigma_px(model: DepthNoiseModel, theta_rad: np.ndarray) -> np.ndarray:
-    """Lateral σ_L (px) of edge positions, Nguyen et al. 2012 (reused for v2, see module doc)."""
-    return 0.8 + 0.035 * _angle_ratio(_float(theta_rad))
-
-
 def v1_disparity_from_depth(z_m: np.ndarray) -> np.ndarray:
     """Continuous Kinect v1 raw disparity for depth z (m) (NYU toolbox conversion, inverted)."""
-    return NYU_DISPARITY_OFFSET - NYU_DEPTH_NUM_M / _float(z_m)
+    return NYU_DISPARITY_OFFSET - NYU_DEPTH_NUM_M / as_float(z_m)
 
 
 def v1_depth_from_disparity(disparity: np.ndarray) -> np.ndarray:
     """Depth (m) for a Kinect v1 raw disparity value (NYU toolbox conversion)."""
-    return NYU_DEPTH_NUM_M / (NYU_DISPARITY_OFFSET - _float(disparity))
+    return NYU_DEPTH_NUM_M / (NYU_DISPARITY_OFFSET - as_float(disparity))
 
 
 def quantisation_step_m(model: DepthNoiseModel, z_m: np.ndarray) -> np.ndarray:
     """Depth step (m) between adjacent raw values at depth z: one disparity step for v1."""
-    z = _float(z_m)
+    z = as_float(z_m)
     if model.disparity_quantised:
         return z ** 2 / NYU_DEPTH_NUM_M
     return np.full_like(z, OUTPUT_STEP_M)
@@ -178,8 +71,8 @@ def gaussian_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndar
 def dropout_probability(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
     """Probability (H, W) that a pixel reports no reading: out of range → 1, a smooth ramp at
     grazing incidence, and the model's random dropout rate everywhere."""
-    z = _float(z_m)
-    ramp = np.clip((_float(theta_rad) - model.grazing_start_rad)
+    z = as_float(z_m)
+    ramp = np.clip((as_float(theta_rad) - model.grazing_start_rad)
                    / (model.grazing_full_rad - model.grazing_start_rad), 0.0, 1.0)
     grazing = ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep
     p = 1.0 - (1.0 - grazing) * (1.0 - model.random_dropout)
@@ -221,14 +114,14 @@ def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseM
     Order: flying pixels at edges, Gaussian axial noise, quantisation (v1 disparity), dropouts
     (range, grazing angle, random, edges), rounding to the 1 mm output step.
     """
-    z_m = _float(z_m)
+    z_m = as_float(z_m)
     hit = np.flatnonzero(np.isfinite(z_m))
     z = z_m.reshape(-1)[hit]  # a copy: only pixels that see something get noise
-    theta = _float(theta_rad).reshape(-1)[hit]
+    theta = as_float(theta_rad).reshape(-1)[hit]
     theta[np.isnan(theta)] = HALF_PI
     edge_drop = np.zeros(0, dtype=np.int64)
     if behind_edge_m is not None:
-        behind = _float(behind_edge_m).reshape(-1)[hit]
+        behind = as_float(behind_edge_m).reshape(-1)[hit]
         edge = np.flatnonzero(~np.isnan(behind))
         with np.errstate(invalid="ignore"):
             farther = np.isfinite(behind[edge]) & (behind[edge] > z[edge])
@@ -262,26 +155,18 @@ class PlaneNoise:
     """Depth noise measured on a planar patch.
 
     sigma_m : σ of the depth residual z − z_plane along each pixel's ray, outliers clipped at 3.5 σ.
-    plane_cam : (4,) n, d with n·p + d = 0 (n unit, towards the camera), least squares on inliers.
+    plane_cam : the least-squares plane of the inliers in the camera frame (calibration.planes:
+        normal away from the camera, offset = the camera's distance to it, m).
     z_m, theta_rad : (K,) depth and incidence angle of each inlier.
     n_points, inlier_fraction : size of the patch and the inliers' share.
     """
 
     sigma_m: float
-    plane_cam: np.ndarray
+    plane_cam: Plane
     z_m: np.ndarray
     theta_rad: np.ndarray
     n_points: int
     inlier_fraction: float
-
-
-def _fit_plane(p: np.ndarray) -> tuple[np.ndarray, float]:
-    """Least-squares plane through points (K, 3): unit normal towards the origin, offset d."""
-    centre = p.mean(axis=0)
-    n = np.linalg.eigh(np.cov((p - centre).T))[1][:, 0]  # smallest-variance direction
-    if n @ centre > 0:
-        n = -n
-    return n, float(-n @ centre)
 
 
 def measure_plane_noise(points_cam: np.ndarray, *, ransac_threshold_m: float = 0.03, iterations: int = 1000,
@@ -296,22 +181,19 @@ def measure_plane_noise(points_cam: np.ndarray, *, ransac_threshold_m: float = 0
     points_cam = np.asarray(points_cam, dtype=np.float64)
     if points_cam.ndim != 2 or points_cam.shape[1] != 3 or len(points_cam) < 100:
         raise InputError(f"need (N ≥ 100, 3) points of a planar patch, got {points_cam.shape}")
-    o3d.utility.random.seed(seed)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_cam))
-    _, ransac_inliers = cloud.segment_plane(distance_threshold=ransac_threshold_m, ransac_n=3,
-                                            num_iterations=iterations)
-    n, d = _fit_plane(points_cam[np.asarray(ransac_inliers, dtype=np.int64)])
-    rays = points_cam / points_cam[:, 2:3]  # z = 1: a point's depth residual is (n·p + d) / (n·ray)
-    keep = np.abs(points_cam @ n + d) < _WIDEN_BAND * ransac_threshold_m
+    _, ransac_inliers = segment_plane(points_cam, ransac_threshold_m, iterations=iterations, seed=seed)
+    plane = weighted_pca_plane(points_cam[ransac_inliers])
+    rays = points_cam / points_cam[:, 2:3]  # z = 1: a point's depth residual is −distance / (n·ray)
+    keep = np.abs(plane.distance_m(points_cam)) < _WIDEN_BAND * ransac_threshold_m
     for _ in range(_CLIP_ITERATIONS):
-        n, d = _fit_plane(points_cam[keep])
-        residual = (points_cam @ n + d) / (rays @ n)
+        plane = weighted_pca_plane(points_cam[keep])
+        residual = -plane.distance_m(points_cam) / (rays @ plane.normal)
         centre, sigma = np.median(residual[keep]), np.std(residual[keep])
         new = np.abs(residual - centre) <= _CLIP_SIGMAS * sigma
         if np.array_equal(new, keep):
             break
         keep = new
     p = points_cam[keep]
-    theta = np.arccos(np.minimum(np.abs(rays[keep] @ n) / np.linalg.norm(rays[keep], axis=1), 1.0))
-    return PlaneNoise(float(np.std(residual[keep])), np.append(n, d), p[:, 2], theta, len(points_cam),
+    theta = np.arccos(np.minimum(np.abs(rays[keep] @ plane.normal) / np.linalg.norm(rays[keep], axis=1), 1.0))
+    return PlaneNoise(float(np.std(residual[keep])), plane, p[:, 2], theta, len(points_cam),
                       float(keep.mean()))

@@ -23,21 +23,14 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
+from calibration.planes import Plane, oriented
 from gtcapture.camera import CameraIntrinsics, depth_to_points
+from gtcapture.depth_model import DepthNoiseModel, axial_sigma_m, lateral_sigma_px, noise_model
 from gtcapture.depth_formats import metres_to_mm
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.layout import DepthStream
-from gtcapture.sim.depth_noise import (
-    DepthNoiseModel,
-    PlaneNoise,
-    apply_depth_noise,
-    axial_sigma_m,
-    depth_edges,
-    lateral_sigma_px,
-    measure_plane_noise,
-    noise_model,
-)
+from gtcapture.sim.depth_noise import PlaneNoise, apply_depth_noise, depth_edges, measure_plane_noise
 from gtcapture.sim.studio import studio_scene
 
 # Kinect v2 depth: 512×424.  Factory IR focal lengths cluster at ≈ 365 px: libfreenect2's
@@ -432,12 +425,12 @@ def record_stream(stream: DepthStream, camera: DepthCamera, clock: CameraClock,
             "t_true_s": sched.t_true_s.tolist()}
 
 
-def plane_mesh(plane: np.ndarray, centre: np.ndarray, half_size_m: float = 10.0) -> trimesh.Trimesh:
-    """A square (two triangles) of the plane n·p + d = 0 (plane (4,), n unit), centred on the
+def plane_mesh(plane: Plane, centre: np.ndarray, half_size_m: float = 10.0) -> trimesh.Trimesh:
+    """A square (two triangles) of the plane (calibration.planes.Plane), centred on the
     projection of centre (3,) onto the plane, 2 × half_size_m on a side."""
-    n, d = np.asarray(plane[:3], dtype=np.float64), float(plane[3])
+    n = plane.normal
     c = np.asarray(centre, dtype=np.float64)
-    c = c - (n @ c + d) * n
+    c = c - plane.distance_m(c[None])[0] * n
     a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     a /= np.linalg.norm(a)
     b = np.cross(n, a)
@@ -453,7 +446,7 @@ def _crop(depth: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
     return out
 
 
-def _rendered_plane_noise(intrinsics: CameraIntrinsics, model: str, plane_cam: np.ndarray, centre_cam: np.ndarray,
+def _rendered_plane_noise(intrinsics: CameraIntrinsics, model: str, plane_cam: Plane, centre_cam: np.ndarray,
                           rect: tuple[int, int, int, int], rng: np.random.Generator) -> PlaneNoise:
     camera = DepthCamera(intrinsics, np.eye(4), model, static_world=[])
     depth_m = camera.render_m([plane_mesh(plane_cam, centre_cam)], rng)
@@ -476,7 +469,7 @@ def simulated_plane_noise(model: str, z_m: float, tilt_rad: float, rng: np.rando
     n = np.array([0.0, np.sin(tilt_rad), -np.cos(tilt_rad)])
     v, u = intr.height // 2, intr.width // 2
     rect = (v - half_crop_px[0], v + half_crop_px[0], u - half_crop_px[1], u + half_crop_px[1])
-    pn = _rendered_plane_noise(intr, model, np.append(n, z_m * np.cos(tilt_rad)), np.array([0.0, 0.0, z_m]), rect, rng)
+    pn = _rendered_plane_noise(intr, model, oriented(n, -z_m * np.cos(tilt_rad)), np.array([0.0, 0.0, z_m]), rect, rng)
     return {"sim_sigma_m": pn.sigma_m, "model_sigma_m": _model_sigma_m(model, pn), "inlier_fraction": pn.inlier_fraction}
 
 
