@@ -22,7 +22,7 @@ import numpy as np
 from fusion.garment import load_garment
 from gtcapture.body import BodyDimensions
 from gtcapture.sim.garment import baseline_joint_errors, simulate_garment
-from gtcapture.sim.motion import MOTION_TYPES, procedural_motion
+from gtcapture.sim.programs import MOTION_TYPES, procedural_motion
 from gtcapture.sim.session import SimulationConfig, simulate_session
 
 # Xiao & Zarar, Table III: mean estimation error, norm of Euler angle (deg), PAPER_JOINTS order.

@@ -8,7 +8,7 @@ from fusion.garment import load_garment
 from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world, segment_bones_m
 from gtcapture.errors import InputError
 from gtcapture.sim.body_surface import BodySurface, IrRayCaster
-from gtcapture.sim.motion import procedural_motion
+from gtcapture.sim.programs import procedural_motion
 
 DIMS = BodyDimensions(1.75)
 

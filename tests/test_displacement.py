@@ -14,7 +14,7 @@ from fusion.kinematics import resample_rotations
 from fusion.tpose import calibrate_segments, detect_tpose_window
 from gtcapture.body import SEGMENTS
 from gtcapture.sim.garment import simulate_garment
-from gtcapture.sim.motion import procedural_motion
+from gtcapture.sim.programs import procedural_motion
 
 GLOVE_SEGMENTS = ("LHand", "RHand")
 

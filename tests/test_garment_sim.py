@@ -17,7 +17,7 @@ from gtcapture.sim.garment import (
     normal_gravity_mps2,
     simulate_garment,
 )
-from gtcapture.sim.motion import procedural_motion
+from gtcapture.sim.programs import procedural_motion
 
 DIMS = BodyDimensions(1.75)
 GARMENT = load_garment()

@@ -20,7 +20,8 @@ from fusion.tpose import TposeWindow, calibrate_segments, detect_tpose_window
 from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import InputError
 from gtcapture.sim.garment import Site, simulate_garment
-from gtcapture.sim.motion import TPOSE_HOLD_S, procedural_motion
+from gtcapture.sim.motion import TPOSE_HOLD_S
+from gtcapture.sim.programs import procedural_motion
 
 RATE_HZ = 760.0
 BETA = 0.05

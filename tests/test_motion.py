@@ -8,7 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world, tpose_positions
 from gtcapture.errors import InputError
-from gtcapture.sim.motion import MOTION_TYPES, TPOSE_HOLD_S, SplineMotion, aim_rotvec, min_jerk, procedural_motion
+from gtcapture.sim.motion import TPOSE_HOLD_S, SplineMotion, aim_rotvec, min_jerk
+from gtcapture.sim.programs import MOTION_TYPES, procedural_motion
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DIMS = BodyDimensions(1.72)

@@ -104,7 +104,7 @@ def test_the_posed_body_is_in_view_of_both_cameras(session):
     from gtcapture.body import BodyDimensions, body_pose_world
     from gtcapture.sim.body_surface import BodySurface
     from gtcapture.sim.kinect import DepthCamera
-    from gtcapture.sim.motion import procedural_motion
+    from gtcapture.sim.programs import procedural_motion
 
     sub = json.loads((session.truth_dir / "session.json").read_text())["subject"]
     dims = BodyDimensions(sub["height_m"], sub["scale"])
@@ -128,7 +128,7 @@ def test_trial_depth_renders_the_same_in_parallel_and_inline(session, tmp_path):
     from gtcapture.camera import CameraIntrinsics
     from gtcapture.sim.body_surface import BodySurface
     from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics
-    from gtcapture.sim.motion import procedural_motion
+    from gtcapture.sim.programs import procedural_motion
     from gtcapture.sim.session import _render_trial
 
     dims = BodyDimensions(1.7)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from gtcapture.sim.motion import MOTION_TYPES
+from gtcapture.sim.programs import MOTION_TYPES
 
 
 def register(sub: argparse._SubParsersAction) -> None:

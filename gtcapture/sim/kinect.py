@@ -25,8 +25,8 @@ import trimesh
 
 from calibration.planes import Plane, oriented
 from gtcapture.camera import CameraIntrinsics, depth_to_points
-from gtcapture.depth_model import DepthNoiseModel, axial_sigma_m, lateral_sigma_px, noise_model
 from gtcapture.depth_formats import metres_to_mm
+from gtcapture.depth_model import DepthNoiseModel, axial_sigma_m, lateral_sigma_px, noise_model
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.layout import DepthStream

@@ -40,7 +40,8 @@ from gtcapture.errors import InputError
 from gtcapture.layout import Session, extrinsics_to_json
 from gtcapture.sim.body_surface import BodySurface, IrRayCaster
 from gtcapture.sim.garment import DisplacementModel, GarmentTruth, simulate_garment
-from gtcapture.sim.motion import MOTION_TYPES, Motion, bvh_motion, procedural_motion
+from gtcapture.sim.motion import Motion, bvh_motion
+from gtcapture.sim.programs import MOTION_TYPES, procedural_motion
 
 TRUTH_RATE_HZ = 100.0
 PAUSE_BETWEEN_RECORDINGS_S = 20.0
