@@ -314,6 +314,106 @@ def _quantise_saturate(x: np.ndarray, lsb: float, full_scale: float) -> np.ndarr
     return np.clip(np.round(x / lsb), -max_count, max_count) * lsb
 
 
+@dataclass(frozen=True)
+class _MountedImus:
+    """The garment's IMUs moving with the body, on the knot grid t_knot (K,) s: seg (I,) the
+    joint index each rides on, p_seg_imu (K, I, 3) m, their world orientation as rotation
+    splines (one per IMU) and their world position as one cubic spline of (K, 3·I)."""
+
+    t_knot: np.ndarray
+    seg: np.ndarray
+    p_seg_imu: np.ndarray
+    rotation: list[RotationSpline]
+    position: CubicSpline
+
+    def R_world_imu(self, t_s: np.ndarray) -> np.ndarray:
+        """(N, I, 3, 3) world orientation of every IMU at times t_s (N,)."""
+        return np.stack([sp(t_s).as_matrix() for sp in self.rotation], axis=1)
+
+    def p_world_imu(self, t_s: np.ndarray, derivative: int = 0) -> np.ndarray:
+        """(N, I, 3) world position (m) of every IMU, or its derivative (m/s^derivative)."""
+        return self.position(t_s, derivative).reshape(len(t_s), len(self.seg), 3)
+
+
+def _mount_imus(motion: Motion, garment: Garment, displacement: DisplacementModel | None, rng: np.random.Generator,
+                knot_rate_hz: float) -> _MountedImus:
+    """Step 1: pose the body on a knot grid, displace the mountings, spline the IMUs' world motion."""
+    t_knot = np.arange(0.0, motion.duration_s + 0.5 / knot_rate_hz, 1.0 / knot_rate_hz)
+    root, R_local = motion.pose(t_knot)
+    p_joint, R_joint = body_pose_world(motion.dims, root, R_local)
+    seg = np.array([_IDX[m.segment] for m in garment.imus])
+    n_imu = len(seg)
+    if displacement is None:
+        R_seg_imu = np.broadcast_to(np.array([m.R_seg_imu for m in garment.imus]), (len(t_knot), n_imu, 3, 3))
+        p_seg_imu = np.broadcast_to(garment.nominal_positions_seg(motion.dims), (len(t_knot), n_imu, 3))
+    else:
+        R_seg_imu, p_seg_imu = garment_displacement(t_knot, R_joint, garment, motion.dims, displacement, rng)
+    R_world_imu = R_joint[:, seg] @ R_seg_imu
+    p_world_imu = p_joint[:, seg] + np.einsum("nkij,nkj->nki", R_joint[:, seg], p_seg_imu)
+    rotation = [RotationSpline(t_knot, Rotation.from_matrix(R_world_imu[:, k])) for k in range(n_imu)]
+    position = CubicSpline(t_knot, p_world_imu.reshape(len(t_knot), -1), axis=0)
+    return _MountedImus(t_knot, seg, p_seg_imu, rotation, position)
+
+
+def _clean_samples(motion: Motion, garment: Garment, imus: _MountedImus, site: Site, dipole: MagneticDipole | None,
+                   ir_distance) -> tuple[GarmentSamples, np.ndarray, np.ndarray]:
+    """Step 2: what ideal sensors read: specific force and angular rate at the IMU rate, the
+    magnetic field at its own update rate (held in between), IR distances at theirs.
+    Returns the clean samples, the field at each magnetometer update (U, I, 3) µT and, per IMU
+    sample, the index (N,) of the update it holds."""
+    n_imu = len(imus.seg)
+    t = np.arange(0.0, motion.duration_s, 1.0 / garment.rates_hz["gyr"])
+    R_wi = imus.R_world_imu(t)  # (N, I, 3, 3)
+    gyr = np.stack([sp(t, 1) for sp in imus.rotation], axis=1)  # rad/s in imu frame
+    g_world = np.array([0.0, -site.gravity_mps2, 0.0])
+    acc = np.einsum("nkji,nkj->nki", R_wi, imus.p_world_imu(t, 2) - g_world)
+
+    t_mag = np.arange(0.0, motion.duration_s, 1.0 / garment.rates_hz["mag"])
+    m_world = np.broadcast_to(R_EARTH_BODY_TPOSE.T @ site.m_earth_uT, (len(t_mag), n_imu, 3)).copy()
+    if dipole is not None:
+        m_world += dipole.field_world_uT(imus.p_world_imu(t_mag))
+    mag_at_update = np.einsum("nkji,nkj->nki", imus.R_world_imu(t_mag), m_world)
+    held = np.clip(np.searchsorted(t_mag, t + 1e-12, side="right") - 1, 0, len(t_mag) - 1)
+
+    t_ir = np.arange(0.0, motion.duration_s, 1.0 / garment.rates_hz["ir"])
+    if ir_distance is None:
+        ir_mm = np.full((len(t_ir), len(garment.ir_sensors)), np.nan)
+    else:
+        root_ir, R_local_ir = motion.pose(t_ir)
+        p_ir, R_ir = body_pose_world(motion.dims, root_ir, R_local_ir)
+        ir_mm = ir_distance(t_ir, R_ir, p_ir)
+    clean = GarmentSamples(t, acc, gyr, mag_at_update[held], np.ones((len(t), n_imu), bool), t_ir, ir_mm,
+                           np.isfinite(ir_mm))
+    return clean, mag_at_update, held
+
+
+def _sensor_readings(clean: GarmentSamples, mag_at_update: np.ndarray, held: np.ndarray, noise: ImuNoiseModel,
+                     rate_hz: float, rng: np.random.Generator) -> tuple[GarmentSamples, dict]:
+    """Step 3: the LSM9DS0's readings: per-sensor bias, white noise (density × √(rate/2)),
+    quantisation and saturation; IR rounded to 1 mm.  Returns the samples and the biases."""
+    n_imu = clean.acc_mps2.shape[1]
+    g0 = 9.80665  # datasheet units: 1 g = standard gravity (ISO 80000-3)
+    acc_bias = rng.normal(0.0, noise.acc_bias_sigma_mg * 1e-3 * g0, (n_imu, 3))
+    gyr_bias = rng.normal(0.0, noise.gyr_bias_sigma_dps * _DEG, (n_imu, 3))
+    mag_bias = rng.normal(0.0, noise.mag_bias_sigma_uT, (n_imu, 3))
+    acc_sigma = noise.acc_noise_ug_rthz * 1e-6 * g0 * np.sqrt(rate_hz / 2.0)
+    gyr_sigma = noise.gyr_noise_dps_rthz * _DEG * np.sqrt(rate_hz / 2.0)
+    acc_n = clean.acc_mps2 + acc_bias + rng.normal(0.0, acc_sigma, clean.acc_mps2.shape)
+    gyr_n = clean.gyr_radps + gyr_bias + rng.normal(0.0, gyr_sigma, clean.gyr_radps.shape)
+    mag_n = (mag_at_update + mag_bias + rng.normal(0.0, noise.mag_noise_uT, mag_at_update.shape))[held]
+    acc_n = _quantise_saturate(acc_n, noise.acc_lsb_mg * 1e-3 * g0, noise.acc_range_g * g0)
+    gyr_n = _quantise_saturate(gyr_n, noise.gyr_lsb_mdps * 1e-3 * _DEG, noise.gyr_range_dps * _DEG)
+    mag_n = _quantise_saturate(mag_n, noise.mag_lsb_mgauss * 0.1, noise.mag_range_gauss * 100.0)  # 1 mgauss = 0.1 µT
+    ir_n = np.where(clean.ir_valid, np.round(clean.ir_mm), np.nan)
+    samples = GarmentSamples(clean.t_s, acc_n, gyr_n, mag_n, clean.valid, clean.ir_t_s, ir_n, clean.ir_valid)
+    return samples, {"acc_mps2": acc_bias, "gyr_radps": gyr_bias, "mag_uT": mag_bias}
+
+
+def _xyzw(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (…, 3, 3) → quaternions (…, 4) x, y, z, w."""
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(R.shape[:-2] + (4,))
+
+
 def simulate_garment(motion: Motion, garment: Garment, rng: np.random.Generator, *,
                      displacement: DisplacementModel | None = DisplacementModel(),
                      noise: ImuNoiseModel = ImuNoiseModel(), site: Site = Site(),
@@ -325,89 +425,26 @@ def simulate_garment(motion: Motion, garment: Garment, rng: np.random.Generator,
     ir_distance : callable(t_s (M,), R_world_joint (M, J, 3, 3), p_world_joint (M, J, 3)) →
         ir_mm (M, R) float (NaN = nothing in range), e.g. BodySurface.ir_distances; None → no
         IR readings (all NaN, invalid).
+    Steps: mount the IMUs on the moving body, the clean readings, the noisy readings, and the
+    truth on the truth_rate_hz grid.
     """
-    dims = motion.dims
     if motion.duration_s < 1.0:
         raise InputError(f"motion too short to simulate ({motion.duration_s:.2f} s < 1 s)")
-    t_knot = np.arange(0.0, motion.duration_s + 0.5 / knot_rate_hz, 1.0 / knot_rate_hz)
-    root, R_local = motion.pose(t_knot)
-    p_joint, R_joint = body_pose_world(dims, root, R_local)
-    seg = np.array([_IDX[m.segment] for m in garment.imus])
-    n_imu = len(seg)
-    if displacement is None:
-        R_seg_imu = np.broadcast_to(np.array([m.R_seg_imu for m in garment.imus]), (len(t_knot), n_imu, 3, 3))
-        p_seg_imu = np.broadcast_to(garment.nominal_positions_seg(dims), (len(t_knot), n_imu, 3))
-    else:
-        R_seg_imu, p_seg_imu = garment_displacement(t_knot, R_joint, garment, dims, displacement, rng)
-    R_world_imu = R_joint[:, seg] @ R_seg_imu
-    p_world_imu = p_joint[:, seg] + np.einsum("nkij,nkj->nki", R_joint[:, seg], p_seg_imu)
+    imus = _mount_imus(motion, garment, displacement, rng, knot_rate_hz)
+    clean, mag_at_update, held = _clean_samples(motion, garment, imus, site, dipole, ir_distance)
+    samples, bias = _sensor_readings(clean, mag_at_update, held, noise, garment.rates_hz["gyr"], rng)
 
-    rot_splines = [RotationSpline(t_knot, Rotation.from_matrix(R_world_imu[:, k])) for k in range(n_imu)]
-    pos_spline = CubicSpline(t_knot, p_world_imu.reshape(len(t_knot), -1), axis=0)
-
-    rate = garment.rates_hz["gyr"]
-    t = np.arange(0.0, motion.duration_s, 1.0 / rate)
-    R_wi = np.stack([sp(t).as_matrix() for sp in rot_splines], axis=1)  # (N, I, 3, 3)
-    gyr = np.stack([sp(t, 1) for sp in rot_splines], axis=1)  # rad/s in imu frame
-    p_dd = pos_spline(t, 2).reshape(len(t), n_imu, 3)
-    g_world = np.array([0.0, -site.gravity_mps2, 0.0])
-    acc = np.einsum("nkji,nkj->nki", R_wi, p_dd - g_world)
-
-    R_earth_world = R_EARTH_BODY_TPOSE.copy()
-    t_mag = np.arange(0.0, motion.duration_s, 1.0 / garment.rates_hz["mag"])
-    R_wi_mag = np.stack([sp(t_mag).as_matrix() for sp in rot_splines], axis=1)
-    m_world = np.broadcast_to(R_earth_world.T @ site.m_earth_uT, (len(t_mag), n_imu, 3)).copy()
-    if dipole is not None:
-        m_world += dipole.field_world_uT(pos_spline(t_mag).reshape(len(t_mag), n_imu, 3))
-    mag_at_update = np.einsum("nkji,nkj->nki", R_wi_mag, m_world)
-    held = np.clip(np.searchsorted(t_mag, t + 1e-12, side="right") - 1, 0, len(t_mag) - 1)
-    mag = mag_at_update[held]
-
-    # IR proximity at its own rate
-    t_ir = np.arange(0.0, motion.duration_s, 1.0 / garment.rates_hz["ir"])
-    n_ir = len(garment.ir_sensors)
-    if ir_distance is None:
-        ir_mm = np.full((len(t_ir), n_ir), np.nan)
-    else:
-        root_ir, R_local_ir = motion.pose(t_ir)
-        p_ir, R_ir = body_pose_world(dims, root_ir, R_local_ir)
-        ir_mm = ir_distance(t_ir, R_ir, p_ir)
-    ir_valid = np.isfinite(ir_mm)
-
-    valid = np.ones((len(t), n_imu), bool)
-    clean = GarmentSamples(t, acc, gyr, mag, valid, t_ir, ir_mm, ir_valid)
-
-    g0 = 9.80665  # datasheet units: 1 g = standard gravity (ISO 80000-3)
-    acc_bias = rng.normal(0.0, noise.acc_bias_sigma_mg * 1e-3 * g0, (n_imu, 3))
-    gyr_bias = rng.normal(0.0, noise.gyr_bias_sigma_dps * _DEG, (n_imu, 3))
-    mag_bias = rng.normal(0.0, noise.mag_bias_sigma_uT, (n_imu, 3))
-    acc_sigma = noise.acc_noise_ug_rthz * 1e-6 * g0 * np.sqrt(rate / 2.0)
-    gyr_sigma = noise.gyr_noise_dps_rthz * _DEG * np.sqrt(rate / 2.0)
-    acc_n = acc + acc_bias + rng.normal(0.0, acc_sigma, acc.shape)
-    gyr_n = gyr + gyr_bias + rng.normal(0.0, gyr_sigma, gyr.shape)
-    mag_n = (mag_at_update + mag_bias + rng.normal(0.0, noise.mag_noise_uT, mag_at_update.shape))[held]
-    acc_n = _quantise_saturate(acc_n, noise.acc_lsb_mg * 1e-3 * g0, noise.acc_range_g * g0)
-    gyr_n = _quantise_saturate(gyr_n, noise.gyr_lsb_mdps * 1e-3 * _DEG, noise.gyr_range_dps * _DEG)
-    mag_n = _quantise_saturate(mag_n, noise.mag_lsb_mgauss * 0.1, noise.mag_range_gauss * 100.0)  # 1 mgauss = 0.1 µT
-    ir_n = np.where(ir_valid, np.round(ir_mm), np.nan)
-    samples = GarmentSamples(t, acc_n, gyr_n, mag_n, valid, t_ir, ir_n, ir_valid)
-
-    # truth on a coarser grid
+    # Step 4: truth on a coarser grid
     t_tr = np.arange(0.0, motion.duration_s, 1.0 / truth_rate_hz)
     root_tr, R_local_tr = motion.pose(t_tr)
-    _, R_joint_tr = body_pose_world(dims, root_tr, R_local_tr)
-    R_wi_tr = np.stack([sp(t_tr).as_matrix() for sp in rot_splines], axis=1)
-    R_si_tr = np.swapaxes(R_joint_tr[:, seg], -1, -2) @ R_wi_tr
-    p_si_tr = CubicSpline(t_knot, p_seg_imu.reshape(len(t_knot), -1), axis=0)(t_tr).reshape(len(t_tr), n_imu, 3)
-    segs = np.array([_IDX[s] for s in SEGMENTS])
-    R_ws = R_joint_tr[:, segs]
-    joints = paper_joint_rotations(R_ws, SEGMENTS)
-
-    def q(R):
-        return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(R.shape[:-2] + (4,))
-
-    return GarmentTruth(samples, clean, t_tr, q(R_ws), q(R_wi_tr), q(R_si_tr), p_si_tr, q(joints),
-                        R_earth_world, {"acc_mps2": acc_bias, "gyr_radps": gyr_bias, "mag_uT": mag_bias})
+    _, R_joint_tr = body_pose_world(motion.dims, root_tr, R_local_tr)
+    R_wi_tr = imus.R_world_imu(t_tr)
+    R_si_tr = np.swapaxes(R_joint_tr[:, imus.seg], -1, -2) @ R_wi_tr
+    p_si_tr = CubicSpline(imus.t_knot, imus.p_seg_imu.reshape(len(imus.t_knot), -1), axis=0)(t_tr)
+    R_ws = R_joint_tr[:, np.array([_IDX[s] for s in SEGMENTS])]
+    return GarmentTruth(samples, clean, t_tr, _xyzw(R_ws), _xyzw(R_wi_tr), _xyzw(R_si_tr),
+                        p_si_tr.reshape(len(t_tr), len(imus.seg), 3), _xyzw(paper_joint_rotations(R_ws, SEGMENTS)),
+                        R_EARTH_BODY_TPOSE.copy(), bias)
 
 
 def baseline_joint_errors(truth: GarmentTruth, garment: Garment, *, calib_window_s: tuple[float, float] = (1.0, 2.5),

@@ -28,12 +28,13 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from fusion.emulator import write_capture
-from fusion.garment import load_garment
+from fusion.garment import Garment, load_garment
 from gtcapture import atomic
 from gtcapture.body import PAPER_JOINTS, SEGMENTS, BodyDimensions, body_pose_world
 from gtcapture.errors import InputError
@@ -42,6 +43,9 @@ from gtcapture.sim.body_surface import BodySurface, IrRayCaster
 from gtcapture.sim.garment import DisplacementModel, GarmentTruth, simulate_garment
 from gtcapture.sim.motion import Motion, bvh_motion
 from gtcapture.sim.programs import MOTION_TYPES, procedural_motion
+
+if TYPE_CHECKING:  # gtcapture.sim.kinect (open3d) is imported only when depth is rendered
+    from gtcapture.sim.kinect import CameraClock, DepthCamera
 
 TRUTH_RATE_HZ = 100.0
 PAUSE_BETWEEN_RECORDINGS_S = 20.0
@@ -180,14 +184,30 @@ def _render_trial(trial, cameras: dict, model: str, clocks: dict, motion: Motion
         return {cam: f.result() for cam, f in futures.items()}
 
 
-def simulate_session(out: str | Path, config: SimulationConfig, *, progress: bool = True) -> Session:
-    """Write a whole simulated session to `out` (a new directory); returns the Session."""
-    from gtcapture.sim.board import simulate_background, simulate_board_recording
+@dataclass
+class _Studio:
+    """One session's fixed setup: the subject, the cameras on their clocks, the garment."""
+
+    session: Session
+    subject: Subject
+    cameras: dict[str, DepthCamera]
+    clocks: dict[str, CameraClock]  # at session time 0
+    host_offset0_s: float
+    garment: Garment
+    surface: BodySurface
+    ir: IrRayCaster
+
+    def clocks_at(self, t0_s: float) -> dict[str, CameraClock]:
+        """Each camera's clock for a recording starting at t0_s on the session timeline."""
+        return {cam: replace(c, offset_s=c.offset_s + (1.0 + c.drift_ppm * 1e-6) * t0_s)
+                for cam, c in self.clocks.items()}
+
+
+def _build_studio(out: str | Path, config: SimulationConfig, s_subject, s_cameras) -> _Studio:
+    """Step 1: draw the subject and the camera placement and clocks; create the session with
+    truth/extrinsics.json; build the body surface and the IR ray caster."""
     from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
 
-    config.validate()
-    seeds = np.random.SeedSequence(config.seed)
-    s_subject, s_cameras, s_board, s_trials = seeds.spawn(4)
     subject = Subject.random(np.random.default_rng(s_subject))
     rng_cam = np.random.default_rng(s_cameras)
     intr = kinect_intrinsics(config.kinect)
@@ -203,77 +223,103 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
     atomic.write_json(session.truth_dir / "extrinsics.json", {"cameras": extrinsics_to_json(T_world_cam)},
                       overwrite=False)
     surface = BodySurface.build(subject.dims, girth_scale=subject.girth_scale)
-    ir = IrRayCaster(surface, garment, subject.dims)
+    return _Studio(session, subject, cameras, clocks, host_offset0_s, garment, surface,
+                   IrRayCaster(surface, garment, subject.dims))
+
+
+def _record_calibration(studio: _Studio, config: SimulationConfig, rng_board: np.random.Generator,
+                        recordings: dict, bar) -> float:
+    """Step 2: the whiteboard recording and the empty-room frames at the start of the session
+    timeline; adds them to `recordings` and returns the timeline (s) after them."""
+    from gtcapture.sim.board import simulate_background, simulate_board_recording
 
     timeline_s = 0.0
+    bar.set_description("board")
+    bar.total = len(studio.cameras) * int(30.0 * config.board_poses * 2.0)  # ≈ 1 s hold + 1 s move per pose
+    bar.refresh()
+    t0 = time.perf_counter()
+    board = simulate_board_recording(studio.session, studio.cameras, rng_board, n_poses=config.board_poses,
+                                     clocks=studio.clocks_at(timeline_s),
+                                     host_offset_s=studio.host_offset0_s + timeline_s, progress=bar.update)
+    recordings["board"] = {"t_start_s": timeline_s, "duration_s": board["duration_s"],
+                           "wall_time_s": time.perf_counter() - t0}
+    timeline_s += board["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
+    bar.set_description("background")
+    simulate_background(studio.session, studio.cameras, rng_board, n_frames=config.background_frames,
+                        clocks=studio.clocks_at(timeline_s), host_offset_s=studio.host_offset0_s + timeline_s)
+    recordings["background"] = {"t_start_s": timeline_s}
+    return timeline_s + config.background_frames / 30.0 + PAUSE_BETWEEN_RECORDINGS_S
 
-    def clocks_at(t0: float) -> dict[str, CameraClock]:
-        """Each camera's clock for a recording starting at t0 on the session timeline."""
-        return {cam: replace(c, offset_s=c.offset_s + (1.0 + c.drift_ppm * 1e-6) * t0) for cam, c in clocks.items()}
 
-    bar = tqdm(total=0, unit="frame", desc="simulate", disable=not progress, dynamic_ncols=True)
-    session_truth = {"host_offset_s": host_offset0_s, "cameras": {cam: c.to_dict() for cam, c in clocks.items()},
-                     "recordings": {}}
+def _motion_name(config: SimulationConfig) -> str:
+    """The motion's name in trial ids and trial.json: a motion type, or the BVH file's stem."""
+    return config.motion if config.motion in MOTION_TYPES else Path(config.motion).stem
+
+
+def _simulate_trial(studio: _Studio, config: SimulationConfig, trial_id: str, repetition: int, s_trial,
+                    timeline_s: float, bar) -> dict:
+    """Step 3: one trial starting at timeline_s: motion, garment sensors, truth/<trial_id>/,
+    the UDP capture and (config.depth) both cameras' depth.  Returns its recordings entry."""
+    s_motion, s_garment, s_packets, s_render = s_trial.spawn(4)
+    r_motion, r_garment, r_packets = (np.random.default_rng(s) for s in (s_motion, s_garment, s_packets))
+    motion_name = _motion_name(config)
+    bar.set_description(f"{trial_id} motion+IMU")
+    t0 = time.perf_counter()
+    timing = {}
+    motion = make_motion(config, studio.subject.dims, r_motion)
+    truth = simulate_garment(motion, studio.garment, r_garment, displacement=config.displacement,
+                             truth_rate_hz=TRUTH_RATE_HZ, ir_distance=studio.ir)
+    timing["motion_imu"] = time.perf_counter() - t0
+    host_offset_s = studio.host_offset0_s + timeline_s
+    rates = dict(studio.garment.rates_hz, kinect=30.0, truth=TRUTH_RATE_HZ)
+    trial = studio.session.create_trial(trial_id, subject=studio.subject.name, motion=motion_name,
+                                        repetition=repetition,
+                                        repetitions=getattr(motion, "meta", {}).get("repetitions"),
+                                        speed=config.speed, seconds=motion.duration_s,
+                                        t_start_host_s=host_offset_s, rates=rates, simulated=True)
+    tdir = studio.session.truth_dir / trial_id
+    write_truth(tdir, motion, truth)
+    timing["truth"] = time.perf_counter() - t0 - timing["motion_imu"]
+    bar.set_description(f"{trial_id} packets")
+    cpu_truth = write_capture(truth.samples, studio.garment, trial.packets_path, rng=r_packets,
+                              host_offset_s=host_offset_s)
+    cam_truth = {}
+    timing["packets"] = time.perf_counter() - t0 - timing["motion_imu"] - timing["truth"]
     if config.depth:
-        rng_board = np.random.default_rng(s_board)
-        bar.set_description("board")
-        bar.total = len(cameras) * int(30.0 * config.board_poses * 2.0)  # ≈ 1 s hold + 1 s move per pose
+        bar.set_description(f"{trial_id} depth")
+        bar.total = (bar.total or 0) + int(np.ceil(motion.duration_s * 30.0)) * len(studio.cameras)
         bar.refresh()
-        t0 = time.perf_counter()
-        board = simulate_board_recording(session, cameras, rng_board, n_poses=config.board_poses,
-                                         clocks=clocks_at(timeline_s), host_offset_s=host_offset0_s + timeline_s,
-                                         progress=bar.update)
-        session_truth["recordings"]["board"] = {"t_start_s": timeline_s, "duration_s": board["duration_s"],
-                                                "wall_time_s": time.perf_counter() - t0}
-        timeline_s += board["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
-        bar.set_description("background")
-        simulate_background(session, cameras, rng_board, n_frames=config.background_frames,
-                            clocks=clocks_at(timeline_s), host_offset_s=host_offset0_s + timeline_s)
-        session_truth["recordings"]["background"] = {"t_start_s": timeline_s}
-        timeline_s += config.background_frames / 30.0 + PAUSE_BETWEEN_RECORDINGS_S
+        rngs = dict(zip(studio.cameras, (np.random.default_rng(s) for s in s_render.spawn(len(studio.cameras)))))
+        cam_truth = _render_trial(trial, studio.cameras, config.kinect, studio.clocks_at(timeline_s), motion,
+                                  studio.surface, rngs, host_offset_s, config.workers, bar)
+        timing["depth"] = time.perf_counter() - t0 - sum(timing.values())
+    _write_json(tdir / "clocks.json", {"host_offset_s": host_offset_s, "t_start_session_s": timeline_s,
+                                       "cameras": cam_truth, "cpus": cpu_truth})
+    return {"t_start_s": timeline_s, "duration_s": motion.duration_s, "wall_time_s": timing}
 
-    motion_name = config.motion if config.motion in MOTION_TYPES else Path(config.motion).stem
+
+def simulate_session(out: str | Path, config: SimulationConfig, *, progress: bool = True) -> Session:
+    """Write a whole simulated session to `out` (a new directory); returns the Session.
+
+    Steps: the studio (`_build_studio`), the calibration recordings (`_record_calibration`,
+    with config.depth), every trial (`_simulate_trial`), then truth/session.json."""
+    config.validate()
+    s_subject, s_cameras, s_board, s_trials = np.random.SeedSequence(config.seed).spawn(4)
+    studio = _build_studio(out, config, s_subject, s_cameras)
+    bar = tqdm(total=0, unit="frame", desc="simulate", disable=not progress, dynamic_ncols=True)
+    recordings: dict = {}
+    timeline_s = 0.0
+    if config.depth:
+        timeline_s = _record_calibration(studio, config, np.random.default_rng(s_board), recordings, bar)
+    motion_name = _motion_name(config)
     for i, s_trial in enumerate(s_trials.spawn(config.trials)):
-        s_motion, s_garment, s_packets, s_render = s_trial.spawn(4)
-        r_motion, r_garment, r_packets = (np.random.default_rng(s) for s in (s_motion, s_garment, s_packets))
         trial_id = f"{motion_name}-{i + 1:02d}"
-        bar.set_description(f"{trial_id} motion+IMU")
-        t0 = time.perf_counter()
-        timing = {}
-        motion = make_motion(config, subject.dims, r_motion)
-        truth = simulate_garment(motion, garment, r_garment, displacement=config.displacement,
-                                 truth_rate_hz=TRUTH_RATE_HZ, ir_distance=ir)
-        timing["motion_imu"] = time.perf_counter() - t0
-        host_offset_s = host_offset0_s + timeline_s
-        rates = dict(garment.rates_hz, kinect=30.0, truth=TRUTH_RATE_HZ)
-        trial = session.create_trial(trial_id, subject=subject.name, motion=motion_name, repetition=i + 1,
-                                     repetitions=getattr(motion, "meta", {}).get("repetitions"),
-                                     speed=config.speed, seconds=motion.duration_s, t_start_host_s=host_offset_s,
-                                     rates=rates, simulated=True)
-        tdir = session.truth_dir / trial_id
-        write_truth(tdir, motion, truth)
-        timing["truth"] = time.perf_counter() - t0 - timing["motion_imu"]
-        bar.set_description(f"{trial_id} packets")
-        cpu_truth = write_capture(truth.samples, garment, trial.packets_path, rng=r_packets,
-                                  host_offset_s=host_offset_s)
-        cam_truth = {}
-        timing["packets"] = time.perf_counter() - t0 - timing["motion_imu"] - timing["truth"]
-        if config.depth:
-            bar.set_description(f"{trial_id} depth")
-            bar.total = (bar.total or 0) + int(np.ceil(motion.duration_s * 30.0)) * len(cameras)
-            bar.refresh()
-            rngs = dict(zip(cameras, (np.random.default_rng(s) for s in s_render.spawn(len(cameras)))))
-            cam_truth = _render_trial(trial, cameras, config.kinect, clocks_at(timeline_s), motion, surface, rngs,
-                                      host_offset_s, config.workers, bar)
-            timing["depth"] = time.perf_counter() - t0 - sum(timing.values())
-        _write_json(tdir / "clocks.json", {"host_offset_s": host_offset_s, "t_start_session_s": timeline_s,
-                                           "cameras": cam_truth, "cpus": cpu_truth})
-        session_truth["recordings"][trial_id] = {"t_start_s": timeline_s, "duration_s": motion.duration_s,
-                                                 "wall_time_s": timing}
-        timeline_s += motion.duration_s + PAUSE_BETWEEN_RECORDINGS_S
+        recordings[trial_id] = _simulate_trial(studio, config, trial_id, i + 1, s_trial, timeline_s, bar)
+        timeline_s += recordings[trial_id]["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
     bar.close()
-    _write_json(session.truth_dir / "session.json", {**session_truth, "subject": subject.to_dict(),
-                                                     "config": {k: v for k, v in asdict(config).items()
-                                                                if k != "displacement"},
-                                                     "displacement": asdict(config.displacement)})
-    return session
+    _write_json(studio.session.truth_dir / "session.json", {
+        "host_offset_s": studio.host_offset0_s, "cameras": {cam: c.to_dict() for cam, c in studio.clocks.items()},
+        "recordings": recordings, "subject": studio.subject.to_dict(),
+        "config": {k: v for k, v in asdict(config).items() if k != "displacement"},
+        "displacement": asdict(config.displacement)})
+    return studio.session
