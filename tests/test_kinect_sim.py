@@ -24,6 +24,7 @@ from gtcapture.sim.kinect import (
     record_stream,
     simulated_plane_noise,
 )
+from gtcapture.sim.sensor_effects import SensorEffects
 from gtcapture.sim.studio import studio_scene
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -123,7 +124,7 @@ def test_static_cache_and_roi_equal_a_full_cast():
 
 
 def test_render_is_uint16_mm_and_seeded():
-    cam = DepthCamera(kinect_intrinsics("v2"), place_cameras()["cam0"], "v2")
+    cam = DepthCamera(kinect_intrinsics("v2"), place_cameras()["cam0"], "v2", effects=SensorEffects())
     a = cam.render([], np.random.default_rng(1))
     b = cam.render([], np.random.default_rng(1))
     assert a.dtype == np.uint16 and a.shape == (424, 512) and np.array_equal(a, b)
@@ -162,7 +163,10 @@ def test_realism_against_real_kinect_planes(relpath, rect):
     assert r["inlier_fraction"] > 0.85
     assert 0.5 <= r["real_sigma_m"] / r["sim_sigma_m"] <= 2.0
     assert 0.5 <= r["real_sigma_m"] / r["model_sigma_m"] <= 2.0
-    assert r["sim_sigma_m"] == pytest.approx(r["model_sigma_m"], rel=0.1)
+    # Without the v1 corner distortion the simulated patch has the model's σ.
+    r0 = plane_realism(img.depth_mm, img.intrinsics, rect, model="v1", rng=np.random.default_rng(0),
+                       effects=SensorEffects())
+    assert r0["sim_sigma_m"] == pytest.approx(r0["model_sigma_m"], rel=0.1)
 
 
 def test_v1_projector_shadow_falls_left_of_objects():
@@ -212,6 +216,10 @@ def test_record_stream_writes_a_valid_layout_stream(tmp_path):
 
     truth = record_stream(session.background("cam0"), cam, clock, scene_at, 2.0, np.random.default_rng(2),
                           host_offset_s=3.0, progress=lambda n: None)
+    # Motion artefacts (on for v2): each frame's scene, and the scene one capture span earlier.
+    span = cam.effects.capture_span_s
+    assert np.allclose(calls[0::2], np.maximum(np.array(truth["t_true_s"]) - span, 0.0))
+    calls = calls[1::2]
     stream = session.background("cam0")
     table = stream.validate()
     assert list(table.frame) == truth["frame"] and truth["n_frames"] == len(table)

@@ -59,13 +59,14 @@ def quantisation_step_m(model: DepthNoiseModel, z_m: np.ndarray) -> np.ndarray:
     return np.full_like(z, OUTPUT_STEP_M)
 
 
-def gaussian_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+def gaussian_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray, gain=1.0) -> np.ndarray:
     """σ (m) of the Gaussian depth noise to add before quantising, so that Gaussian noise,
-    the sensor's quantisation and the 1 mm output rounding together have the published σ_z²."""
+    the sensor's quantisation and the 1 mm output rounding together have the published σ_z²
+    (times gain², broadcastable: the image-edge and interference gains of gtcapture.sim.sensor_effects)."""
     quant_var = OUTPUT_STEP_M ** 2 / 12.0
     if model.disparity_quantised:
         quant_var = quant_var + quantisation_step_m(model, z_m) ** 2 / 12.0
-    return np.sqrt(np.maximum(axial_sigma_m(model, z_m, theta_rad) ** 2 - quant_var, 0.0))
+    return np.sqrt(np.maximum((gain * axial_sigma_m(model, z_m, theta_rad)) ** 2 - quant_var, 0.0))
 
 
 def dropout_probability(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
@@ -104,21 +105,43 @@ def depth_edges(z_m: np.ndarray, *, jump_min_m: float = EDGE_JUMP_MIN_M, jump_re
     return np.where(is_edge, far, np.nan)
 
 
+@dataclass(frozen=True)
+class PixelEffects:
+    """Per-pixel inputs of `apply_depth_noise` from gtcapture.sim.sensor_effects, each (H, W)
+    or None: sigma_gain (× σ_z), bias_m (added to the depth before noise: multipath, device
+    bias, interference stripes), disparity_offset (v1: added to the raw disparity before it is
+    quantised), extra_dropout (a further probability of no reading)."""
+
+    sigma_gain: np.ndarray | None = None
+    bias_m: np.ndarray | None = None
+    disparity_offset: np.ndarray | None = None
+    extra_dropout: np.ndarray | None = None
+
+
 def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseModel,
-                      rng: np.random.Generator, *, behind_edge_m: np.ndarray | None = None) -> np.ndarray:
+                      rng: np.random.Generator, *, behind_edge_m: np.ndarray | None = None,
+                      effects: PixelEffects = PixelEffects()) -> np.ndarray:
     """Noisy depth (H, W) metres from the clean one (float32 or float64 as z_m); 0 = no reading.
 
     z_m : (H, W) float clean depth along the optical axis, NaN = nothing hit.
     theta_rad : (H, W) incidence angle between surface normal and viewing ray.
     behind_edge_m : (H, W) from `depth_edges` (NaN off edges); None = no edge effects.
-    Order: flying pixels at edges, Gaussian axial noise, quantisation (v1 disparity), dropouts
-    (range, grazing angle, random, edges), rounding to the 1 mm output step.
+    effects : per-pixel gains, biases and dropouts (`PixelEffects`).
+    Order: flying pixels at edges, biases, Gaussian axial noise, quantisation (v1 disparity,
+    with its offset), dropouts (range, grazing angle, random, edges, extra), rounding to the
+    1 mm output step.
     """
     z_m = as_float(z_m)
     hit = np.flatnonzero(np.isfinite(z_m))
     z = z_m.reshape(-1)[hit]  # a copy: only pixels that see something get noise
     theta = as_float(theta_rad).reshape(-1)[hit]
     theta[np.isnan(theta)] = HALF_PI
+
+    def at_hits(a):
+        return None if a is None else np.asarray(a).reshape(-1)[hit].astype(z.dtype)
+
+    gain, bias, disp, extra = (at_hits(a) for a in (effects.sigma_gain, effects.bias_m, effects.disparity_offset,
+                                                     effects.extra_dropout))
     edge_drop = np.zeros(0, dtype=np.int64)
     if behind_edge_m is not None:
         behind = as_float(behind_edge_m).reshape(-1)[hit]
@@ -128,10 +151,19 @@ def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseM
         fly = edge[farther & (rng.random(len(edge)) < model.flying_pixel_prob)]
         z[fly] += rng.random(len(fly)) * (behind[fly] - z[fly])
         edge_drop = edge[rng.random(len(edge)) < model.edge_dropout_prob]
-    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * gaussian_sigma_m(model, z, theta).astype(z.dtype)
+    if bias is not None:
+        z += bias
+    sigma = gaussian_sigma_m(model, z, theta, 1.0 if gain is None else gain).astype(z.dtype)
+    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * sigma
     if model.disparity_quantised:
-        z_noisy = v1_depth_from_disparity(np.rint(v1_disparity_from_depth(np.maximum(z_noisy, 1e-3))))
-    drop = rng.random(len(z), dtype=np.float32) < dropout_probability(model, z_noisy, theta)
+        d = v1_disparity_from_depth(np.maximum(z_noisy, 1e-3))
+        if disp is not None:
+            d = np.minimum(d + disp, NYU_DISPARITY_OFFSET - 1.0)
+        z_noisy = v1_depth_from_disparity(np.rint(d))
+    p_drop = dropout_probability(model, z_noisy, theta)
+    if extra is not None:
+        p_drop = 1.0 - (1.0 - p_drop) * (1.0 - extra)
+    drop = rng.random(len(z), dtype=np.float32) < p_drop
     drop[edge_drop] = True
     z_noisy = np.round(z_noisy / OUTPUT_STEP_M) * OUTPUT_STEP_M
     z_noisy[drop] = 0.0

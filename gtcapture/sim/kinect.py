@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
@@ -30,7 +31,19 @@ from gtcapture.depth_model import DepthNoiseModel, axial_sigma_m, lateral_sigma_
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.layout import DepthStream
-from gtcapture.sim.depth_noise import PlaneNoise, apply_depth_noise, depth_edges, measure_plane_noise
+from gtcapture.sim.depth_noise import PixelEffects, PlaneNoise, apply_depth_noise, depth_edges, measure_plane_noise
+from gtcapture.sim.sensor_effects import (
+    DeviceErrors,
+    SensorEffects,
+    corner_disparity_offset,
+    default_effects,
+    depth_bias_m,
+    edge_noise_gain,
+    interference_effects,
+    motion_smear,
+    multipath_bias_image,
+    normalised_radius,
+)
 from gtcapture.sim.studio import studio_scene
 
 # Kinect v2 depth: 512×424.  Factory IR focal lengths cluster at ≈ 365 px: libfreenect2's
@@ -48,6 +61,8 @@ KINECT_RATE_HZ = 30.0
 _ROI_PAD_PX = 4
 # Rays closer than this to the camera (m) are ignored when projecting dynamic meshes.
 _NEAR_M = 0.05
+# Interference: which surface points another camera lights is tested on every 4th pixel.
+_LIT_STRIDE_PX = 4
 
 
 def kinect_intrinsics(model: str = "v2") -> CameraIntrinsics:
@@ -224,31 +239,61 @@ class _Scene:
         return t_hit < tfar
 
 
+@dataclass
+class _Geometry:
+    """The clean cast of one frame's world (all (H·W,) flat): depth t (m along the ray with
+    z = 1, inf = miss), incidence theta (rad), world normals (H·W, 3), the scenes cast, and
+    what the effects derive from the geometry alone (multipath bias, lit by another camera)."""
+
+    t: np.ndarray
+    theta: np.ndarray
+    normals_world: np.ndarray
+    scenes: list
+    multipath_m: np.ndarray | None = None
+    lit: np.ndarray | None = None
+
+
 class DepthCamera:
     """A virtual Kinect at T_world_cam that renders noisy depth images of a world of meshes.
 
-    intrinsics : CameraIntrinsics without distortion (see `kinect_intrinsics`).
+    intrinsics : CameraIntrinsics without distortion (see `kinect_intrinsics`): the nominal
+        model a driver reports (cameras/<cam>.json).
     T_world_cam : (4, 4) OpenCV optical frame in the world, metres.
-    model : "v2" or "v1", selects the noise model (gtcapture.sim.depth_noise).
+    model : "v2" or "v1", selects the noise model (gtcapture.depth_model).
     static_world : meshes that never move, ray-cast once and cached; default the studio
         (`studio_scene()`); pass [] for an empty world.  `render(meshes_world)` then adds the
         moving meshes of the frame (the body, a board): do not pass the studio again there.
+    effects : gtcapture.sim.sensor_effects.SensorEffects; default `default_effects(model)`.
+    device : this device's own errors (residual lens distortion, depth bias); default none.
+        `DeviceErrors.random(effects, intrinsics, rng)` draws a device.
+    other_cameras : T_world_cam (4, 4) of the other Kinects whose illuminators light the scene
+        (interference where they light what this one sees).
     """
 
     def __init__(self, intrinsics: CameraIntrinsics, T_world_cam: np.ndarray, model: str = "v2", *,
-                 static_world: list[trimesh.Trimesh] | None = None):
+                 static_world: list[trimesh.Trimesh] | None = None, effects: SensorEffects | None = None,
+                 device: DeviceErrors | None = None, other_cameras: list[np.ndarray] = ()):
         if any(k != 0.0 for k in intrinsics.distortion):
             raise InputError(f"a virtual Kinect is an ideal pinhole; got distortion {intrinsics.distortion}")
         self.intrinsics = intrinsics
         self.T_world_cam = check_transform(T_world_cam, "T_world_cam")
         self.model = model
         self.noise: DepthNoiseModel = noise_model(model)
+        self.effects = default_effects(model, intrinsics) if effects is None else effects
+        self.device = DeviceErrors() if device is None else device
+        self.other_cameras = [check_transform(T, "other camera's T_world_cam") for T in other_cameras]
         self.static_world = studio_scene() if static_world is None else list(static_world)
-        self._dirs_cam = intrinsics.pixel_rays().reshape(-1, 3)  # (H·W, 3), z = 1
+        true_lens = dataclasses.replace(intrinsics, distortion=tuple(self.device.residual_distortion))
+        self._dirs_cam = true_lens.pixel_rays().reshape(-1, 3)  # (H·W, 3), z = 1: the rays really cast
         self._rays_all = self._rays(self._dirs_cam)  # (H·W, 6) float32, origin + world direction
         d_world = self._rays_all[:, 3:]
         self._unit_world = d_world / np.linalg.norm(d_world, axis=1, keepdims=True)  # float32
-        self._static_cache: tuple[_Scene, np.ndarray, np.ndarray] | None = None
+        self._static_cache: tuple[_Scene, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._last: tuple[bytes, _Geometry] | None = None  # the last frame's geometry, by its vertices
+        rho = normalised_radius(intrinsics)
+        self._edge_gain = edge_noise_gain(rho, self.effects).astype(np.float32) if self.effects.edge_noise else None
+        self._corner_disparity = (corner_disparity_offset(rho, self.effects).astype(np.float32)
+                                  if self.effects.corner_distortion and self.noise.disparity_quantised else None)
 
     # -- geometry ----------------------------------------------------------------------------
     @property
@@ -262,12 +307,13 @@ class DepthCamera:
         rays[:, 3:] = dirs_cam @ self.T_world_cam[:3, :3].T
         return rays
 
-    def _static(self) -> tuple[_Scene, np.ndarray, np.ndarray]:
-        """The static scene, its depth (H·W,) m (inf = miss) and incidence (H·W,) rad, cached."""
+    def _static(self) -> tuple[_Scene, np.ndarray, np.ndarray, np.ndarray]:
+        """The static scene, its depth (H·W,) m (inf = miss), incidence (H·W,) rad and world
+        normals (H·W, 3), cached."""
         if self._static_cache is None:
             scene = _Scene(self.static_world)
             t, n = scene.cast(self._rays_all)
-            self._static_cache = (scene, t, self._incidence_rad(self._unit_world, n))
+            self._static_cache = (scene, t, self._incidence_rad(self._unit_world, n), n)
         return self._static_cache
 
     def _roi(self, vertices_world: np.ndarray) -> np.ndarray:
@@ -299,21 +345,39 @@ class DepthCamera:
             t_best[closer], n_best[closer] = t[closer], n[closer]
         return t_best, n_best
 
-    def _clean(self, meshes_world: list[trimesh.Trimesh]) -> tuple[np.ndarray, np.ndarray, list[_Scene]]:
-        """Clean depth (H·W,) m (inf = miss), incidence (H·W,) rad, and the scenes used."""
-        static, t_static, theta_static = self._static()
-        t, theta = t_static.copy(), theta_static.copy()
-        scenes = [static]
+    def _clean(self, meshes_world: list[trimesh.Trimesh]) -> _Geometry:
+        """The clean cast of static_world + meshes_world (arrays owned by the caller)."""
+        static, t_static, theta_static, n_static = self._static()
+        geo = _Geometry(t_static.copy(), theta_static.copy(), n_static.copy(), [static])
         if meshes_world:
             dyn = _Scene(list(meshes_world))
             roi = self._roi(dyn.vertices)
             if len(roi):
                 t_dyn, n_dyn = dyn.cast(self._rays_all[roi])
-                closer = np.flatnonzero(t_dyn < t[roi])
-                t[roi[closer]] = t_dyn[closer]
-                theta[roi[closer]] = self._incidence_rad(self._unit_world[roi[closer]], n_dyn[closer])
-            scenes.append(dyn)
-        return t, theta, scenes
+                closer = np.flatnonzero(t_dyn < geo.t[roi])
+                geo.t[roi[closer]] = t_dyn[closer]
+                geo.normals_world[roi[closer]] = n_dyn[closer]
+                geo.theta[roi[closer]] = self._incidence_rad(self._unit_world[roi[closer]], n_dyn[closer])
+            geo.scenes.append(dyn)
+        return geo
+
+    def _geometry(self, meshes_world: list[trimesh.Trimesh]) -> _Geometry:
+        """`_clean` plus the geometry-only effects, reused while the meshes do not move (a held
+        board, a subject standing still): the key is the bytes of every vertex."""
+        key = _vertex_key(meshes_world)
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        geo = self._clean(meshes_world)
+        if self.effects.multipath:
+            h, w = self.shape
+            z = np.where(np.isfinite(geo.t), geo.t, np.nan).reshape(h, w)
+            n_cam = (geo.normals_world @ self.T_world_cam[:3, :3]).reshape(h, w, 3)
+            geo.multipath_m = multipath_bias_image(z, n_cam, self._dirs_cam.reshape(h, w, 3), self.effects,
+                                                   self.intrinsics.fx).reshape(-1)
+        if self.effects.interference and self.other_cameras:
+            geo.lit = self._lit_by_others(np.where(np.isfinite(geo.t), geo.t, np.nan), geo.scenes)
+        self._last = (key, geo)
+        return geo
 
     @staticmethod
     def _incidence_rad(unit_world: np.ndarray, normals_world: np.ndarray) -> np.ndarray:
@@ -325,23 +389,26 @@ class DepthCamera:
     def render_clean(self, meshes_world: list[trimesh.Trimesh]) -> np.ndarray:
         """Noise-free depth (H, W) float64 metres along the optical axis; NaN where nothing is hit
         (static_world plus meshes_world, each a trimesh in world coordinates, metres)."""
-        t, _, _ = self._clean(meshes_world)
+        t = self._clean(meshes_world).t
         return np.where(np.isfinite(t), t, np.nan).reshape(self.shape).astype(np.float64)
 
     def incidence_clean(self, meshes_world: list[trimesh.Trimesh]) -> np.ndarray:
         """Incidence angle (H, W) rad between surface normal and viewing ray; NaN where nothing is hit."""
-        t, theta, _ = self._clean(meshes_world)
-        return np.where(np.isfinite(t), theta, np.nan).reshape(self.shape).astype(np.float64)
+        geo = self._clean(meshes_world)
+        return np.where(np.isfinite(geo.t), geo.theta, np.nan).reshape(self.shape).astype(np.float64)
 
-    def render_m(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator) -> np.ndarray:
+    def render_m(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator, *,
+                 meshes_before: list[trimesh.Trimesh] | None = None) -> np.ndarray:
         """Noisy depth (H, W) float64 metres, 0 = no reading (see `render`)."""
-        return self._render_noisy(meshes_world, rng).astype(np.float64)
+        return self._render_noisy(meshes_world, rng, meshes_before).astype(np.float64)
 
-    def _render_noisy(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator) -> np.ndarray:
+    def _render_noisy(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator,
+                      meshes_before: list[trimesh.Trimesh] | None = None) -> np.ndarray:
         """Noisy depth (H, W) float32 metres, 0 = no reading (the renderer works in float32,
         open3d's ray precision; 1 mm output steps need far less)."""
         h, w = self.shape
-        t, theta, scenes = self._clean(meshes_world)
+        geo = self._geometry(meshes_world)
+        t, theta = geo.t.copy(), geo.theta.copy()
         z = np.where(np.isfinite(t), t, np.nan)
         # Lateral noise: the pixels next to a depth edge see the edge displaced by σ_L px
         # (Nguyen 2012); re-cast those rays through jittered sub-pixel positions.
@@ -353,40 +420,105 @@ class DepthCamera:
             dirs = self._dirs_cam[band].copy()
             dirs[:, 0] += jitter[:, 0] / self.intrinsics.fx
             dirs[:, 1] += jitter[:, 1] / self.intrinsics.fy
-            t_band, n_band = self._cast_all(scenes, dirs)
+            t_band, n_band = self._cast_all(geo.scenes, dirs)
             unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
             t[band] = t_band
             theta[band] = self._incidence_rad(unit @ self.T_world_cam[:3, :3].T, n_band)
             z = np.where(np.isfinite(t), t, np.nan)
             # Keep the edges found before the jitter: a pixel that now sees the background has
             # z ≈ its "behind" depth, and apply_depth_noise mixes only towards a farther depth.
+        if self.effects.motion_artefacts and meshes_before is not None and _vertex_key(meshes_before) != self._last[0]:
+            before = self._clean(meshes_before).t
+            z = motion_smear(z, np.where(np.isfinite(before), before, np.nan), self.effects, rng)
         if self.noise.projector_baseline_m > 0:
-            z = np.where(self._in_projector_shadow(z, scenes), np.nan, z)
+            z = np.where(self._in_projector_shadow(z, geo.scenes), np.nan, z)
         return apply_depth_noise(z.reshape(h, w), theta.reshape(h, w), self.noise, rng,
-                                 behind_edge_m=behind.reshape(h, w))
+                                 behind_edge_m=behind.reshape(h, w), effects=self._pixel_effects(z, geo, rng))
 
-    def render(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator) -> np.ndarray:
+    def _pixel_effects(self, z: np.ndarray, geo: _Geometry, rng: np.random.Generator) -> PixelEffects:
+        """The per-pixel gains, biases and dropouts of this frame's effects (flat z (H·W,) m)."""
+        h, w = self.shape
+        gain = self._edge_gain
+        bias = None if geo.multipath_m is None else geo.multipath_m.reshape(h, w)
+        if self.effects.device_errors and (self.device.depth_bias_m or self.device.depth_bias_per_m):
+            device_bias = np.nan_to_num(depth_bias_m(z, self.device)).reshape(h, w).astype(np.float32)
+            bias = device_bias if bias is None else bias + device_bias
+        holes = None
+        if geo.lit is not None:
+            lit_gain, stripes, holes = interference_effects(geo.lit.reshape(h, w), self.effects, rng)
+            gain = lit_gain if gain is None else gain * lit_gain
+            bias = stripes if bias is None else bias + stripes
+        return PixelEffects(sigma_gain=gain, bias_m=bias, disparity_offset=self._corner_disparity,
+                            extra_dropout=holes)
+
+    def render(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator, *,
+               meshes_before: list[trimesh.Trimesh] | None = None) -> np.ndarray:
         """Noisy depth (H, W) uint16 millimetres (0 = no reading) of static_world + meshes_world.
 
         meshes_world : the moving meshes of this frame (trimesh, world frame, metres).
         rng : numpy Generator for the noise (same seed, same image).
+        meshes_before : the same meshes `effects.capture_span_s` earlier (motion artefacts);
+            None = no motion artefacts.
         """
-        return metres_to_mm(self._render_noisy(meshes_world, rng))
+        return metres_to_mm(self._render_noisy(meshes_world, rng, meshes_before))
+
+    def _surface_points_world(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat indices (M,) of the pixels that see something and their points (M, 3) world."""
+        valid = np.flatnonzero(np.isfinite(z))
+        R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
+        return valid, (self._dirs_cam[valid] * z[valid, None]) @ R.T + t
+
+    def _occluded_from(self, source_world: np.ndarray, p_world: np.ndarray, scenes: list[_Scene]) -> np.ndarray:
+        """(M,) bool: is the straight path from source_world (3,) to each point (M, 3) blocked?"""
+        d = p_world - source_world
+        rays = np.hstack([np.broadcast_to(source_world, d.shape), d]).astype(np.float32)
+        # The ray reaches the point at parameter 1; a hit clearly before it is a shadow.
+        tfar = 1.0 - 0.01 / np.maximum(np.linalg.norm(d, axis=1), 1e-6)
+        blocked = np.zeros(len(p_world), dtype=bool)
+        for s in scenes:
+            blocked |= s.occluded(rays, tfar)
+        return blocked
 
     def _in_projector_shadow(self, z: np.ndarray, scenes: list[_Scene]) -> np.ndarray:
         """(H·W,) bool: hit points the structured-light projector cannot see (v1 shadows)."""
-        valid = np.flatnonzero(np.isfinite(z))
-        R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
-        p_world = (self._dirs_cam[valid] * z[valid, None]) @ R.T + t
-        projector_world = t + R[:, 0] * self.noise.projector_baseline_m
-        d = p_world - projector_world
-        rays = np.hstack([np.broadcast_to(projector_world, d.shape), d]).astype(np.float32)
-        # The ray reaches the point at parameter 1; a hit clearly before it is a shadow.
-        tfar = 1.0 - 0.01 / np.maximum(np.linalg.norm(d, axis=1), 1e-6)
+        valid, p_world = self._surface_points_world(z)
+        projector_world = self.T_world_cam[:3, 3] + self.T_world_cam[:3, 0] * self.noise.projector_baseline_m
         shadow = np.zeros(z.shape, dtype=bool)
-        for s in scenes:
-            shadow[valid] |= s.occluded(rays, tfar)
+        shadow[valid] = self._occluded_from(projector_world, p_world, scenes)
         return shadow
+
+    def _lit_by_others(self, z: np.ndarray, scenes: list[_Scene]) -> np.ndarray:
+        """(H·W,) bool: hit points inside another camera's field of view and range that its
+        illuminator (at its optical centre) reaches unoccluded; tested on every
+        _LIT_STRIDE_PX-th pixel and spread to its block (interference is a soft effect)."""
+        h, w = self.shape
+        s = _LIT_STRIDE_PX
+        grid = (np.arange(s // 2, h, s)[:, None] * w + np.arange(s // 2, w, s)[None, :]).reshape(-1)
+        on_grid = np.full(h * w, np.nan, dtype=z.dtype)
+        on_grid[grid] = z[grid]
+        valid, p_world = self._surface_points_world(on_grid)
+        lit_points = np.zeros(len(valid), dtype=bool)
+        intr = self.intrinsics
+        for T_other in self.other_cameras:
+            p = (p_world - T_other[:3, 3]) @ T_other[:3, :3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = intr.fx * p[:, 0] / p[:, 2] + intr.cx
+                v = intr.fy * p[:, 1] / p[:, 2] + intr.cy
+            inside = np.flatnonzero((p[:, 2] > self.noise.z_min_m) & (p[:, 2] < self.noise.z_max_m) & (u >= 0)
+                                    & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1))
+            lit_points[inside[~self._occluded_from(T_other[:3, 3], p_world[inside], scenes)]] = True
+        coarse = np.zeros(h * w, dtype=bool)
+        coarse[valid[lit_points]] = True
+        block = coarse.reshape(h, w)[s // 2::s, s // 2::s]
+        lit = np.repeat(np.repeat(block, s, axis=0), s, axis=1)[:h, :w]
+        if lit.shape != (h, w):
+            lit = np.pad(lit, ((0, h - lit.shape[0]), (0, w - lit.shape[1])), mode="edge")
+        return lit.reshape(-1) & np.isfinite(z)
+
+
+def _vertex_key(meshes: list[trimesh.Trimesh]) -> bytes:
+    """The bytes of every vertex of the meshes: equal keys, equal geometry."""
+    return b"".join(np.ascontiguousarray(m.vertices, dtype=np.float64).tobytes() for m in meshes)
 
 
 def _dilate(mask: np.ndarray) -> np.ndarray:
@@ -410,13 +542,18 @@ def record_stream(stream: DepthStream, camera: DepthCamera, clock: CameraClock,
     duration_s : true-time length of the recording (s), starting at true time 0.
     host_offset_s : base-station clock minus true time (s).
     progress : called with 1 after every frame (e.g. a tqdm bar's `update`).
+    With the camera's motion artefacts on, each frame also gets the scene
+    `effects.capture_span_s` earlier (`DepthCamera.render`'s meshes_before).
     Writes depth/NNNNNN.png (frame = device frame counter, gaps where frames were dropped) and
     frames.csv; returns the clock truth: {"clock": CameraClock fields, "host_offset_s",
     "n_frames", "n_dropped", "frame": [...], "t_true_s": [...]}.
     """
     sched = clock.schedule(duration_s, rng, host_offset_s=host_offset_s)
     for frame, t_true, t_dev, t_host in zip(sched.frame, sched.t_true_s, sched.t_device_s, sched.t_host_s):
-        stream.write_frame(int(frame), camera.render(scene_at(float(t_true)), rng), float(t_dev), float(t_host))
+        before = (scene_at(max(float(t_true) - camera.effects.capture_span_s, 0.0))
+                  if camera.effects.motion_artefacts else None)
+        stream.write_frame(int(frame), camera.render(scene_at(float(t_true)), rng, meshes_before=before),
+                           float(t_dev), float(t_host))
         if progress is not None:
             progress(1)
     stream.close()
@@ -447,8 +584,9 @@ def _crop(depth: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
 
 
 def _rendered_plane_noise(intrinsics: CameraIntrinsics, model: str, plane_cam: Plane, centre_cam: np.ndarray,
-                          rect: tuple[int, int, int, int], rng: np.random.Generator) -> PlaneNoise:
-    camera = DepthCamera(intrinsics, np.eye(4), model, static_world=[])
+                          rect: tuple[int, int, int, int], rng: np.random.Generator,
+                          effects: SensorEffects | None) -> PlaneNoise:
+    camera = DepthCamera(intrinsics, np.eye(4), model, static_world=[], effects=effects)
     depth_m = camera.render_m([plane_mesh(plane_cam, centre_cam)], rng)
     return measure_plane_noise(depth_to_points(_crop(depth_m, rect), intrinsics)[0])
 
@@ -459,9 +597,12 @@ def _model_sigma_m(model: str, plane: PlaneNoise) -> float:
 
 
 def simulated_plane_noise(model: str, z_m: float, tilt_rad: float, rng: np.random.Generator, *,
-                          half_crop_px: tuple[int, int] = (40, 60)) -> dict:
+                          half_crop_px: tuple[int, int] = (40, 60), effects: SensorEffects | None = SensorEffects()
+                          ) -> dict:
     """Render a plane through (0, 0, z_m) tilted by tilt_rad about the camera's x axis with a
     virtual Kinect `model` and measure its noise over the central (2·40) × (2·60) px patch.
+    effects : the sensor effects (default none: the noise model alone; None = the model's
+    defaults, `default_effects`).
 
     Returns {"sim_sigma_m", "model_sigma_m", "inlier_fraction"} (see `measure_plane_noise`).
     """
@@ -469,18 +610,20 @@ def simulated_plane_noise(model: str, z_m: float, tilt_rad: float, rng: np.rando
     n = np.array([0.0, np.sin(tilt_rad), -np.cos(tilt_rad)])
     v, u = intr.height // 2, intr.width // 2
     rect = (v - half_crop_px[0], v + half_crop_px[0], u - half_crop_px[1], u + half_crop_px[1])
-    pn = _rendered_plane_noise(intr, model, oriented(n, -z_m * np.cos(tilt_rad)), np.array([0.0, 0.0, z_m]), rect, rng)
+    pn = _rendered_plane_noise(intr, model, oriented(n, -z_m * np.cos(tilt_rad)), np.array([0.0, 0.0, z_m]), rect, rng,
+                               effects)
     return {"sim_sigma_m": pn.sigma_m, "model_sigma_m": _model_sigma_m(model, pn), "inlier_fraction": pn.inlier_fraction}
 
 
 def plane_realism(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, rect: tuple[int, int, int, int], *,
-                  model: str = "v1", rng: np.random.Generator) -> dict:
+                  model: str = "v1", rng: np.random.Generator, effects: SensorEffects | None = None) -> dict:
     """Compare depth noise on a planar patch of a real frame with the simulation and the model.
 
     depth_mm : (H, W) uint16 real depth (mm); intrinsics : its camera.
     rect : (v0, v1, u0, u1) pixel rows v0:v1 and columns u0:u1 that see one plane.
     The real patch is fitted (`measure_plane_noise`); the same plane is rendered by a virtual
-    Kinect `model` with the same intrinsics and measured over the same pixels.
+    Kinect `model` with the same intrinsics (and `effects`, default the model's own) and
+    measured over the same pixels.
     Returns {"real_sigma_m", "sim_sigma_m", "model_sigma_m" (RMS of the model's σ_z over the
     inliers' depths and angles), "z_median_m", "theta_median_deg", "n_points",
     "inlier_fraction"}.
@@ -489,7 +632,7 @@ def plane_realism(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, rect: tupl
     real = measure_plane_noise(depth_to_points(_crop(depth_mm, rect), intrinsics)[0])
     pixel = np.array([(u0 + u1) / 2.0, (v0 + v1) / 2.0])
     centre = np.array([(pixel[0] - intrinsics.cx) / intrinsics.fx, (pixel[1] - intrinsics.cy) / intrinsics.fy, 1.0])
-    sim = _rendered_plane_noise(intrinsics, model, real.plane_cam, centre * np.median(real.z_m), rect, rng)
+    sim = _rendered_plane_noise(intrinsics, model, real.plane_cam, centre * np.median(real.z_m), rect, rng, effects)
     return {"real_sigma_m": real.sigma_m, "sim_sigma_m": sim.sigma_m, "model_sigma_m": _model_sigma_m(model, real),
             "z_median_m": float(np.median(real.z_m)), "theta_median_deg": float(np.rad2deg(np.median(real.theta_rad))),
             "n_points": real.n_points, "inlier_fraction": real.inlier_fraction}

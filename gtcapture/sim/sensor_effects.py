@@ -1,0 +1,300 @@
+"""The Kinect effects beyond per-pixel noise that make a two-Kinect studio hard (docs/kinect-sim.md).
+
+Pure functions over arrays; `gtcapture.sim.kinect.DepthCamera` applies them.  Each effect has a
+switch in `SensorEffects`; `default_effects(model)` turns on those that belong to the sensor:
+
+- **edge noise** (v2): the IR illumination falls off towards the image edges, so the axial σ
+  grows there: σ = g(ρ) σ_z with g(ρ) = 1 + a ρ^p over the normalised image radius ρ (1 at the
+  middle of each edge, √2 in the corners; `normalised_radius`).  a, p are fitted
+  (`fit_edge_noise_gain`) to the ratios measured on a real Kinect v2 recording of a flat board
+  and wall at 2–3 m (project issue 10): frame-to-frame σ over the centre model of Fankhauser et
+  al. 2015 is 2.3× for ρ in [0.8, 1.0] and 4.8× in the corners (ρ ≥ 1.25).
+- **multipath** (v2, time of flight): light reaching a pixel's surface point P by way of another
+  surface point Q travels |Q| + |QP| instead of |P| from the illuminator; its phasor at the
+  modulation frequency adds to the direct one, so concave corners read too far
+  (`multipath_bias_m`; one-bounce Lambertian model as in Fuchs, "Multipath interference
+  compensation in time-of-flight camera images", ICPR 2010, and Jiménez et al., "Modeling and
+  correction of multipath interference in time of flight cameras", Image Vis. Comput. 32, 2014).
+- **interference** (v2): where another Kinect v2's illuminator also lights the surface (same
+  modulation frequencies, unsynchronised), the depth gets stripes drifting from frame to frame,
+  more noise and holes (`interference_effects`; Sarbolandi, Lefloch, Kolb, CVIU 139, 2015,
+  describe the effect; the magnitudes are our choice).
+- **device errors** (v2): the lens distortion left after the factory intrinsics
+  (`DeviceErrors.residual_distortion`, the rays the device really casts) and a depth bias of a
+  few mm that depends on distance (`depth_bias_m`); drawn per device by `DeviceErrors.random`.
+- **motion artefacts** (v2): the phase images of one depth frame are taken one after the
+  other, so a pixel that a moving edge crosses during the capture mixes the two depths or reads
+  nothing (`motion_smear`).
+- **corner distortion** (v1): the structured-light depth has a radial disparity error growing
+  towards the corners (Smisek, Jancosek, Pajdla, "3D with Kinect", ICCV Workshops 2011;
+  Herrera, Kannala, Heikkilä, "Joint depth and color camera calibration with distortion
+  correction", PAMI 34(10), 2012) — `corner_disparity_offset`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from gtcapture.camera import CameraIntrinsics
+from gtcapture.errors import InputError
+
+SPEED_OF_LIGHT_MPS = 299_792_458.0
+# Edge-noise ratios measured on real Kinect v2 frames (issue 10): σ / σ_centre-model.
+EDGE_NOISE_RING = (0.8, 1.0, 2.3)  # ρ from, ρ to, ratio
+EDGE_NOISE_CORNER = (1.25, 4.8)  # ρ from, ratio
+
+
+@dataclass(frozen=True)
+class SensorEffects:
+    """Switches and parameters of the effects (docs/kinect-sim.md cites each one's source).
+
+    edge_noise, edge_gain_a, edge_gain_p : σ gain 1 + a ρ^p towards the image edges.
+    multipath, multipath_albedo, multipath_grid_px, modulation_hz : one-bounce multipath,
+        surfaces of this Lambertian albedo at the illuminator's wavelength, evaluated on a grid
+        of every grid_px-th pixel and interpolated; the error combines those at the modulation
+        frequencies (Kinect v2 measures at three, ≈ 16, 80 and 120 MHz, and unwraps one depth
+        from them: libfreenect2's decoder; Järemo Lawin et al., ECCV 2016) weighted by f², the
+        least-squares weights of phase measurements whose depth σ goes as 1/f (our choice).
+    interference, interference_sigma_gain, interference_stripe_m, interference_period_px,
+        interference_hole_prob : where another camera lights the surface: σ × gain, stripes of
+        this amplitude (m) and period (image rows) with a random phase per frame, holes.
+    device_errors, distortion_residual_px, depth_bias_m, depth_bias_per_m : spread of the
+        per-device errors `DeviceErrors.random` draws (residual lens distortion, in px at the
+        corners; depth bias at 2 m and its slope per metre, 1 σ).
+    motion_artefacts, capture_span_s, motion_mix_prob, motion_drop_prob : a pixel crossed by a
+        moving edge within capture_span_s reads a mix of the two depths / nothing.
+    corner_distortion, corner_disparity_units : v1's disparity error at the corners (ρ = √2),
+        growing as ρ², in raw disparity units (farther).
+    """
+
+    edge_noise: bool = False
+    edge_gain_a: float = 0.0
+    edge_gain_p: float = 2.0
+    multipath: bool = False
+    multipath_albedo: float = 0.6
+    multipath_grid_px: int = 24
+    modulation_hz: tuple[float, ...] = (16e6, 80e6, 120e6)
+    interference: bool = False
+    interference_sigma_gain: float = 2.0
+    interference_stripe_m: float = 0.002
+    interference_period_px: float = 24.0
+    interference_hole_prob: float = 0.02
+    device_errors: bool = False
+    distortion_residual_px: float = 0.5
+    depth_bias_m: float = 0.002
+    depth_bias_per_m: float = 0.001
+    motion_artefacts: bool = False
+    capture_span_s: float = 0.010
+    motion_mix_prob: float = 0.5
+    motion_drop_prob: float = 0.3
+    corner_distortion: bool = False
+    corner_disparity_units: float = 2.0
+
+    def without(self, *names: str) -> "SensorEffects":
+        """A copy with the named effects switched off, e.g. effects.without("multipath")."""
+        unknown = [n for n in names if n not in EFFECT_NAMES]
+        if unknown:
+            raise InputError(f"unknown effects {unknown}; expected some of {list(EFFECT_NAMES)}")
+        return replace(self, **{n: False for n in names})
+
+    @property
+    def enabled(self) -> tuple[str, ...]:
+        return tuple(n for n in EFFECT_NAMES if getattr(self, n))
+
+
+EFFECT_NAMES = ("edge_noise", "multipath", "interference", "device_errors", "motion_artefacts", "corner_distortion")
+
+
+def normalised_radius(intrinsics: CameraIntrinsics) -> np.ndarray:
+    """(H, W) float32 image radius of every pixel about the principal point, normalised by the
+    half width and half height: 1 at the middle of each edge, ≈ √2 in the corners."""
+    u = (np.arange(intrinsics.width) - intrinsics.cx) / (intrinsics.width / 2.0)
+    v = (np.arange(intrinsics.height) - intrinsics.cy) / (intrinsics.height / 2.0)
+    return np.hypot(u[None, :], v[:, None]).astype(np.float32)
+
+
+def edge_noise_gain(rho: np.ndarray, effects: SensorEffects) -> np.ndarray:
+    """σ gain (same shape as rho) 1 + a ρ^p of the image radius ρ (`normalised_radius`)."""
+    return 1.0 + effects.edge_gain_a * np.asarray(rho) ** effects.edge_gain_p
+
+
+def _ring_means(rho: np.ndarray, a: float, p: float) -> tuple[float, float]:
+    ring = (rho >= EDGE_NOISE_RING[0]) & (rho < EDGE_NOISE_RING[1])
+    corner = rho >= EDGE_NOISE_CORNER[0]
+    g = 1.0 + a * rho ** p
+    return float(g[ring].mean()), float(g[corner].mean())
+
+
+@functools.lru_cache(maxsize=8)
+def fit_edge_noise_gain(intrinsics: CameraIntrinsics) -> tuple[float, float]:
+    """(a, p) of the gain 1 + a ρ^p whose means over the image's pixels in the ring
+    ρ ∈ [0.8, 1.0) and in the corners ρ ≥ 1.25 are the measured 2.3 and 4.8."""
+    from scipy.optimize import least_squares
+
+    rho = normalised_radius(intrinsics).astype(np.float64).ravel()
+
+    def residual(x):
+        ring, corner = _ring_means(rho, x[0], x[1])
+        return [ring - EDGE_NOISE_RING[2], corner - EDGE_NOISE_CORNER[1]]
+
+    sol = least_squares(residual, [1.5, 2.5], bounds=([0.0, 0.5], [20.0, 10.0]))
+    return float(sol.x[0]), float(sol.x[1])
+
+
+def default_effects(model: str, intrinsics: CameraIntrinsics) -> SensorEffects:
+    """The effects that belong to a Kinect "v2" (time of flight) or "v1" (structured light);
+    the edge-noise gain is fitted for the camera's image (`fit_edge_noise_gain`)."""
+    if model == "v1":
+        return SensorEffects(corner_distortion=True)
+    if model != "v2":
+        raise InputError(f"unknown Kinect model {model!r}; expected 'v1' or 'v2'")
+    a, p = fit_edge_noise_gain(intrinsics)
+    return SensorEffects(edge_noise=True, edge_gain_a=a, edge_gain_p=p, multipath=True, interference=True,
+                         device_errors=True, motion_artefacts=True)
+
+
+@dataclass(frozen=True)
+class DeviceErrors:
+    """One device's own errors.
+
+    residual_distortion : (k1, k2, p1, p2, k3) OpenCV model of what the factory intrinsics
+        leave: the device really casts the rays of the nominal intrinsics with this distortion.
+    depth_bias_m, depth_bias_per_m : depth reads z + b0 + b1 (z − 2 m).
+    """
+
+    residual_distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    depth_bias_m: float = 0.0
+    depth_bias_per_m: float = 0.0
+
+    @classmethod
+    def random(cls, effects: SensorEffects, intrinsics: CameraIntrinsics, rng: np.random.Generator) -> "DeviceErrors":
+        """A device drawn from the spread in `effects` (none when effects.device_errors is off):
+        k1 such that a corner pixel moves by N(0, distortion_residual_px), bias N(0, σ)."""
+        if not effects.device_errors:
+            return cls()
+        r_corner2 = ((intrinsics.width / 2.0) / intrinsics.fx) ** 2 + ((intrinsics.height / 2.0) / intrinsics.fy) ** 2
+        shift_px = rng.normal(0.0, effects.distortion_residual_px)
+        # A radial term k1 r² moves a corner pixel by k1 r³ f (r: normalised radius at the corner).
+        k1 = shift_px / (intrinsics.fx * r_corner2 ** 1.5)
+        return cls((float(k1), 0.0, 0.0, 0.0, 0.0), float(rng.normal(0.0, effects.depth_bias_m)),
+                   float(rng.normal(0.0, effects.depth_bias_per_m)))
+
+    def to_dict(self) -> dict:
+        return {"residual_distortion": list(self.residual_distortion), "depth_bias_m": self.depth_bias_m,
+                "depth_bias_per_m": self.depth_bias_per_m}
+
+
+def depth_bias_m(z_m: np.ndarray, device: DeviceErrors) -> np.ndarray:
+    """The device's depth bias (m, shape of z_m) at depth z_m (m)."""
+    return device.depth_bias_m + device.depth_bias_per_m * (z_m - 2.0)
+
+
+def multipath_bias_m(points_cam: np.ndarray, normals_cam: np.ndarray, effects: SensorEffects,
+                     footprint_px: float, fx: float) -> np.ndarray:
+    """Depth error (N,) m of each surface point from one-bounce multipath.
+
+    points_cam : (N, 3) m, the visible surface points of a (coarse) pixel grid, camera frame,
+        illuminator at the origin; normals_cam : (N, 3) unit, towards the camera.
+    footprint_px : pixels each point stands for (the grid step); fx : focal length, px.
+    For every receiver P and sender Q: Q's irradiance from the illuminator, re-emitted
+    (Lambertian, albedo ρ) towards P; relative to P's direct irradiance the indirect return has
+    amplitude a = ρ/π · A_Q cos θ_Q cos θ_P / |QP|² · (cos θ_Qe/|Q|²) / (cos θ_Pe/|P|²) and a
+    round trip longer by Δ = |Q| + |QP| − |P|.  The phasor 1 + Σ a e^{i 2π f Δ / c} turns by
+    φ; the radial distance reads φ c / (4π f) too far (f²-weighted over the frequencies);
+    returned along the optical axis.
+    Visibility between P and Q is not tested.
+    """
+    P = np.asarray(points_cam, dtype=np.float32)
+    n = np.asarray(normals_cam, dtype=np.float32)
+    dist = np.sqrt((P * P).sum(axis=1))
+    cos_e = np.clip(-(n * P).sum(axis=1) / dist, 0.05, 1.0)  # illuminator → surface, per point
+    # A grid cell's surface area: (footprint · z / f)² / cos θ_e; times cos θ_e / |Q|² (Q's irradiance).
+    send = (footprint_px * P[:, 2] / fx) ** 2 / dist ** 2  # (N,) A_Q cos θ_Qe / |Q|²
+    d = P[None, :, :] - P[:, None, :]  # d[i, j] = Q_j − P_i
+    # Neighbouring cells closer than a cell's own size would make the 1/r² kernel blow up.
+    r = np.maximum(np.sqrt((d * d).sum(axis=2)), (footprint_px * P[:, 2] / fx)[:, None])
+    np.fill_diagonal(r, np.inf)
+    cos_p = np.clip((d * n[:, None, :]).sum(axis=2) / r, 0.0, None)  # at the receiver, towards the sender
+    cos_q = np.clip(-(d * n[None, :, :]).sum(axis=2) / r, 0.0, None)  # at the sender, towards the receiver
+    a = cos_p * cos_q / r ** 2 * send[None, :]
+    a *= ((effects.multipath_albedo / math.pi) * dist ** 2 / cos_e)[:, None]
+    extra = np.where(np.isfinite(r), dist[None, :] + r - dist[:, None], 0.0)
+    radial = np.zeros(len(P), dtype=np.float64)
+    weights = np.asarray(effects.modulation_hz) ** 2 / np.sum(np.asarray(effects.modulation_hz) ** 2)
+    for f_hz, weight in zip(effects.modulation_hz, weights):
+        k = np.float32(2.0 * math.pi * f_hz / SPEED_OF_LIGHT_MPS)
+        phi = np.arctan2((a * np.sin(k * extra)).sum(axis=1), 1.0 + (a * np.cos(k * extra)).sum(axis=1))
+        radial += weight * phi / (2.0 * k)
+    return radial * (P[:, 2] / dist)
+
+
+def multipath_bias_image(z_m: np.ndarray, normals_cam: np.ndarray, dirs_cam: np.ndarray, effects: SensorEffects,
+                         fx: float) -> np.ndarray:
+    """Multipath depth error (H, W) float32 m of a clean depth image, 0 where nothing is hit.
+
+    z_m : (H, W) clean depth (NaN = no hit); normals_cam : (H, W, 3) surface normals, camera
+    frame (either sign); dirs_cam : (H, W, 3) pixel rays with z = 1.
+    Evaluated on every `multipath_grid_px`-th pixel and interpolated bilinearly (indirect light
+    varies slowly over the image)."""
+    h, w = z_m.shape
+    g = effects.multipath_grid_px
+    zs = z_m[g // 2::g, g // 2::g]
+    valid = np.isfinite(zs)
+    bias = np.zeros(zs.shape, dtype=np.float64)
+    if valid.sum() >= 2:
+        P = dirs_cam[g // 2::g, g // 2::g][valid] * zs[valid, None]
+        n = normals_cam[g // 2::g, g // 2::g][valid].astype(np.float64)
+        n = np.where(((n * P).sum(axis=1) > 0)[:, None], -n, n)  # towards the camera
+        bias[valid] = multipath_bias_m(P, n, effects, g, fx)
+    # Cell centres of the coarse grid sit at g//2 + g·i: cv2.resize's pixel-centre mapping
+    # of a (h/g)-row image onto h rows matches that for g dividing h; close enough otherwise.
+    full = cv2.resize(bias.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.where(np.isfinite(z_m), full, 0.0).astype(np.float32)
+
+
+def interference_effects(lit: np.ndarray, effects: SensorEffects, rng: np.random.Generator
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where another camera's illuminator lights the surface (lit (H, W) bool): the σ gain
+    (H, W), the stripe depth error (H, W) m (rows, random phase per frame) and the hole
+    probability (H, W)."""
+    h, _ = lit.shape
+    phase = rng.uniform(0.0, 2.0 * math.pi)
+    stripes = effects.interference_stripe_m * np.sin(2.0 * math.pi * np.arange(h) / effects.interference_period_px
+                                                     + phase)
+    gain = np.where(lit, effects.interference_sigma_gain, 1.0).astype(np.float32)
+    stripe_m = np.where(lit, stripes[:, None], 0.0).astype(np.float32)
+    holes = np.where(lit, effects.interference_hole_prob, 0.0).astype(np.float32)
+    return gain, stripe_m, holes
+
+
+def motion_smear(z_m: np.ndarray, z_before_m: np.ndarray, effects: SensorEffects, rng: np.random.Generator,
+                 *, jump_m: float = 0.03) -> np.ndarray:
+    """Depth (H, W) where a moving edge crossed a pixel during the capture: z_m is the clean
+    depth at the frame's instant, z_before_m capture_span_s earlier (NaN = no hit).  A pixel
+    whose depth changed by more than jump_m reads, with motion_mix_prob, a uniform mix of the
+    two, and with motion_drop_prob nothing (NaN)."""
+    out = z_m.copy()
+    with np.errstate(invalid="ignore"):
+        crossed = np.flatnonzero((np.abs(z_m - z_before_m) > jump_m).ravel()
+                                 | (np.isfinite(z_m) != np.isfinite(z_before_m)).ravel())
+    if not len(crossed):
+        return out
+    flat, before = out.reshape(-1), z_before_m.reshape(-1)
+    u = rng.random(len(crossed))
+    both = np.isfinite(flat[crossed]) & np.isfinite(before[crossed])
+    mix = crossed[(u < effects.motion_mix_prob) & both]
+    flat[mix] += rng.random(len(mix)).astype(flat.dtype) * (before[mix] - flat[mix])
+    drop = crossed[(u >= effects.motion_mix_prob) & (u < effects.motion_mix_prob + effects.motion_drop_prob)]
+    flat[drop] = np.nan
+    return out
+
+
+def corner_disparity_offset(rho: np.ndarray, effects: SensorEffects) -> np.ndarray:
+    """v1's raw-disparity error (shape of rho): D ρ²/2, D at the corners (ρ = √2); the raw
+    value grows with depth (z = 351.3 / (1092.5 − d)), so the corners read farther."""
+    return effects.corner_disparity_units * 0.5 * np.asarray(rho) ** 2
