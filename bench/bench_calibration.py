@@ -1,6 +1,8 @@
-"""Benchmark of the whiteboard calibration on simulated sessions (Kinect v2 noise).
+"""Benchmark of the whiteboard calibration on simulated sessions (Kinect v2 noise and effects).
 
-For each seed: a new camera placement (place_cameras), a board recording of about 30 s
+For each seed: a new camera placement (place_cameras), each camera its own device with the
+Kinect v2 effects (gtcapture.sim.sensor_effects; `--without multipath,...` switches some off,
+`--without all` leaves the noise model alone), a board recording of about 30 s
 (15 poses, 1 s still, 1 s moving; the holder's hands and body in view), empty-room frames on
 even seeds only (odd seeds use the recording's own temporal median); then
 - accuracy of T_cam0_cam1 (rotation deg, translation mm) and of the floor (angle deg,
@@ -11,7 +13,8 @@ even seeds only (odd seeds use the recording's own temporal median); then
 - the camera-moved check on trials of empty-room frames: cam1 untouched, rotated 0.5°, moved
   5 mm (random axis / direction), cam0 always untouched.
 Prints one JSON object.  Usage: python bench/bench_calibration.py [--seeds 5] [--poses 15]
-[--workdir DIR]  (sessions kept in DIR are reused: only the calibration and checks run again).
+[--without EFFECTS] [--workers 2] [--workdir DIR]  (sessions kept in DIR are reused: only the
+calibration and checks run again).
 """
 
 from __future__ import annotations
@@ -31,7 +34,15 @@ from calibration.drift import check_session
 from gtcapture.frames import invert_transform, make_transform, rotation_angle_rad
 from gtcapture.layout import Session, read_extrinsics
 from gtcapture.sim.board import simulate_background, simulate_board_recording
-from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras, record_stream
+from gtcapture.sim.kinect import (
+    CameraClock,
+    DepthCamera,
+    kinect_intrinsics,
+    place_cameras,
+    record_stream,
+    studio_cameras,
+)
+from gtcapture.sim.sensor_effects import EFFECT_NAMES, default_effects
 
 
 def icp_reference_s(rng: np.random.Generator) -> float:
@@ -54,20 +65,23 @@ def floor_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
             1000.0 * float(T_est[1, 3] - T_true[1, 3]))
 
 
-def run_seed(seed: int, n_poses: int, root: Path) -> dict:
+def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], workers: int) -> dict:
     rng = np.random.default_rng(seed)
     intr = kinect_intrinsics("v2")
     T_true = place_cameras(2, rng=rng)
+    effects = default_effects("v2", intr).without(*without)
+    cameras = studio_cameras(T_true, "v2", rng=np.random.default_rng([seed, 1]), effects=effects)
     path = root / f"seed{seed}"
+    t0 = time.perf_counter()
     if (path / "truth" / "board_poses.json").is_file():  # kept from an earlier run (--workdir)
         session = Session.open(path)
         truth = json.loads((path / "truth" / "board_poses.json").read_text())
     else:
         session = Session.create(path, {c: intr for c in T_true})
-        cameras = {c: DepthCamera(intr, T, "v2") for c, T in T_true.items()}
         if seed % 2 == 0:
             simulate_background(session, cameras, rng, n_frames=10)
-        truth = simulate_board_recording(session, cameras, rng, n_poses=n_poses)
+        truth = simulate_board_recording(session, cameras, rng, n_poses=n_poses, workers=workers)
+    simulate_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     result = calibrate_session(session)
@@ -96,8 +110,9 @@ def run_seed(seed: int, n_poses: int, root: Path) -> dict:
             trial = session.create_trial(f"check-{name}")
             for cam, T_wc in T_true.items():
                 moved = T_wc @ T_cam_moved if cam == "cam1" else T_wc
-                record_stream(trial.kinect(cam), DepthCamera(intr, moved, "v2"), CameraClock.random(rng),
-                              lambda t: [], 0.5, rng)
+                camera = DepthCamera(intr, moved, "v2", effects=effects, device=cameras[cam].device,
+                                     other_cameras=cameras[cam].other_cameras)
+                record_stream(trial.kinect(cam), camera, CameraClock.random(rng), lambda t: [], 0.5, rng)
         report = {r.camera: r for r in check_session(session, trial_id=trial.trial_id)}
         drift[name] = {"cam1_moved": report["cam1"].moved, "cam0_moved": report["cam0"].moved,
                        "cam1_rotation_deg": round(report["cam1"].rotation_deg, 4),
@@ -113,7 +128,7 @@ def run_seed(seed: int, n_poses: int, root: Path) -> dict:
             "world_vs_simulator_deg": float(np.degrees(rotation_angle_rad(T_truth_world))),
             "world_vs_simulator_mm": 1000.0 * float(np.linalg.norm(T_truth_world[:3, 3])),
             "loo_max_offset_mm": result.qa["pairs"]["cam0-cam1"]["leave_one_out"]["max_offset_mm"],
-            "runtime_s": runtime_s, "recording_s": truth["duration_s"],
+            "runtime_s": runtime_s, "recording_s": truth["duration_s"], "simulate_s": simulate_s,
             "frames_per_camera": result.qa["cameras"]["cam0"]["frames"],
             "icp_20k_reference_s": icp_reference_s(rng), "drift": drift}
 
@@ -123,12 +138,17 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--poses", type=int, default=15)
     ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--without", default="", help=f"effects to switch off, comma separated, or 'all' ({EFFECT_NAMES})")
+    ap.add_argument("--workers", type=int, default=2, help="processes recording the board (one camera each)")
     ap.add_argument("--workdir", help="keep the simulated sessions here (default: a temporary directory)")
     args = ap.parse_args()
+    without = EFFECT_NAMES if args.without == "all" else tuple(n for n in args.without.split(",") if n)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.workdir or tmp)
-        runs = [run_seed(seed, args.poses, root) for seed in range(args.first_seed, args.first_seed + args.seeds)]
+        runs = [run_seed(seed, args.poses, root, without, args.workers)
+                for seed in range(args.first_seed, args.first_seed + args.seeds)]
     summary = {
+        "effects_off": list(without),
         "max_rotation_error_deg": max(r["rotation_error_deg"] for r in runs),
         "max_translation_error_mm": max(r["translation_error_mm"] for r in runs),
         "max_floor_angle_error_deg": max(r["floor_angle_error_deg"] for r in runs),

@@ -1,10 +1,19 @@
-"""Realism of the virtual Kinect's depth noise against real Kinect-v1 planes.
+"""Realism of the virtual Kinect's depth against real Kinect depth, side by side.
 
-For every planar patch (floors and walls) of the real frames in ../shared/data/depth: fit the
-plane (open3d RANSAC on the cropped patch, least squares on the inliers) and measure the
-depth residual's σ; render the same plane with a virtual Kinect v1 of the same intrinsics and
-measure it the same way; and evaluate the model's σ_z (Nguyen et al. 2012) at the inliers'
-depths and angles.  The reference in the same run is the model: real/model and sim/model.
+Real Kinect v1 frames (../shared/data/depth; no real Kinect v2 frames could be obtained, so v2
+is checked against the published figures):
+- plane residuals by distance and angle: for every planar patch (floors and walls) fit the
+  plane (open3d RANSAC on the cropped patch, least squares on the inliers) and measure the
+  depth residual's σ; render the same plane with a virtual Kinect v1 of the same intrinsics
+  (with its effects: corner distortion) and measure it the same way; and evaluate the model's
+  σ_z (Nguyen et al. 2012) at the inliers' depths and angles.  The reference in the same run
+  is the model: real/model and sim/model;
+- dropout rate by angle: the share of the patch's pixels with no reading, real and simulated;
+- flying pixels per edge metre (`flying_pixel_rate`) in every real frame, and in simulated v1
+  and v2 frames of the studio with the board and its holder, effects on and off.
+Kinect v2 (published / measured figures): frame-to-frame σ over the centre model (Fankhauser
+et al. 2015) by image radius in simulated empty-room frames, effects on and off, beside the
+real v2 recording's 2.3× (ρ 0.8–1.0) and 4.8× (corners) of project issue 10.
 Also the simulated-plane check for both sensors over a grid of depths and angles.
 
     .venv/bin/python bench/bench_depth_noise.py
@@ -20,7 +29,17 @@ from pathlib import Path
 import numpy as np
 
 from gtcapture.depth_formats import read_depth
-from gtcapture.sim.kinect import plane_realism, simulated_plane_noise
+from gtcapture.depth_model import axial_sigma_m
+from gtcapture.sim.board import board_mesh, holder_meshes, sample_board_pose
+from gtcapture.sim.depth_noise import flying_pixel_rate, temporal_sigma_by_radius
+from gtcapture.sim.kinect import kinect_intrinsics, place_cameras, plane_realism, simulated_plane_noise, studio_cameras
+from gtcapture.sim.sensor_effects import (
+    EDGE_NOISE_CORNER,
+    EDGE_NOISE_RING,
+    SensorEffects,
+    default_effects,
+    normalised_radius,
+)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "depth"
 PCL = "pcl/grabber_sequences/tiff/frame_20121214T1422{}_depth.tiff"
@@ -50,6 +69,48 @@ def simulated_grid() -> list[dict]:
     return out
 
 
+RADIUS_BINS = ((0.0, 0.4), (EDGE_NOISE_RING[0], EDGE_NOISE_RING[1]), (EDGE_NOISE_CORNER[0], 2.0))
+REAL_FRAMES = ["real_kinect_v1/TUM_depth.png", "real_kinect_v1/NYU_depth.pgm",
+               *[PCL.format(stamp) for stamp in ("55.814212", "56.068683", "56.332395")]]
+
+
+def edge_noise_growth(n_frames: int = 8) -> dict:
+    """Frame-to-frame σ / model σ_z by image radius in simulated v2 empty-room frames."""
+    intr = kinect_intrinsics("v2")
+    rho = normalised_radius(intr)
+    out = {"bins_rho": [list(b) for b in RADIUS_BINS],
+           "real_v2_issue10": [1.0, EDGE_NOISE_RING[2], EDGE_NOISE_CORNER[1]]}
+    on = default_effects("v2", intr)
+    for name, effects in (("effects_on", on), ("effects_on_but_interference", on.without("interference")),
+                          ("effects_off", SensorEffects())):
+        cam = studio_cameras(place_cameras(), "v2", rng=np.random.default_rng(3), effects=effects)["cam0"]
+        z, theta = cam.render_clean([]), cam.incidence_clean([])
+        model = np.nan_to_num(axial_sigma_m(cam.noise, z, theta), nan=0.0)
+        frames = np.stack([cam.render_m([], np.random.default_rng(k)) for k in range(n_frames)])
+        out[name] = [round(r, 3) for r in temporal_sigma_by_radius(frames, model, rho, RADIUS_BINS)]
+    return out
+
+
+def flying_pixels(real_images) -> dict:
+    """Flying pixels per edge metre: every real v1 frame, and studio frames of a held board."""
+    real = []
+    for rel, img in real_images:
+        r = flying_pixel_rate(img.depth_mm.astype(np.float64) * img.intrinsics.depth_scale_m, img.intrinsics.fx)
+        real.append({"file": rel, **{k: round(v, 3) for k, v in r.items()}})
+    sim = []
+    for model in ("v1", "v2"):
+        for name, effects in (("effects_on", None), ("effects_off", SensorEffects())):
+            cams = studio_cameras(place_cameras(), model, rng=np.random.default_rng(5), effects=effects)
+            T = sample_board_pose(0, cams, np.random.default_rng(6), (1.2, 0.9))
+            meshes = [board_mesh().apply_transform(T)] + holder_meshes(T, (1.2, 0.9))
+            rates = [flying_pixel_rate(cam.render_m(meshes, np.random.default_rng(7)), cam.intrinsics.fx)
+                     for cam in cams.values()]
+            sim.append({"model": model, "effects": name,
+                        "per_edge_m": round(float(np.mean([r["per_edge_m"] for r in rates])), 3),
+                        "missing_per_edge_m": round(float(np.mean([r["missing_per_edge_m"] for r in rates])), 3)})
+    return {"real_v1": real, "simulated_studio": sim}
+
+
 def main() -> int:
     if not DATA.is_dir():
         print(json.dumps({"error": f"shared depth data not found at {DATA}"}))
@@ -61,6 +122,7 @@ def main() -> int:
         rows.append({"patch": what, "file": rel, "rect_v0_v1_u0_u1": list(rect),
                      "z_median_m": round(r["z_median_m"], 3), "theta_median_deg": round(r["theta_median_deg"], 1),
                      "inlier_fraction": round(r["inlier_fraction"], 3),
+                     "real_dropout": round(r["real_dropout"], 4), "sim_dropout": round(r["sim_dropout"], 4),
                      "real_sigma_mm": round(1e3 * r["real_sigma_m"], 2), "sim_sigma_mm": round(1e3 * r["sim_sigma_m"], 2),
                      "model_sigma_mm": round(1e3 * r["model_sigma_m"], 2),
                      "real_over_sim": round(r["real_sigma_m"] / r["sim_sigma_m"], 3),
@@ -74,6 +136,8 @@ def main() -> int:
                           "all_within_x2": bool(np.all((ratios >= 0.5) & (ratios <= 2.0)))},
         "simulated_planes": grid,
         "sim_over_model": {"min": float(sim_model.min()), "max": float(sim_model.max())},
+        "flying_pixels": flying_pixels([(rel, read_depth(DATA / rel)) for rel in REAL_FRAMES]),
+        "v2_edge_noise_over_centre_model": edge_noise_growth(),
     }, indent=1))
     return 0
 

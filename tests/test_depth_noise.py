@@ -148,3 +148,32 @@ def test_unknown_model_is_rejected():
     with pytest.raises(InputError, match="v3"):
         noise_model("v3")
     assert set(NOISE_MODELS) == {"v1", "v2"}
+
+
+def test_flying_pixel_rate_counts_mixed_pixels_on_steps_not_ramps():
+    from gtcapture.sim.depth_noise import flying_pixel_rate
+
+    step = np.full((40, 40), 3.0)
+    step[:, :20] = 1.0
+    clean = flying_pixel_rate(step, 365.0)
+    assert clean["edge_m"] > 0 and clean["flying"] == 0 and clean["missing_per_edge_m"] == 0
+    mixed = step.copy()
+    mixed[::2, 20] = 2.0  # every other row reads between the two surfaces
+    mixed[1::4, 20] = 0.0  # and some read nothing
+    r = flying_pixel_rate(mixed, 365.0)
+    assert r["per_edge_m"] > 0 and r["missing_per_edge_m"] > 0
+    ramp = np.tile(np.linspace(1.0, 5.0, 40), (40, 1))  # a floor at a grazing angle: no step
+    assert flying_pixel_rate(ramp, 365.0)["edge_m"] == 0
+
+
+def test_temporal_sigma_by_radius_recovers_a_radial_gain():
+    from gtcapture.sim.depth_noise import temporal_sigma_by_radius
+
+    rng = np.random.default_rng(0)
+    rho = np.tile(np.linspace(0.0, 1.4, 60), (50, 1))
+    sigma = np.full(rho.shape, 0.002)
+    frames = 2.0 + rng.standard_normal((40,) + rho.shape) * sigma * (1.0 + rho)
+    ratios = temporal_sigma_by_radius(frames, sigma, rho, ((0.0, 0.2), (0.8, 1.0), (1.3, 1.5)))
+    assert ratios == pytest.approx([1.1, 1.9, 2.35], rel=0.06)
+    with pytest.raises(InputError):
+        temporal_sigma_by_radius(frames[:2], sigma, rho, ((0.0, 1.0),))

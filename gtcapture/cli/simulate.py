@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from gtcapture.sim.programs import MOTION_TYPES
+from gtcapture.sim.sensor_effects import EFFECT_NAMES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-depth", action="store_true",
                    help="skip rendering depth (no board, background or trial depth): fast IMU-only sessions")
     p.add_argument("--workers", type=int, default=2, help="processes rendering depth, one camera each (default 2)")
+    p.add_argument("--without-effect", action="append", default=[], metavar="EFFECT",
+                   help="switch a Kinect effect off (repeatable; 'all' = the noise model alone): "
+                        + ", ".join(EFFECT_NAMES))
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -33,7 +37,8 @@ def run(args: argparse.Namespace) -> int:
 
     config = SimulationConfig(motion=args.motion, seconds=args.seconds, speed=args.speed, trials=args.trials,
                               kinect=args.kinect, seed=args.seed, depth=not args.no_depth,
-                              repetitions=args.repetitions, workers=args.workers)
+                              repetitions=args.repetitions, workers=args.workers,
+                              effects_off=EFFECT_NAMES if "all" in args.without_effect else tuple(args.without_effect))
     session = simulate_session(args.out, config, progress=not args.quiet)
     print(f"wrote {session.path} ({len(session.trial_ids())} trials: {', '.join(session.trial_ids())})")
     return 0

@@ -26,11 +26,11 @@ from gtcapture import atomic
 from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform, make_transform
 from gtcapture.layout import Session, extrinsics_to_json, read_extrinsics
-from gtcapture.sim.kinect import CameraClock, DepthCamera, record_stream
+from gtcapture.sim.kinect import CameraClock, DepthCamera, record_in_parallel, record_stream
 from gtcapture.sim.motion import min_jerk
 
 BOARD_THICKNESS_M = 0.02
-# Where the board is held, relative to the cameras' common view (see `_sample_pose`).
+# Where the board is held, relative to the cameras' common view (see `sample_board_pose`).
 BOARD_DISTANCE_M = (1.6, 3.2)  # horizontal distance from the cameras' mean position
 BOARD_HEIGHT_M = (0.9, 1.6)  # height of the board centre above the floor
 BOARD_LATERAL_M = 0.35  # ± sideways offset from the line to the cameras' common view point
@@ -44,6 +44,11 @@ HAND_EXTENTS_M = (0.06, 0.12, 0.05)
 HOLDER_BEHIND_M = 0.35
 HOLDER_RADIUS_M = 0.17
 HOLDER_HEIGHT_M = 1.75
+# Frames of the board on the move, this far from every held pose, are rendered without the
+# costly geometry effects (multipath, interference): calibration cannot use them anyway.
+FAST_MIN_TRANSLATION_M = 0.01
+FAST_MIN_ROTATION_DEG = 0.5
+FAST_SKIPS = ("multipath", "interference")
 
 
 def board_mesh(board_size_m=(1.2, 0.9)) -> trimesh.Trimesh:
@@ -91,7 +96,7 @@ def _visible(cameras: dict[str, DepthCamera], T_world_board: np.ndarray, board_s
     return True
 
 
-def _sample_pose(k: int, cameras: dict[str, DepthCamera], rng: np.random.Generator, board_size_m,
+def sample_board_pose(k: int, cameras: dict[str, DepthCamera], rng: np.random.Generator, board_size_m,
                  max_tries: int = 2000) -> np.ndarray:
     """T_world_board of pose k: facing the cameras' mean position, yaw and pitch signs cycling
     through the four combinations with k, depth cycling through near / middle / far."""
@@ -156,6 +161,16 @@ class BoardTrajectory:
         start = k * (self.hold_s + self.transition_s)
         return start, start + self.hold_s
 
+    def far_from_holds(self, t_s: float, *, min_translation_m: float = FAST_MIN_TRANSLATION_M,
+                       min_rotation_deg: float = FAST_MIN_ROTATION_DEG) -> bool:
+        """Is the board at t_s both farther than min_translation_m and turned more than
+        min_rotation_deg from every held pose?  Such a frame cannot join a static run of the
+        calibration (its gates are 3 mm and 0.15°, calibration.poses.StaticGates)."""
+        T = self.pose_at(t_s)
+        moved = np.linalg.norm(self.T[:, :3, 3] - T[:3, 3], axis=1)
+        turned = (self.rotations.inv() * Rotation.from_matrix(T[:3, :3])).magnitude()
+        return bool(np.all((moved > min_translation_m) & (turned > np.deg2rad(min_rotation_deg))))
+
     def pose_at(self, t_s: float) -> np.ndarray:
         """T_world_board (4, 4) at true time t_s."""
         period = self.hold_s + self.transition_s
@@ -190,10 +205,27 @@ def _write_extrinsics(session: Session, cameras: dict[str, DepthCamera]) -> None
     atomic.write_json(path, {"cameras": extrinsics_to_json(T)}, overwrite=False)
 
 
+def _record_board_camera(stream, camera: DepthCamera, clock: CameraClock, traj: BoardTrajectory, board_size_m,
+                         holder: bool, rng: np.random.Generator, host_offset_s: float, progress=None) -> dict:
+    """One camera's board recording (in a worker process or inline); returns its clock truth.
+    Frames far from every held pose are rendered by the same device without FAST_SKIPS."""
+    board = board_mesh(board_size_m)
+
+    def scene_at(t_s: float) -> list[trimesh.Trimesh]:
+        T_wb = traj.pose_at(t_s)
+        meshes = [board.copy().apply_transform(T_wb)]
+        return meshes + (holder_meshes(T_wb, board_size_m) if holder else [])
+
+    fast = camera.with_effects(camera.effects.without(*FAST_SKIPS))
+    return record_stream(stream, camera, clock, scene_at, traj.duration_s, rng, host_offset_s, progress,
+                         fast_camera=fast, use_fast=traj.far_from_holds)
+
+
 def simulate_board_recording(session: Session, cameras: dict[str, DepthCamera], rng: np.random.Generator,
                              n_poses: int = 24, board_size_m=(1.2, 0.9), *, hold_s: float = 1.0,
                              transition_s: float = 1.0, clocks: dict[str, CameraClock] | None = None,
-                             host_offset_s: float = 0.0, holder: bool = True, progress=None) -> dict:
+                             host_offset_s: float = 0.0, holder: bool = True, progress=None,
+                             workers: int = 1) -> dict:
     """Record the whiteboard sequence with every camera into session.board(cam).
 
     cameras : {cam: DepthCamera} placed in the world (their T_world_cam is the truth).
@@ -201,7 +233,11 @@ def simulate_board_recording(session: Session, cameras: dict[str, DepthCamera], 
     hold_s, transition_s : seconds held still at each pose, seconds moving between poses.
     clocks : {cam: CameraClock}; default `CameraClock.random(rng)` per camera.
     host_offset_s : base-station clock minus true time (s).
-    progress : called with 1 after every rendered frame.
+    progress : called with the number of frames rendered since the last call.
+    workers : processes recording the cameras (one camera each); 1 = in this process.  Each
+        camera draws its noise from its own child of rng, so the result does not depend on it.
+    Frames of the board on the move (`BoardTrajectory.far_from_holds`) skip the costly
+    geometry effects (FAST_SKIPS), which calibration cannot notice: it rejects those frames.
     Writes the streams, truth/board_poses.json and truth/extrinsics.json; returns the
     board_poses.json content.
     """
@@ -211,19 +247,14 @@ def simulate_board_recording(session: Session, cameras: dict[str, DepthCamera], 
     if not (hold_s > 0 and transition_s > 0):
         raise InputError(f"hold_s and transition_s must be positive, got {hold_s}, {transition_s}")
     board_size_m = (float(board_size_m[0]), float(board_size_m[1]))
-    T = np.stack([_sample_pose(k, cameras, rng, board_size_m) for k in range(n_poses)])
+    T = np.stack([sample_board_pose(k, cameras, rng, board_size_m) for k in range(n_poses)])
     traj = BoardTrajectory(T, hold_s, transition_s)
-    board = board_mesh(board_size_m)
-
-    def scene_at(t_s: float) -> list[trimesh.Trimesh]:
-        T_wb = traj.pose_at(t_s)
-        meshes = [board.copy().apply_transform(T_wb)]
-        return meshes + (holder_meshes(T_wb, board_size_m) if holder else [])
-
     clocks = clocks or {cam: CameraClock.random(rng) for cam in cameras}
-    clock_truth = {cam: record_stream(session.board(cam), dc, clocks[cam], scene_at, traj.duration_s, rng,
-                                      host_offset_s, progress)
-                   for cam, dc in cameras.items()}
+    rngs = dict(zip(cameras, rng.spawn(len(cameras))))
+    jobs = {cam: (_record_board_camera, (session.board(cam), dc, clocks[cam], traj, board_size_m, holder, rngs[cam],
+                                         host_offset_s))
+            for cam, dc in cameras.items()}
+    clock_truth = record_in_parallel(jobs, {cam: session.board(cam) for cam in cameras}, workers, progress)
     corners = board_corners_board(board_size_m)
     poses = []
     for k in range(n_poses):

@@ -229,3 +229,52 @@ def measure_plane_noise(points_cam: np.ndarray, *, ransac_threshold_m: float = 0
     theta = np.arccos(np.minimum(np.abs(rays[keep] @ plane.normal) / np.linalg.norm(rays[keep], axis=1), 1.0))
     return PlaneNoise(float(np.std(residual[keep])), plane, p[:, 2], theta, len(points_cam),
                       float(keep.mean()))
+
+
+def temporal_sigma_by_radius(depth_m: np.ndarray, model_sigma_m: np.ndarray, rho: np.ndarray,
+                             bins: tuple[tuple[float, float], ...]) -> list[float]:
+    """Frame-to-frame σ over the model's σ, per bin of image radius: the median over the bin's
+    pixels of std(depth over frames) / model_sigma_m, pixels valid in every frame only.
+
+    depth_m : (F, H, W) frames of a static scene, metres, 0 = no reading (F ≥ 3).
+    model_sigma_m : (H, W) the noise model's σ_z at each pixel's depth and angle (m).
+    rho : (H, W) normalised image radius (gtcapture.sim.sensor_effects.normalised_radius).
+    bins : ((ρ_from, ρ_to), ...).  Returns one ratio per bin (NaN for an empty bin).
+    """
+    depth_m = np.asarray(depth_m, dtype=np.float64)
+    if depth_m.ndim != 3 or len(depth_m) < 3:
+        raise InputError(f"need (F ≥ 3, H, W) frames, got {depth_m.shape}")
+    valid = np.all(depth_m > 0, axis=0) & (model_sigma_m > 0)
+    ratio = np.where(valid, depth_m.std(axis=0, ddof=1) / np.where(valid, model_sigma_m, 1.0), np.nan)
+    out = []
+    for lo, hi in bins:
+        sel = valid & (rho >= lo) & (rho < hi)
+        out.append(float(np.median(ratio[sel])) if sel.any() else float("nan"))
+    return out
+
+
+def flying_pixel_rate(depth_m: np.ndarray, fx: float, *, jump_m: float = 0.1, off_m: float = 0.03) -> dict:
+    """Flying (mixed) pixels per metre of depth edge in one frame.
+
+    depth_m : (H, W) metres, 0 = no reading; fx : focal length (px).
+    An edge site is a step along a row or a column: pixels p0 and p3 three apart differ by more
+    than jump_m while each side is locally flat (|p0 − p−1| and |p3 − p4| below off_m; a floor
+    seen at a grazing angle ramps and is no step).  The two pixels between are flying when
+    their depth lies more than off_m inside both ends, missing when they read nothing.
+    Edge length: one pixel footprint z_near / fx per site (a step is found by one window).
+    Returns {"edge_m", "flying", "per_edge_m", "missing_per_edge_m"}.
+    """
+    z = np.asarray(depth_m, dtype=np.float64)
+    edge_m = flying = missing = 0.0
+    for img in (z, z.T):
+        before, p0, m1, m2, p3, after = (img[:, k:img.shape[1] - 5 + k] for k in range(6))
+        valid = (before > 0) & (p0 > 0) & (p3 > 0) & (after > 0)
+        with np.errstate(invalid="ignore"):
+            site = valid & (np.abs(p0 - p3) > jump_m) & (np.abs(p0 - before) < off_m) & (np.abs(p3 - after) < off_m)
+        near, far = np.minimum(p0, p3), np.maximum(p0, p3)
+        edge_m += float((near[site] / fx).sum())
+        for mid in (m1, m2):
+            flying += float((site & (mid > near + off_m) & (mid < far - off_m)).sum())
+            missing += float((site & (mid == 0)).sum())
+    return {"edge_m": edge_m, "flying": flying, "per_edge_m": flying / edge_m if edge_m else float("nan"),
+            "missing_per_edge_m": missing / edge_m if edge_m else float("nan")}

@@ -17,6 +17,9 @@
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
@@ -295,6 +298,19 @@ class DepthCamera:
         self._corner_disparity = (corner_disparity_offset(rho, self.effects).astype(np.float32)
                                   if self.effects.corner_distortion and self.noise.disparity_quantised else None)
 
+    def __getstate__(self) -> dict:
+        """Picklable (to render in a worker process): the ray-casting caches stay behind."""
+        state = dict(self.__dict__)
+        state["_static_cache"], state["_last"] = None, None
+        return state
+
+    def with_effects(self, effects: SensorEffects) -> "DepthCamera":
+        """The same device with other effects (sharing the cached cast of the static world)."""
+        twin = DepthCamera(self.intrinsics, self.T_world_cam, self.model, static_world=self.static_world,
+                           effects=effects, device=self.device, other_cameras=self.other_cameras)
+        twin._static_cache = self._static_cache
+        return twin
+
     # -- geometry ----------------------------------------------------------------------------
     @property
     def shape(self) -> tuple[int, int]:
@@ -516,6 +532,41 @@ class DepthCamera:
         return lit.reshape(-1) & np.isfinite(z)
 
 
+def studio_cameras(T_world_cam: dict[str, np.ndarray], model: str = "v2", *, rng: np.random.Generator | None = None,
+                   effects: SensorEffects | None = None) -> dict[str, DepthCamera]:
+    """The Kinects of one studio: {cam: DepthCamera} at T_world_cam (4, 4) each, every one lit
+    by the others' illuminators (interference) and, with an rng, each its own device
+    (`DeviceErrors.random`: residual lens distortion, depth bias); without one, ideal devices.
+    effects : default `default_effects(model)`."""
+    intr = kinect_intrinsics(model)
+    effects = default_effects(model, intr) if effects is None else effects
+    return {cam: DepthCamera(intr, T, model, effects=effects,
+                             device=None if rng is None else DeviceErrors.random(effects, intr, rng),
+                             other_cameras=[T_o for other, T_o in T_world_cam.items() if other != cam])
+            for cam, T in T_world_cam.items()}
+
+
+def record_in_parallel(jobs: dict[str, tuple[Callable[..., dict], tuple]], streams: dict[str, DepthStream],
+                       workers: int, progress: Callable[[int], object] | None = None) -> dict[str, dict]:
+    """Run `fn(*args)` of every job {cam: (fn, args)} — each writes one camera's stream and
+    returns its clock truth (`record_stream`) — inline (workers ≤ 1, fn gets progress=) or in
+    up to `workers` spawned processes (fn and args picklable; progress counts the PNGs of
+    `streams` on disk).  Returns {cam: what fn returned}."""
+    if workers <= 1:
+        return {cam: fn(*args, progress=progress) for cam, (fn, args) in jobs.items()}
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)),
+                             mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {cam: pool.submit(fn, *args) for cam, (fn, args) in jobs.items()}
+        done = 0
+        while not all(f.done() for f in futures.values()):
+            time.sleep(0.5)
+            n = sum(len(list(st.depth_dir.glob("*.png"))) for st in streams.values() if st.depth_dir.is_dir())
+            if progress is not None:
+                progress(n - done)
+            done = n
+        return {cam: f.result() for cam, f in futures.items()}
+
+
 def _vertex_key(meshes: list[trimesh.Trimesh]) -> bytes:
     """The bytes of every vertex of the meshes: equal keys, equal geometry."""
     return b"".join(np.ascontiguousarray(m.vertices, dtype=np.float64).tobytes() for m in meshes)
@@ -535,7 +586,8 @@ def _dilate(mask: np.ndarray) -> np.ndarray:
 def record_stream(stream: DepthStream, camera: DepthCamera, clock: CameraClock,
                   scene_at: Callable[[float], list[trimesh.Trimesh]], duration_s: float,
                   rng: np.random.Generator, host_offset_s: float = 0.0,
-                  progress: Callable[[int], object] | None = None) -> dict:
+                  progress: Callable[[int], object] | None = None, *,
+                  fast_camera: DepthCamera | None = None, use_fast: Callable[[float], bool] | None = None) -> dict:
     """Render `scene_at(t_true_s)` at every frame of `clock` and write them to `stream`.
 
     scene_at : true time (s) → the moving meshes at that instant (world frame), e.g. the body.
@@ -544,15 +596,19 @@ def record_stream(stream: DepthStream, camera: DepthCamera, clock: CameraClock,
     progress : called with 1 after every frame (e.g. a tqdm bar's `update`).
     With the camera's motion artefacts on, each frame also gets the scene
     `effects.capture_span_s` earlier (`DepthCamera.render`'s meshes_before).
+    fast_camera, use_fast : frames at the true times where use_fast(t) is True are rendered by
+    fast_camera instead (the same device with cheaper effects: a board on the move, which
+    calibration cannot use).
     Writes depth/NNNNNN.png (frame = device frame counter, gaps where frames were dropped) and
     frames.csv; returns the clock truth: {"clock": CameraClock fields, "host_offset_s",
     "n_frames", "n_dropped", "frame": [...], "t_true_s": [...]}.
     """
     sched = clock.schedule(duration_s, rng, host_offset_s=host_offset_s)
     for frame, t_true, t_dev, t_host in zip(sched.frame, sched.t_true_s, sched.t_device_s, sched.t_host_s):
-        before = (scene_at(max(float(t_true) - camera.effects.capture_span_s, 0.0))
-                  if camera.effects.motion_artefacts else None)
-        stream.write_frame(int(frame), camera.render(scene_at(float(t_true)), rng, meshes_before=before),
+        cam = fast_camera if fast_camera is not None and use_fast(float(t_true)) else camera
+        before = (scene_at(max(float(t_true) - cam.effects.capture_span_s, 0.0))
+                  if cam.effects.motion_artefacts else None)
+        stream.write_frame(int(frame), cam.render(scene_at(float(t_true)), rng, meshes_before=before),
                            float(t_dev), float(t_host))
         if progress is not None:
             progress(1)
@@ -585,10 +641,17 @@ def _crop(depth: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
 
 def _rendered_plane_noise(intrinsics: CameraIntrinsics, model: str, plane_cam: Plane, centre_cam: np.ndarray,
                           rect: tuple[int, int, int, int], rng: np.random.Generator,
-                          effects: SensorEffects | None) -> PlaneNoise:
+                          effects: SensorEffects | None) -> tuple[PlaneNoise, float]:
+    """The plane rendered by a virtual Kinect and measured over rect; and the patch's share of
+    pixels with no reading."""
     camera = DepthCamera(intrinsics, np.eye(4), model, static_world=[], effects=effects)
     depth_m = camera.render_m([plane_mesh(plane_cam, centre_cam)], rng)
-    return measure_plane_noise(depth_to_points(_crop(depth_m, rect), intrinsics)[0])
+    return measure_plane_noise(depth_to_points(_crop(depth_m, rect), intrinsics)[0]), _dropout(depth_m, rect)
+
+
+def _dropout(depth: np.ndarray, rect: tuple[int, int, int, int]) -> float:
+    v0, v1, u0, u1 = rect
+    return float(np.mean(depth[v0:v1, u0:u1] == 0))
 
 
 def _model_sigma_m(model: str, plane: PlaneNoise) -> float:
@@ -610,8 +673,8 @@ def simulated_plane_noise(model: str, z_m: float, tilt_rad: float, rng: np.rando
     n = np.array([0.0, np.sin(tilt_rad), -np.cos(tilt_rad)])
     v, u = intr.height // 2, intr.width // 2
     rect = (v - half_crop_px[0], v + half_crop_px[0], u - half_crop_px[1], u + half_crop_px[1])
-    pn = _rendered_plane_noise(intr, model, oriented(n, -z_m * np.cos(tilt_rad)), np.array([0.0, 0.0, z_m]), rect, rng,
-                               effects)
+    pn, _ = _rendered_plane_noise(intr, model, oriented(n, -z_m * np.cos(tilt_rad)), np.array([0.0, 0.0, z_m]), rect,
+                                  rng, effects)
     return {"sim_sigma_m": pn.sigma_m, "model_sigma_m": _model_sigma_m(model, pn), "inlier_fraction": pn.inlier_fraction}
 
 
@@ -625,14 +688,16 @@ def plane_realism(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, rect: tupl
     Kinect `model` with the same intrinsics (and `effects`, default the model's own) and
     measured over the same pixels.
     Returns {"real_sigma_m", "sim_sigma_m", "model_sigma_m" (RMS of the model's σ_z over the
-    inliers' depths and angles), "z_median_m", "theta_median_deg", "n_points",
-    "inlier_fraction"}.
+    inliers' depths and angles), "real_dropout", "sim_dropout" (share of the rect's pixels with
+    no reading), "z_median_m", "theta_median_deg", "n_points", "inlier_fraction"}.
     """
     v0, v1, u0, u1 = rect
     real = measure_plane_noise(depth_to_points(_crop(depth_mm, rect), intrinsics)[0])
     pixel = np.array([(u0 + u1) / 2.0, (v0 + v1) / 2.0])
     centre = np.array([(pixel[0] - intrinsics.cx) / intrinsics.fx, (pixel[1] - intrinsics.cy) / intrinsics.fy, 1.0])
-    sim = _rendered_plane_noise(intrinsics, model, real.plane_cam, centre * np.median(real.z_m), rect, rng, effects)
+    sim, sim_dropout = _rendered_plane_noise(intrinsics, model, real.plane_cam, centre * np.median(real.z_m), rect, rng,
+                                             effects)
     return {"real_sigma_m": real.sigma_m, "sim_sigma_m": sim.sigma_m, "model_sigma_m": _model_sigma_m(model, real),
+            "real_dropout": _dropout(depth_mm, rect), "sim_dropout": sim_dropout,
             "z_median_m": float(np.median(real.z_m)), "theta_median_deg": float(np.rad2deg(np.median(real.theta_rad))),
             "n_points": real.n_points, "inlier_fraction": real.inlier_fraction}

@@ -23,9 +23,7 @@ truth of a trial does not depend on whether depth is rendered.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -60,7 +58,10 @@ class SimulationConfig:
     kinect : "v2" or "v1".  seed : the session's seed.  depth : render the Kinect streams
     (False = skip board, background and trial depth: fast runs for tests and fusion work).
     repetitions : per trial (None = as many as fit in `seconds`, else 3).
-    workers : processes rendering the trial depth (one camera each); 1 = in this process.
+    workers : processes rendering depth (the board recording and each trial; one camera
+    each); 1 = in this process.
+    effects_off : Kinect effects to switch off (gtcapture.sim.sensor_effects.EFFECT_NAMES);
+    () = every effect of the sensor on.
     """
 
     motion: str = "upper-arms"
@@ -74,6 +75,7 @@ class SimulationConfig:
     board_poses: int = 24
     background_frames: int = 10
     workers: int = 2
+    effects_off: tuple[str, ...] = ()
     displacement: DisplacementModel = field(default_factory=DisplacementModel)
 
     def validate(self) -> None:
@@ -87,6 +89,11 @@ class SimulationConfig:
             raise InputError(f"workers must be ≥ 1, got {self.workers}")
         if self.kinect not in ("v1", "v2"):
             raise InputError(f"kinect must be v1 or v2, got {self.kinect!r}")
+        from gtcapture.sim.sensor_effects import EFFECT_NAMES
+
+        unknown = [n for n in self.effects_off if n not in EFFECT_NAMES]
+        if unknown:
+            raise InputError(f"unknown Kinect effects {unknown}; expected some of {list(EFFECT_NAMES)}")
 
 
 @dataclass(frozen=True)
@@ -150,38 +157,27 @@ def write_truth(trial_truth_dir: Path, motion: Motion, truth: GarmentTruth) -> N
                      segment_names=np.array(SEGMENTS))
 
 
-def _render_camera(stream, intrinsics, T_world_cam, model, clock, motion: Motion, surface: BodySurface,
-                   rng: np.random.Generator, host_offset_s: float, progress=None) -> dict:
-    """Render one camera's depth stream of a trial (runs in a worker process or inline)."""
-    from gtcapture.sim.kinect import DepthCamera, record_stream
+def _render_camera(stream, camera, clock, motion: Motion, surface: BodySurface, rng: np.random.Generator,
+                   host_offset_s: float, progress=None) -> dict:
+    """Render one camera's (DepthCamera) depth stream of a trial (in a worker process or inline)."""
+    from gtcapture.sim.kinect import record_stream
 
     def scene_at(t_s: float):
         root, R_local = motion.pose(np.array([t_s]))
         p, R = body_pose_world(motion.dims, root, R_local)
         return [surface.posed(p[0], R[0])]
 
-    return record_stream(stream, DepthCamera(intrinsics, T_world_cam, model), clock, scene_at, motion.duration_s,
-                         rng, host_offset_s, progress=progress)
+    return record_stream(stream, camera, clock, scene_at, motion.duration_s, rng, host_offset_s, progress=progress)
 
 
-def _render_trial(trial, cameras: dict, model: str, clocks: dict, motion: Motion, surface: BodySurface,
-                  rngs: dict, host_offset_s: float, workers: int, bar) -> dict:
-    """Both cameras of a trial, in parallel processes when workers > 1 (progress: PNGs on disk)."""
-    args = {cam: (trial.kinect(cam), dc.intrinsics, dc.T_world_cam, model, clocks[cam], motion, surface, rngs[cam],
-                  host_offset_s) for cam, dc in cameras.items()}
-    if workers <= 1:
-        return {cam: _render_camera(*a, progress=bar.update) for cam, a in args.items()}
-    with ProcessPoolExecutor(max_workers=min(workers, len(cameras)),
-                             mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {cam: pool.submit(_render_camera, *a) for cam, a in args.items()}
-        done = 0
-        while not all(f.done() for f in futures.values()):
-            time.sleep(0.5)
-            n = sum(len(list(trial.kinect(cam).depth_dir.glob("*.png"))) for cam in cameras
-                    if trial.kinect(cam).depth_dir.is_dir())
-            bar.update(n - done)
-            done = n
-        return {cam: f.result() for cam, f in futures.items()}
+def _render_trial(trial, cameras: dict, clocks: dict, motion: Motion, surface: BodySurface, rngs: dict,
+                  host_offset_s: float, workers: int, bar) -> dict:
+    """Both cameras of a trial, in parallel processes when workers > 1."""
+    from gtcapture.sim.kinect import record_in_parallel
+
+    jobs = {cam: (_render_camera, (trial.kinect(cam), dc, clocks[cam], motion, surface, rngs[cam], host_offset_s))
+            for cam, dc in cameras.items()}
+    return record_in_parallel(jobs, {cam: trial.kinect(cam) for cam in cameras}, workers, bar.update)
 
 
 @dataclass
@@ -206,13 +202,17 @@ class _Studio:
 def _build_studio(out: str | Path, config: SimulationConfig, s_subject, s_cameras) -> _Studio:
     """Step 1: draw the subject and the camera placement and clocks; create the session with
     truth/extrinsics.json; build the body surface and the IR ray caster."""
-    from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
+    from gtcapture.sim.kinect import CameraClock, kinect_intrinsics, place_cameras, studio_cameras
+    from gtcapture.sim.sensor_effects import default_effects
 
     subject = Subject.random(np.random.default_rng(s_subject))
     rng_cam = np.random.default_rng(s_cameras)
     intr = kinect_intrinsics(config.kinect)
     T_world_cam = place_cameras(2, rng=rng_cam)
-    cameras = {cam: DepthCamera(intr, T, config.kinect) for cam, T in T_world_cam.items()}
+    # Each device's own errors from a child seed: the placement and clocks stay as they were.
+    effects = default_effects(config.kinect, intr).without(*config.effects_off)
+    cameras = studio_cameras(T_world_cam, config.kinect, rng=np.random.default_rng(s_cameras.spawn(1)[0]),
+                             effects=effects)
     clocks = {cam: CameraClock.random(rng_cam) for cam in cameras}
     host_offset0_s = float(rng_cam.uniform(1.0e4, 1.0e5))
     garment = load_garment()
@@ -240,7 +240,8 @@ def _record_calibration(studio: _Studio, config: SimulationConfig, rng_board: np
     t0 = time.perf_counter()
     board = simulate_board_recording(studio.session, studio.cameras, rng_board, n_poses=config.board_poses,
                                      clocks=studio.clocks_at(timeline_s),
-                                     host_offset_s=studio.host_offset0_s + timeline_s, progress=bar.update)
+                                     host_offset_s=studio.host_offset0_s + timeline_s, progress=bar.update,
+                                     workers=config.workers)
     recordings["board"] = {"t_start_s": timeline_s, "duration_s": board["duration_s"],
                            "wall_time_s": time.perf_counter() - t0}
     timeline_s += board["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
@@ -290,8 +291,8 @@ def _simulate_trial(studio: _Studio, config: SimulationConfig, trial_id: str, re
         bar.total = (bar.total or 0) + int(np.ceil(motion.duration_s * 30.0)) * len(studio.cameras)
         bar.refresh()
         rngs = dict(zip(studio.cameras, (np.random.default_rng(s) for s in s_render.spawn(len(studio.cameras)))))
-        cam_truth = _render_trial(trial, studio.cameras, config.kinect, studio.clocks_at(timeline_s), motion,
-                                  studio.surface, rngs, host_offset_s, config.workers, bar)
+        cam_truth = _render_trial(trial, studio.cameras, studio.clocks_at(timeline_s), motion, studio.surface, rngs,
+                                  host_offset_s, config.workers, bar)
         timing["depth"] = time.perf_counter() - t0 - sum(timing.values())
     _write_json(tdir / "clocks.json", {"host_offset_s": host_offset_s, "t_start_session_s": timeline_s,
                                        "cameras": cam_truth, "cpus": cpu_truth})
@@ -319,6 +320,8 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
     bar.close()
     _write_json(studio.session.truth_dir / "session.json", {
         "host_offset_s": studio.host_offset0_s, "cameras": {cam: c.to_dict() for cam, c in studio.clocks.items()},
+        "devices": {cam: dc.device.to_dict() for cam, dc in studio.cameras.items()},
+        "sensor_effects": list(next(iter(studio.cameras.values())).effects.enabled),
         "recordings": recordings, "subject": studio.subject.to_dict(),
         "config": {k: v for k, v in asdict(config).items() if k != "displacement"},
         "displacement": asdict(config.displacement)})
