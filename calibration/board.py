@@ -30,8 +30,10 @@ class BoardNotFound(InputError):
 class BoardGates:
     """Thresholds of the detector (metres unless named otherwise).
 
-    ransac_threshold_m : inlier band of the RANSAC plane.
-    max_rms_m : largest RMS residual of the refit plane (planarity).
+    ransac_threshold_m : inlier band of the RANSAC plane (at least; NOISE_BAND_SIGMAS × the
+        blob's own depth noise where that is larger, `blob_noise_m`).
+    max_rms_m : largest RMS residual of the refit plane (planarity; at least, likewise
+        NOISE_RMS_SIGMAS × the blob's noise).
     size_tolerance : accepted relative error of each outline side against the board's size.
     min_fill : fraction of the outline rectangle that must be covered by inlier pixels.
     erode_px : pixels eroded off the foreground mask (full-resolution pixels).
@@ -129,22 +131,31 @@ def _fit_blob(blob: np.ndarray, corner: tuple[int, int], z: np.ndarray, rays: np
     """Fit one blob, given as a mask of its bounding box whose top-left pixel is `corner`."""
     rows, cols = np.nonzero(blob)
     points = rays[rows + corner[0], cols + corner[1]] * z[rows + corner[0], cols + corner[1], None].astype(np.float64)
-    plane = ransac_plane(points, gates.ransac_threshold_m, seed=seed)
-    near = np.abs(plane.distance_m(points)) <= gates.ransac_threshold_m
+    # Towards the image corners (and where two Kinect v2 light the board) the depth noise is
+    # several times the centre's: the bands follow the blob's own noise, measured from depth.
+    sigma_m = blob_noise_m(blob, z[corner[0]:corner[0] + blob.shape[0], corner[1]:corner[1] + blob.shape[1]])
+    threshold_m = max(gates.ransac_threshold_m, NOISE_BAND_SIGMAS * sigma_m)
+    plane = ransac_plane(points, threshold_m, seed=seed)
+    near = np.abs(plane.distance_m(points)) <= threshold_m
     if near.sum() < gates.min_pixels:
         raise BoardNotFound("no plane in the largest foreground blob")
     keep = _main_part(rows, cols, near, blob.shape, erode)
+    if keep.sum() < gates.min_pixels:
+        raise BoardNotFound("no plane in the largest foreground blob (its planar part falls apart)")
     rows, cols, points = rows[keep], cols[keep], points[keep]
     plane, resid = robust_plane(points, plane)
     # Second pass with a band from the refit's own noise: a curved surface touching the board
     # (the holder's body behind its lower edge) leaves only a thin, detached strip.
-    band = np.clip(3.0 * 1.4826 * np.median(np.abs(resid)), 0.004, gates.ransac_threshold_m)
+    band = np.clip(3.0 * 1.4826 * np.median(np.abs(resid)), 0.004, threshold_m)
     keep = _main_part(rows, cols, np.abs(resid) <= band, blob.shape, erode)
+    if keep.sum() < gates.min_pixels:
+        raise BoardNotFound("not planar: no connected part of the blob within the refit's band")
     rows, cols, points = rows[keep], cols[keep], points[keep]
     plane, resid = robust_plane(points, plane)
     rms = float(np.sqrt(np.mean(resid ** 2)))
-    if rms > gates.max_rms_m:
-        raise BoardNotFound(f"not planar: RMS residual {rms * 1000:.1f} mm > {gates.max_rms_m * 1000:.0f} mm")
+    max_rms_m = max(gates.max_rms_m, NOISE_RMS_SIGMAS * sigma_m)
+    if rms > max_rms_m:
+        raise BoardNotFound(f"not planar: RMS residual {rms * 1000:.1f} mm > {max_rms_m * 1000:.0f} mm")
     h, w = z.shape
     rows, cols = rows + corner[0], cols + corner[1]
     if rows.min() == 0 or cols.min() == 0 or rows.max() == h - 1 or cols.max() == w - 1:
@@ -187,12 +198,33 @@ def _fit_blob(blob: np.ndarray, corner: tuple[int, int], z: np.ndarray, rays: np
                           subset.astype(np.float32))
 
 
+# Noise-scaled gates: the RANSAC band is at least this many σ of the blob's depth noise, the
+# planarity gate at least this many (a plane with Gaussian noise has RMS = σ).
+NOISE_BAND_SIGMAS = 3.5
+NOISE_RMS_SIGMAS = 1.5
+
+
+def blob_noise_m(blob: np.ndarray, z: np.ndarray) -> float:
+    """Robust σ (m) of the depth noise inside a blob (mask (h, w), depth (h, w) m): from the
+    second difference along rows, z[i−1] − 2 z[i] + z[i+1], which a plane (tilted or not)
+    cancels and which white noise of σ spreads by √6·σ; MAD-scaled, so edges and flying
+    pixels do not count.  0 for a blob too thin to tell."""
+    inside = blob[:, 2:] & blob[:, 1:-1] & blob[:, :-2]
+    if inside.sum() < 20:
+        return 0.0
+    d2 = (z[:, 2:] - 2.0 * z[:, 1:-1] + z[:, :-2])[inside].astype(np.float64)
+    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
+
+
 def _main_part(rows: np.ndarray, cols: np.ndarray, selected: np.ndarray, shape: tuple[int, int],
                open_px: int) -> np.ndarray:
     """Mask (N,) of the selected pixels in the largest 4-connected part of their image after a
-    morphological opening of `open_px` (thin bridges to coplanar clutter are cut)."""
+    morphological opening of `open_px` (thin bridges to coplanar clutter are cut).  Single
+    missing pixels are closed first: scattered dropouts (two Kinect v2 lighting the board)
+    would otherwise grow into holes the size of the opening."""
     img = np.zeros(shape, np.uint8)
     img[rows[selected], cols[selected]] = 1
+    img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     k = 2 * open_px + 1
     img = cv2.morphologyEx(img, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     n, lab, st, _ = cv2.connectedComponentsWithStats(img, connectivity=4)
@@ -210,8 +242,11 @@ def _footprint_m(point_cam: np.ndarray, direction: np.ndarray, intrinsics: Camer
 
 def _depth_edges(z: np.ndarray, valid: np.ndarray, jump_m: float) -> np.ndarray:
     """(H, W) bool: pixels at a depth step, where the second difference of depth along a row
-    or a column exceeds jump_m (a tilted plane has a steady slope, so only steps count), and
-    both of their neighbours along it."""
+    or a column exceeds jump_m (a tilted plane has a steady slope, so only steps count) or
+    EDGE_NOISE_SIGMAS times the local noise, whichever is larger, and both of their neighbours
+    along it.  The local noise (`local_noise_m`) keeps the noisy image corners of a Kinect v2
+    from reading as edges everywhere."""
+    threshold = np.maximum(jump_m, EDGE_NOISE_SIGMAS * local_noise_m(z, valid))
     edges = np.zeros(z.shape, bool)
     for axis in (0, 1):
         lo, mid, hi = (slice(None, -2), slice(1, -1), slice(2, None))
@@ -220,11 +255,31 @@ def _depth_edges(z: np.ndarray, valid: np.ndarray, jump_m: float) -> np.ndarray:
         for sl in (lo, mid, hi):
             idx[axis] = sl
             parts.append(tuple(idx))
-        step = (np.abs(z[parts[0]] - 2.0 * z[parts[1]] + z[parts[2]]) > jump_m)
+        step = (np.abs(z[parts[0]] - 2.0 * z[parts[1]] + z[parts[2]]) > threshold[parts[1]])
         step &= valid[parts[0]] & valid[parts[1]] & valid[parts[2]]
         for part in parts:
             edges[part] |= step
     return edges
+
+
+# A second difference is an edge beyond this many σ of the local noise (σ of a second
+# difference of white noise is √6 σ: 4 × √6 ≈ 10 σ of depth).
+EDGE_NOISE_SIGMAS = 4.0 * np.sqrt(6.0)
+LOCAL_NOISE_WINDOW_PX = 15
+
+
+def local_noise_m(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(H, W) float32 local σ (m) of the depth noise from the median, over a window of
+    LOCAL_NOISE_WINDOW_PX × LOCAL_NOISE_WINDOW_PX pixels, of |second difference along rows|
+    (steps are rare, so they do not move a median; missing readings count as 0, the safe side)."""
+    d2 = np.zeros(z.shape, np.float32)
+    ok = valid[:, 2:] & valid[:, 1:-1] & valid[:, :-2]
+    d2[:, 1:-1] = np.where(ok, np.abs(z[:, 2:] - 2.0 * z[:, 1:-1] + z[:, :-2]), 0.0)
+    # cv2's median filter works on 8-bit images for large windows: quantise to 0.5 mm steps.
+    q = np.clip(d2 / 0.0005, 0, 255).astype(np.uint8)
+    med = cv2.medianBlur(q, LOCAL_NOISE_WINDOW_PX).astype(np.float32) * 0.0005
+    # The median of |N(0, √6 σ)| is 0.674 √6 σ.
+    return med / (0.674 * np.sqrt(6.0))
 
 
 def _fill(center: np.ndarray, long_axis: np.ndarray, short_axis: np.ndarray, sides_m: np.ndarray,

@@ -36,18 +36,22 @@ class StreamDetections:
 
 @dataclass(frozen=True)
 class StaticGates:
-    """A run is static while every frame stays within these of the run's first frame:
+    """A run is static while every frame stays within these of the run's median so far:
     normal angle (deg), plane offset (m), inlier centroid (m).  The plane is the sharp test
-    (its frame-to-frame noise is ≈ 0.03° and ≈ 0.5 mm); the centroid, which moves by
+    (its frame-to-frame noise is ≈ 0.03° and ≈ 0.5 mm, up to 0.1° and 1–2 mm where two Kinect v2
+    light the board); the centroid, which moves by
     centimetres as the eroded outline and the hands change, only catches a board slid in its
     own plane.  A gap in detections longer than
-    max_gap_s ends a run; runs shorter than min_frames are dropped."""
+    max_gap_s ends a run, and so do more than max_outliers deviating frames in a row (two
+    Kinect v2 lighting the board add frame-to-frame noise, gtcapture.sim.sensor_effects); runs
+    shorter than min_frames are dropped."""
 
     max_angle_deg: float = 0.15
     max_offset_m: float = 0.003
     max_center_m: float = 0.05
     max_gap_s: float = 0.12
     min_frames: int = 5
+    max_outliers: int = 1
 
 
 @dataclass(frozen=True)
@@ -70,9 +74,25 @@ class BoardPose:
     frames_b: np.ndarray
 
 
-def _deviation(det: BoardDetection, ref: BoardDetection) -> tuple[float, float, float]:
-    angle = np.degrees(np.arccos(np.clip(det.plane.normal @ ref.plane.normal, -1.0, 1.0)))
-    return angle, abs(det.plane.offset_m - ref.plane.offset_m), float(np.linalg.norm(det.centroid_cam - ref.centroid_cam))
+@dataclass(frozen=True)
+class _Reference:
+    """The robust reference of a run: normal (3,) unit, offset m, centroid (3,) m."""
+
+    normal: np.ndarray
+    offset_m: float
+    centroid_cam: np.ndarray
+
+    @classmethod
+    def of(cls, dets: list[BoardDetection]) -> "_Reference":
+        """Median offset and centroid and the normalised median normal of the detections."""
+        normal = np.median(np.stack([d.plane.normal for d in dets]), axis=0)
+        return cls(normal / np.linalg.norm(normal), float(np.median([d.plane.offset_m for d in dets])),
+                   np.median(np.stack([d.centroid_cam for d in dets]), axis=0))
+
+
+def _deviation(det: BoardDetection, ref: _Reference) -> tuple[float, float, float]:
+    angle = np.degrees(np.arccos(np.clip(det.plane.normal @ ref.normal, -1.0, 1.0)))
+    return angle, abs(det.plane.offset_m - ref.offset_m), float(np.linalg.norm(det.centroid_cam - ref.centroid_cam))
 
 
 def _within(dev: tuple[float, float, float], gates: StaticGates, scale: float = 1.0) -> bool:
@@ -82,25 +102,34 @@ def _within(dev: tuple[float, float, float], gates: StaticGates, scale: float = 
 def static_runs(stream: StreamDetections, gates: StaticGates = StaticGates()) -> list[np.ndarray]:
     """Index arrays (into stream.detections) of the static runs, in time order.
 
-    Greedy: a run grows while frames agree with its first frame; then frames at either end
-    that deviate from the run's middle frame by more than half the gates are trimmed (the
-    board slowing down or starting to move).
+    Greedy: a run grows while frames agree with the run's median plane and centroid so far (a
+    single noisy frame, the first included, cannot end or skew it); one frame that deviates is
+    skipped, a second in a row ends the run.  Then frames at either end that deviate from the
+    whole run's median by more than half the gates are trimmed (the board slowing down or
+    starting to move).
     """
     dets, t = stream.detections, stream.t_host_s
     runs, i, n = [], 0, len(dets)
     while i < n:
-        j = i + 1
-        while j < n and t[j] - t[j - 1] <= gates.max_gap_s and _within(_deviation(dets[j], dets[i]), gates):
+        members, j, missed = [i], i + 1, 0
+        while j < n and t[j] - t[members[-1]] <= gates.max_gap_s:
+            if _within(_deviation(dets[j], _Reference.of([dets[k] for k in members])), gates):
+                members.append(j)
+                missed = 0
+            else:
+                missed += 1
+                if missed > gates.max_outliers:
+                    break
             j += 1
-        idx = np.arange(i, j)
-        mid = dets[idx[len(idx) // 2]]
-        keep = np.array([_within(_deviation(dets[k], mid), gates, 0.5) for k in idx])
+        idx = np.array(members)
+        ref = _Reference.of([dets[k] for k in idx])
+        keep = np.array([_within(_deviation(dets[k], ref), gates, 0.5) for k in idx])
         if keep.any():
             first, last = np.argmax(keep), len(keep) - 1 - np.argmax(keep[::-1])
             idx = idx[first:last + 1]
             if len(idx) >= gates.min_frames:
                 runs.append(idx)
-        i = j
+        i = members[-1] + 1
     return runs
 
 

@@ -120,3 +120,22 @@ def test_floor_of_a_real_kinect_recording():
     # The other planes in view (box, laptop) are nearer to the camera than the floor.
     with pytest.raises(FloorNotFound):
         detect_floor(bg, intr, down_cam=(0.0, 1.0, 1.0), min_height_m=floor.plane.offset_m + 0.05)
+
+
+def test_local_noise_follows_the_depth_noise_and_ignores_steps():
+    """Kinect v2 depth is several times noisier in the image corners: the detector's edge and
+    inlier bands follow the local noise (calibration.board.local_noise_m, blob_noise_m)."""
+    from calibration.board import blob_noise_m, local_noise_m
+
+    rng = np.random.default_rng(3)
+    h, w = 120, 160
+    plane = 2.0 + 0.004 * np.arange(w)[None, :] + 0.002 * np.arange(h)[:, None]  # tilted
+    sigma = np.where(np.arange(w)[None, :] < w // 2, 0.002, 0.008) * np.ones((h, 1))
+    z = (plane + rng.standard_normal((h, w)) * sigma).astype(np.float32)
+    z[:, 100:] += 0.5  # a step
+    noise = local_noise_m(z, z > 0)
+    assert np.median(noise[:, 10:60]) == pytest.approx(0.002, rel=0.15)
+    assert np.median(noise[:, 110:150]) == pytest.approx(0.008, rel=0.15)
+    blob = np.zeros((h, w), bool)
+    blob[10:110, 90:150] = True  # straddles the step: the MAD ignores it
+    assert blob_noise_m(blob, z) == pytest.approx(0.008, rel=0.15)

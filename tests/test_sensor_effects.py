@@ -47,14 +47,15 @@ def _floor_and_wall(n_u=16, n_floor=12, n_wall=14):
 
 def test_multipath_reads_concave_corners_too_far_and_leaves_a_plane_alone():
     P, N = _floor_and_wall()
-    bias = multipath_bias_m(P, N, SensorEffects(multipath=True), 24, V2.fx)
+    bias = multipath_bias_m(P, N, P, N, SensorEffects(multipath=True), 24, V2.fx)
     floor = P[:, 1] == 1.2
     near_wall, far = floor & (P[:, 2] > 2.6), floor & (P[:, 2] < 1.8)
     assert bias[near_wall].mean() > 0.01 and bias[near_wall].mean() > 3 * abs(bias[far].mean())
     wall = ~floor
-    assert np.abs(multipath_bias_m(P[wall], N[wall], SensorEffects(multipath=True), 24, V2.fx)).max() < 1e-9
+    assert np.abs(multipath_bias_m(P[wall], N[wall], P[wall], N[wall], SensorEffects(multipath=True), 24,
+                                   V2.fx)).max() < 1e-9
     half = SensorEffects(multipath=True, multipath_albedo=0.3)
-    assert multipath_bias_m(P, N, half, 24, V2.fx)[near_wall].mean() < bias[near_wall].mean()
+    assert multipath_bias_m(P, N, P, N, half, 24, V2.fx)[near_wall].mean() < bias[near_wall].mean()
 
 
 def _corner_camera(effects, **kw):
@@ -102,7 +103,8 @@ def test_interference_where_the_other_camera_lights_the_wall():
     w = V2.width
     left, right = depth[:, : w // 5], depth[:, -w // 5:]  # x < −0.7 m is outside the other's view; x > 0.7 m inside
     assert np.mean(left == 0) < 0.01 and 0.15 < np.mean(right == 0) < 0.25
-    assert np.std(right[right > 0]) > 2 * np.std(left[left > 0])
+    # Both illuminators light the right part about equally: σ × √(1 + r) ≈ √2, stripes on top.
+    assert np.std(right[right > 0]) > 1.3 * np.std(left[left > 0])
     alone = DepthCamera(V2, np.eye(4), "v2", static_world=wall, effects=effects).render_m([], np.random.default_rng(2))
     assert np.mean(alone == 0) < 0.01
 

@@ -127,7 +127,7 @@ def test_trial_depth_renders_the_same_in_parallel_and_inline(session, tmp_path):
     from gtcapture.body import BodyDimensions
     from gtcapture.camera import CameraIntrinsics
     from gtcapture.sim.body_surface import BodySurface
-    from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics
+    from gtcapture.sim.kinect import CameraClock, kinect_intrinsics, studio_cameras
     from gtcapture.sim.programs import procedural_motion
     from gtcapture.sim.session import _render_trial
 
@@ -136,15 +136,15 @@ def test_trial_depth_renders_the_same_in_parallel_and_inline(session, tmp_path):
     surface = BodySurface.build(dims)
     T = read_extrinsics(session.truth_dir / "extrinsics.json")
     intr: CameraIntrinsics = kinect_intrinsics("v2")
-    cameras = {cam: DepthCamera(intr, T[cam]) for cam in T}
+    # Each its own device, lit by the other: every effect goes through the worker processes.
+    cameras = studio_cameras(T, "v2", rng=np.random.default_rng(9))
     clocks = {cam: CameraClock(rate_hz=2.0) for cam in cameras}  # 8 frames per camera
     out = {}
     for workers in (1, 2):
         s = Session.create(tmp_path / f"w{workers}", {cam: intr for cam in cameras})
         trial = s.create_trial("t")
         rngs = {cam: np.random.default_rng(i) for i, cam in enumerate(cameras)}
-        truth = _render_trial(trial, cameras, "v2", clocks, motion, surface, rngs, 100.0, workers,
-                              tqdm(disable=True))
+        truth = _render_trial(trial, cameras, clocks, motion, surface, rngs, 100.0, workers, tqdm(disable=True))
         assert truth["cam0"]["n_frames"] == 8
         trial.validate()
         out[workers] = [trial.kinect(cam).read_frame(5) for cam in cameras]

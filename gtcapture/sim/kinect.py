@@ -42,6 +42,7 @@ from gtcapture.sim.sensor_effects import (
     default_effects,
     depth_bias_m,
     edge_noise_gain,
+    illumination_ratio,
     interference_effects,
     motion_smear,
     multipath_bias_image,
@@ -246,14 +247,15 @@ class _Scene:
 class _Geometry:
     """The clean cast of one frame's world (all (H·W,) flat): depth t (m along the ray with
     z = 1, inf = miss), incidence theta (rad), world normals (H·W, 3), the scenes cast, and
-    what the effects derive from the geometry alone (multipath bias, lit by another camera)."""
+    what the effects derive from the geometry alone (multipath bias; irradiance from the other
+    cameras' illuminators over this one's)."""
 
     t: np.ndarray
     theta: np.ndarray
     normals_world: np.ndarray
     scenes: list
     multipath_m: np.ndarray | None = None
-    lit: np.ndarray | None = None
+    lit_ratio: np.ndarray | None = None
 
 
 class DepthCamera:
@@ -391,7 +393,8 @@ class DepthCamera:
             geo.multipath_m = multipath_bias_image(z, n_cam, self._dirs_cam.reshape(h, w, 3), self.effects,
                                                    self.intrinsics.fx).reshape(-1)
         if self.effects.interference and self.other_cameras:
-            geo.lit = self._lit_by_others(np.where(np.isfinite(geo.t), geo.t, np.nan), geo.scenes)
+            geo.lit_ratio = self._lit_by_others(np.where(np.isfinite(geo.t), geo.t, np.nan), geo.normals_world,
+                                                geo.scenes)
         self._last = (key, geo)
         return geo
 
@@ -460,8 +463,8 @@ class DepthCamera:
             device_bias = np.nan_to_num(depth_bias_m(z, self.device)).reshape(h, w).astype(np.float32)
             bias = device_bias if bias is None else bias + device_bias
         holes = None
-        if geo.lit is not None:
-            lit_gain, stripes, holes = interference_effects(geo.lit.reshape(h, w), self.effects, rng)
+        if geo.lit_ratio is not None:
+            lit_gain, stripes, holes = interference_effects(geo.lit_ratio.reshape(h, w), self.effects, rng)
             gain = lit_gain if gain is None else gain * lit_gain
             bias = stripes if bias is None else bias + stripes
         return PixelEffects(sigma_gain=gain, bias_m=bias, disparity_offset=self._corner_disparity,
@@ -503,17 +506,18 @@ class DepthCamera:
         shadow[valid] = self._occluded_from(projector_world, p_world, scenes)
         return shadow
 
-    def _lit_by_others(self, z: np.ndarray, scenes: list[_Scene]) -> np.ndarray:
-        """(H·W,) bool: hit points inside another camera's field of view and range that its
-        illuminator (at its optical centre) reaches unoccluded; tested on every
-        _LIT_STRIDE_PX-th pixel and spread to its block (interference is a soft effect)."""
+    def _lit_by_others(self, z: np.ndarray, normals_world: np.ndarray, scenes: list[_Scene]) -> np.ndarray:
+        """(H·W,) float32: at each hit point, the irradiance from the other cameras' illuminators
+        (at their optical centres) that reach it — inside their field of view and range,
+        unoccluded — over this camera's own (`illumination_ratio`); 0 where none does.  Tested
+        on every _LIT_STRIDE_PX-th pixel and spread to its block (interference is a soft effect)."""
         h, w = self.shape
         s = _LIT_STRIDE_PX
         grid = (np.arange(s // 2, h, s)[:, None] * w + np.arange(s // 2, w, s)[None, :]).reshape(-1)
         on_grid = np.full(h * w, np.nan, dtype=z.dtype)
         on_grid[grid] = z[grid]
         valid, p_world = self._surface_points_world(on_grid)
-        lit_points = np.zeros(len(valid), dtype=bool)
+        ratio_points = np.zeros(len(valid), dtype=np.float64)
         intr = self.intrinsics
         for T_other in self.other_cameras:
             p = (p_world - T_other[:3, 3]) @ T_other[:3, :3]
@@ -522,14 +526,16 @@ class DepthCamera:
                 v = intr.fy * p[:, 1] / p[:, 2] + intr.cy
             inside = np.flatnonzero((p[:, 2] > self.noise.z_min_m) & (p[:, 2] < self.noise.z_max_m) & (u >= 0)
                                     & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1))
-            lit_points[inside[~self._occluded_from(T_other[:3, 3], p_world[inside], scenes)]] = True
-        coarse = np.zeros(h * w, dtype=bool)
-        coarse[valid[lit_points]] = True
+            reached = inside[~self._occluded_from(T_other[:3, 3], p_world[inside], scenes)]
+            ratio_points[reached] += illumination_ratio(p_world[reached], normals_world[valid[reached]],
+                                                        self.T_world_cam[:3, 3], T_other[:3, 3])
+        coarse = np.zeros(h * w, dtype=np.float32)
+        coarse[valid] = ratio_points
         block = coarse.reshape(h, w)[s // 2::s, s // 2::s]
-        lit = np.repeat(np.repeat(block, s, axis=0), s, axis=1)[:h, :w]
-        if lit.shape != (h, w):
-            lit = np.pad(lit, ((0, h - lit.shape[0]), (0, w - lit.shape[1])), mode="edge")
-        return lit.reshape(-1) & np.isfinite(z)
+        ratio = np.repeat(np.repeat(block, s, axis=0), s, axis=1)[:h, :w]
+        if ratio.shape != (h, w):
+            ratio = np.pad(ratio, ((0, h - ratio.shape[0]), (0, w - ratio.shape[1])), mode="edge")
+        return np.where(np.isfinite(z), ratio.reshape(-1), 0.0).astype(np.float32)
 
 
 def studio_cameras(T_world_cam: dict[str, np.ndarray], model: str = "v2", *, rng: np.random.Generator | None = None,

@@ -16,9 +16,13 @@ switch in `SensorEffects`; `default_effects(model)` turns on those that belong t
   compensation in time-of-flight camera images", ICPR 2010, and Jiménez et al., "Modeling and
   correction of multipath interference in time of flight cameras", Image Vis. Comput. 32, 2014).
 - **interference** (v2): where another Kinect v2's illuminator also lights the surface (same
-  modulation frequencies, unsynchronised), the depth gets stripes drifting from frame to frame,
-  more noise and holes (`interference_effects`; Sarbolandi, Lefloch, Kolb, CVIU 139, 2015,
-  describe the effect; the magnitudes are our choice).
+  modulation frequencies, unsynchronised), its light is background to this camera: the range
+  noise of a time-of-flight pixel goes as √(total light) / own modulated light (R. Lange,
+  P. Seitz, "Solid-state time-of-flight range camera", IEEE J. Quantum Electron. 37(3), 2001),
+  so σ grows by √(1 + r), r the other illuminator's irradiance over this one's at the surface;
+  the depth also gets stripes drifting from frame to frame and holes, growing with r
+  (`interference_effects`; Sarbolandi, Lefloch, Kolb, CVIU 139, 2015, describe the effect;
+  the stripe and hole magnitudes are our choice).
 - **device errors** (v2): the lens distortion left after the factory intrinsics
   (`DeviceErrors.residual_distortion`, the rays the device really casts) and a depth bias of a
   few mm that depends on distance (`depth_bias_m`); drawn per device by `DeviceErrors.random`.
@@ -60,9 +64,10 @@ class SensorEffects:
         frequencies (Kinect v2 measures at three, ≈ 16, 80 and 120 MHz, and unwraps one depth
         from them: libfreenect2's decoder; Järemo Lawin et al., ECCV 2016) weighted by f², the
         least-squares weights of phase measurements whose depth σ goes as 1/f (our choice).
-    interference, interference_sigma_gain, interference_stripe_m, interference_period_px,
-        interference_hole_prob : where another camera lights the surface: σ × gain, stripes of
-        this amplitude (m) and period (image rows) with a random phase per frame, holes.
+    interference, interference_stripe_m, interference_period_px, interference_hole_prob : where
+        another camera lights the surface with r times this one's irradiance: σ × √(1 + r),
+        stripes of amplitude min(r, 1) × stripe_m and this period (image rows) with a random
+        phase per frame, holes with probability min(r, 1) × hole_prob.
     device_errors, distortion_residual_px, depth_bias_m, depth_bias_per_m : spread of the
         per-device errors `DeviceErrors.random` draws (residual lens distortion, in px at the
         corners; depth bias at 2 m and its slope per metre, 1 σ).
@@ -80,7 +85,6 @@ class SensorEffects:
     multipath_grid_px: int = 24
     modulation_hz: tuple[float, ...] = (16e6, 80e6, 120e6)
     interference: bool = False
-    interference_sigma_gain: float = 2.0
     interference_stripe_m: float = 0.002
     interference_period_px: float = 24.0
     interference_hole_prob: float = 0.02
@@ -194,36 +198,45 @@ def depth_bias_m(z_m: np.ndarray, device: DeviceErrors) -> np.ndarray:
     return device.depth_bias_m + device.depth_bias_per_m * (z_m - 2.0)
 
 
-def multipath_bias_m(points_cam: np.ndarray, normals_cam: np.ndarray, effects: SensorEffects,
-                     footprint_px: float, fx: float) -> np.ndarray:
-    """Depth error (N,) m of each surface point from one-bounce multipath.
+def multipath_bias_m(points_cam: np.ndarray, normals_cam: np.ndarray, senders_cam: np.ndarray,
+                     sender_normals_cam: np.ndarray, effects: SensorEffects, sender_footprint_px: float,
+                     fx: float) -> np.ndarray:
+    """Depth error (N,) m of each receiving surface point from one-bounce multipath.
 
-    points_cam : (N, 3) m, the visible surface points of a (coarse) pixel grid, camera frame,
-        illuminator at the origin; normals_cam : (N, 3) unit, towards the camera.
-    footprint_px : pixels each point stands for (the grid step); fx : focal length, px.
+    points_cam, normals_cam : (N, 3) receivers: visible surface points (m, camera frame,
+        illuminator at the origin) and unit normals towards the camera.
+    senders_cam, sender_normals_cam : (M, 3) the same for the senders, each standing for a
+        cell of sender_footprint_px × sender_footprint_px pixels; fx : focal length, px.
     For every receiver P and sender Q: Q's irradiance from the illuminator, re-emitted
     (Lambertian, albedo ρ) towards P; relative to P's direct irradiance the indirect return has
     amplitude a = ρ/π · A_Q cos θ_Q cos θ_P / |QP|² · (cos θ_Qe/|Q|²) / (cos θ_Pe/|P|²) and a
     round trip longer by Δ = |Q| + |QP| − |P|.  The phasor 1 + Σ a e^{i 2π f Δ / c} turns by
     φ; the radial distance reads φ c / (4π f) too far (f²-weighted over the frequencies);
-    returned along the optical axis.
-    Visibility between P and Q is not tested.
+    returned along the optical axis.  |QP| is kept ≥ the sender cell's size (a cell is no
+    point source) and a receiver's view factors are capped at 1 in sum.  Visibility between P
+    and Q is not tested.
     """
     P = np.asarray(points_cam, dtype=np.float32)
     n = np.asarray(normals_cam, dtype=np.float32)
+    Q = np.asarray(senders_cam, dtype=np.float32)
+    nq = np.asarray(sender_normals_cam, dtype=np.float32)
     dist = np.sqrt((P * P).sum(axis=1))
-    cos_e = np.clip(-(n * P).sum(axis=1) / dist, 0.05, 1.0)  # illuminator → surface, per point
-    # A grid cell's surface area: (footprint · z / f)² / cos θ_e; times cos θ_e / |Q|² (Q's irradiance).
-    send = (footprint_px * P[:, 2] / fx) ** 2 / dist ** 2  # (N,) A_Q cos θ_Qe / |Q|²
-    d = P[None, :, :] - P[:, None, :]  # d[i, j] = Q_j − P_i
-    # Neighbouring cells closer than a cell's own size would make the 1/r² kernel blow up.
-    r = np.maximum(np.sqrt((d * d).sum(axis=2)), (footprint_px * P[:, 2] / fx)[:, None])
-    np.fill_diagonal(r, np.inf)
+    dist_q = np.sqrt((Q * Q).sum(axis=1))
+    cos_e = np.clip(-(n * P).sum(axis=1) / dist, 0.05, 1.0)  # illuminator → receiver
+    # A sender cell's area is (footprint · z / f)² / cos θ_Qe; its irradiance cos θ_Qe / |Q|².
+    cell_m = sender_footprint_px * Q[:, 2] / fx
+    d = Q[None, :, :] - P[:, None, :]  # d[i, j] = Q_j − P_i
+    r = np.maximum(np.sqrt((d * d).sum(axis=2)), cell_m[None, :])
     cos_p = np.clip((d * n[:, None, :]).sum(axis=2) / r, 0.0, None)  # at the receiver, towards the sender
-    cos_q = np.clip(-(d * n[None, :, :]).sum(axis=2) / r, 0.0, None)  # at the sender, towards the receiver
-    a = cos_p * cos_q / r ** 2 * send[None, :]
-    a *= ((effects.multipath_albedo / math.pi) * dist ** 2 / cos_e)[:, None]
-    extra = np.where(np.isfinite(r), dist[None, :] + r - dist[:, None], 0.0)
+    cos_q = np.clip(-(d * nq[None, :, :]).sum(axis=2) / r, 0.0, None)  # at the sender, towards the receiver
+    # View factors F = A_Q cos θ_Q cos θ_P / (π r²) of the sender cells seen from each receiver;
+    # they cannot add up to more than the whole hemisphere (1): cells crowding a concave
+    # junction would otherwise count the same solid angle several times.
+    view = cos_p * cos_q / (math.pi * r ** 2) * (cell_m ** 2)[None, :]
+    view /= np.maximum(view.sum(axis=1, keepdims=True), 1.0)
+    # Amplitude relative to the direct return: ρ F (E_Q / E_P), E = cos θ_e / |·|².
+    a = view * (1.0 / dist_q ** 2)[None, :] * (effects.multipath_albedo * dist ** 2 / cos_e)[:, None]
+    extra = dist_q[None, :] + r - dist[:, None]
     radial = np.zeros(len(P), dtype=np.float64)
     weights = np.asarray(effects.modulation_hz) ** 2 / np.sum(np.asarray(effects.modulation_hz) ** 2)
     for f_hz, weight in zip(effects.modulation_hz, weights):
@@ -233,43 +246,64 @@ def multipath_bias_m(points_cam: np.ndarray, normals_cam: np.ndarray, effects: S
     return radial * (P[:, 2] / dist)
 
 
+def _grid_points(z_m: np.ndarray, normals_cam: np.ndarray, dirs_cam: np.ndarray, step: int):
+    """Valid mask (h, w) of every step-th pixel and its points (K, 3) and normals (K, 3) towards the camera."""
+    zs = z_m[step // 2::step, step // 2::step]
+    valid = np.isfinite(zs)
+    P = dirs_cam[step // 2::step, step // 2::step][valid] * zs[valid, None]
+    n = normals_cam[step // 2::step, step // 2::step][valid].astype(np.float64)
+    return valid, P, np.where(((n * P).sum(axis=1) > 0)[:, None], -n, n)
+
+
 def multipath_bias_image(z_m: np.ndarray, normals_cam: np.ndarray, dirs_cam: np.ndarray, effects: SensorEffects,
                          fx: float) -> np.ndarray:
     """Multipath depth error (H, W) float32 m of a clean depth image, 0 where nothing is hit.
 
     z_m : (H, W) clean depth (NaN = no hit); normals_cam : (H, W, 3) surface normals, camera
     frame (either sign); dirs_cam : (H, W, 3) pixel rays with z = 1.
-    Evaluated on every `multipath_grid_px`-th pixel and interpolated bilinearly (indirect light
-    varies slowly over the image)."""
+    Received on every `multipath_grid_px`-th pixel, sent from a grid twice as fine (a small
+    object near a surface must not stand for a whole coarse cell), and interpolated bilinearly
+    (indirect light varies slowly over the image)."""
     h, w = z_m.shape
     g = effects.multipath_grid_px
-    zs = z_m[g // 2::g, g // 2::g]
-    valid = np.isfinite(zs)
-    bias = np.zeros(zs.shape, dtype=np.float64)
-    if valid.sum() >= 2:
-        P = dirs_cam[g // 2::g, g // 2::g][valid] * zs[valid, None]
-        n = normals_cam[g // 2::g, g // 2::g][valid].astype(np.float64)
-        n = np.where(((n * P).sum(axis=1) > 0)[:, None], -n, n)  # towards the camera
-        bias[valid] = multipath_bias_m(P, n, effects, g, fx)
+    valid, P, n = _grid_points(z_m, normals_cam, dirs_cam, g)
+    _, Q, nq = _grid_points(z_m, normals_cam, dirs_cam, max(g // 2, 1))
+    bias = np.zeros(valid.shape, dtype=np.float64)
+    if len(P) and len(Q):
+        bias[valid] = multipath_bias_m(P, n, Q, nq, effects, max(g // 2, 1), fx)
     # Cell centres of the coarse grid sit at g//2 + g·i: cv2.resize's pixel-centre mapping
     # of a (h/g)-row image onto h rows matches that for g dividing h; close enough otherwise.
     full = cv2.resize(bias.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
     return np.where(np.isfinite(z_m), full, 0.0).astype(np.float32)
 
 
-def interference_effects(lit: np.ndarray, effects: SensorEffects, rng: np.random.Generator
+def interference_effects(ratio: np.ndarray, effects: SensorEffects, rng: np.random.Generator
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where another camera's illuminator lights the surface (lit (H, W) bool): the σ gain
-    (H, W), the stripe depth error (H, W) m (rows, random phase per frame) and the hole
-    probability (H, W)."""
-    h, _ = lit.shape
+    """The other illuminators' irradiance over this camera's own at each pixel's surface point
+    (ratio (H, W) ≥ 0, 0 where no other camera lights it) → the σ gain √(1 + r) (H, W), the
+    stripe depth error (H, W) m (rows, random phase per frame) and the hole probability (H, W)."""
+    h, _ = ratio.shape
     phase = rng.uniform(0.0, 2.0 * math.pi)
     stripes = effects.interference_stripe_m * np.sin(2.0 * math.pi * np.arange(h) / effects.interference_period_px
                                                      + phase)
-    gain = np.where(lit, effects.interference_sigma_gain, 1.0).astype(np.float32)
-    stripe_m = np.where(lit, stripes[:, None], 0.0).astype(np.float32)
-    holes = np.where(lit, effects.interference_hole_prob, 0.0).astype(np.float32)
+    r = np.asarray(ratio, dtype=np.float32)
+    strength = np.minimum(r, 1.0)
+    gain = np.sqrt(1.0 + r).astype(np.float32)
+    stripe_m = (strength * stripes[:, None]).astype(np.float32)
+    holes = (strength * effects.interference_hole_prob).astype(np.float32)
     return gain, stripe_m, holes
+
+
+def illumination_ratio(p_world: np.ndarray, normals_world: np.ndarray, own_world: np.ndarray,
+                       other_world: np.ndarray) -> np.ndarray:
+    """(N,) irradiance from an illuminator at other_world (3,) over that from one at own_world
+    (3,) at surface points p_world (N, 3) with normals (N, 3) (either sign): cos θ / d² each."""
+    def irradiance(source):
+        d = source - p_world
+        dist2 = np.maximum((d * d).sum(axis=1), 1e-6)
+        return np.abs((normals_world * d).sum(axis=1)) / dist2 ** 1.5
+
+    return irradiance(other_world) / np.maximum(irradiance(own_world), 1e-9)
 
 
 def motion_smear(z_m: np.ndarray, z_before_m: np.ndarray, effects: SensorEffects, rng: np.random.Generator,
