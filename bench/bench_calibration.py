@@ -1,8 +1,8 @@
 """Benchmark of the whiteboard calibration on simulated sessions (Kinect v2 noise and effects).
 
 For each seed: a new camera placement (place_cameras), each camera its own device with the
-Kinect v2 effects (gtcapture.sim.sensor_effects; `--without multipath,...` switches some off,
-`--without all` leaves the noise model alone), a board recording of about 30 s
+Kinect v2 effects (gtcapture.sim.sensor_effects; `--without interference,...` switches some off,
+`--without all` leaves the noise model alone, `--with multipath` adds it), a board recording of about 30 s
 (15 poses, 1 s still, 1 s moving; the holder's hands and body in view), empty-room frames on
 even seeds only (odd seeds use the recording's own temporal median); then
 - accuracy of T_cam0_cam1 (rotation deg, translation mm) and of the floor (angle deg,
@@ -13,13 +13,14 @@ even seeds only (odd seeds use the recording's own temporal median); then
 - the camera-moved check on trials of empty-room frames: cam1 untouched, rotated 0.5°, moved
   5 mm (random axis / direction), cam0 always untouched.
 Prints one JSON object.  Usage: python bench/bench_calibration.py [--seeds 5] [--poses 15]
-[--without EFFECTS] [--workers 2] [--workdir DIR]  (sessions kept in DIR are reused: only the
+[--without EFFECTS] [--with multipath] [--workers 2] [--workdir DIR]  (sessions kept in DIR are reused: only the
 calibration and checks run again).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 import time
@@ -65,11 +66,12 @@ def floor_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
             1000.0 * float(T_est[1, 3] - T_true[1, 3]))
 
 
-def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], workers: int) -> dict:
+def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], with_: tuple[str, ...],
+             workers: int) -> dict:
     rng = np.random.default_rng(seed)
     intr = kinect_intrinsics("v2")
     T_true = place_cameras(2, rng=rng)
-    effects = default_effects("v2", intr).without(*without)
+    effects = dataclasses.replace(default_effects("v2", intr), **{n: True for n in with_}).without(*without)
     cameras = studio_cameras(T_true, "v2", rng=np.random.default_rng([seed, 1]), effects=effects)
     path = root / f"seed{seed}"
     t0 = time.perf_counter()
@@ -86,7 +88,8 @@ def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], work
     t0 = time.perf_counter()
     result = calibrate_session(session)
     runtime_s = time.perf_counter() - t0
-    write_calibration(session, result, force=True)
+    if result.passed:  # a failed calibration is reported (its errors, its QA failures) but not written
+        write_calibration(session, result, force=True)
     T_true = read_extrinsics(session.truth_dir / "extrinsics.json")
     T = result.T_world_cam
     d = invert_transform(invert_transform(T_true["cam0"]) @ T_true["cam1"]) @ (invert_transform(T["cam0"]) @ T["cam1"])
@@ -103,7 +106,7 @@ def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], work
     moves = {"none": np.eye(4),
              "rot_0.5deg": make_transform(Rotation.from_rotvec(np.deg2rad(0.5) * axis), np.zeros(3)),
              "trans_5mm": make_transform(np.eye(3), 0.005 * direction)}
-    for name, T_cam_moved in moves.items():
+    for name, T_cam_moved in (moves.items() if result.passed else ()):
         if f"check-{name}" in session.trial_ids():
             trial = session.trial(f"check-{name}")
         else:
@@ -120,6 +123,7 @@ def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], work
                        "cam0_rotation_deg": round(report["cam0"].rotation_deg, 4),
                        "cam0_translation_mm": round(report["cam0"].translation_mm, 3)}
     return {"seed": seed, "empty_room_frames": seed % 2 == 0, "passed": result.passed,
+            "effects_on": list(effects.enabled), "qa_failures": result.qa["failures"],
             "n_poses_paired": result.qa["pairs"]["cam0-cam1"]["n_poses"],
             "rotation_error_deg": float(np.degrees(rotation_angle_rad(d))),
             "translation_error_mm": 1000.0 * float(np.linalg.norm(d[:3, 3])),
@@ -139,13 +143,15 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=15)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--without", default="", help=f"effects to switch off, comma separated, or 'all' ({EFFECT_NAMES})")
+    ap.add_argument("--with", dest="with_", default="", help="effects to switch on beyond the defaults (multipath)")
     ap.add_argument("--workers", type=int, default=2, help="processes recording the board (one camera each)")
     ap.add_argument("--workdir", help="keep the simulated sessions here (default: a temporary directory)")
     args = ap.parse_args()
     without = EFFECT_NAMES if args.without == "all" else tuple(n for n in args.without.split(",") if n)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.workdir or tmp)
-        runs = [run_seed(seed, args.poses, root, without, args.workers)
+        with_ = tuple(n for n in args.with_.split(",") if n)
+        runs = [run_seed(seed, args.poses, root, without, with_, args.workers)
                 for seed in range(args.first_seed, args.first_seed + args.seeds)]
     summary = {
         "effects_off": list(without),
@@ -159,9 +165,9 @@ def main() -> None:
         "runtime_over_recording": max(r["runtime_s"] / r["recording_s"] for r in runs),
         "runtime_over_icp_20k": max(r["runtime_s"] / r["icp_20k_reference_s"] for r in runs),
         "all_passed": all(r["passed"] for r in runs),
-        "moves_detected": all(r["drift"][m]["cam1_moved"] for r in runs for m in ("rot_0.5deg", "trans_5mm")),
+        "moves_detected": all(r["drift"][m]["cam1_moved"] for r in runs if r["drift"] for m in ("rot_0.5deg", "trans_5mm")),
         "false_alarms": sum(r["drift"]["none"]["cam1_moved"] + sum(r["drift"][m]["cam0_moved"] for m in r["drift"])
-                            for r in runs),
+                            for r in runs if r["drift"]),
         "targets": {"rotation_deg": 0.1, "translation_mm": 2.0, "floor_deg": 0.2, "floor_mm": 2.0, "runtime_s": 10.0},
     }
     print(json.dumps({"summary": summary, "runs": runs}, indent=2))

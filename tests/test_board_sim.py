@@ -13,6 +13,7 @@ from gtcapture.layout import Session, read_extrinsics
 from gtcapture.sim.board import BoardTrajectory, holder_meshes, simulate_background, simulate_board_recording
 from gtcapture.sim.depth_noise import measure_plane_noise
 from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
+from gtcapture.sim.sensor_effects import SensorEffects
 
 N_POSES = 20
 HOLD_S, MOVE_S = 0.4, 0.2
@@ -23,7 +24,9 @@ RATE_HZ = 5.0  # a slow clock keeps the test fast; the layout does not care abou
 def recorded(tmp_path_factory):
     rng = np.random.default_rng(2024)
     intr = kinect_intrinsics("v2")
-    cameras = {c: DepthCamera(intr, T, "v2") for c, T in place_cameras(rng=rng).items()}
+    # The truth bookkeeping is checked on the noise model alone (SensorEffects()); the effects of
+    # a two-Kinect studio have their own tests (test_sensor_effects, test_calibration_session).
+    cameras = {c: DepthCamera(intr, T, "v2", effects=SensorEffects()) for c, T in place_cameras(rng=rng).items()}
     session = Session.create(tmp_path_factory.mktemp("board") / "session", {c: intr for c in cameras})
     clocks = {c: CameraClock(offset_s=10.0 * i + 3.0, drift_ppm=30.0 - 60.0 * i, jitter_s=0.001, drop_prob=0.02,
                              rate_hz=RATE_HZ, latency_s=0.02) for i, c in enumerate(cameras)}

@@ -135,9 +135,10 @@ def test_v1_corner_distortion_reads_the_corners_farther():
 
 def test_default_effects_and_switches():
     v2, v1 = default_effects("v2", V2), default_effects("v1", kinect_intrinsics("v1"))
-    assert set(v2.enabled) == {"edge_noise", "multipath", "interference", "device_errors", "motion_artefacts"}
+    # Multipath is modelled but off by default (it breaks the calibration's bounds for now).
+    assert set(v2.enabled) == {"edge_noise", "interference", "device_errors", "motion_artefacts"}
     assert v1.enabled == ("corner_distortion",)
-    assert v2.without("multipath", "interference").enabled == ("edge_noise", "device_errors", "motion_artefacts")
+    assert v2.without("device_errors", "interference").enabled == ("edge_noise", "motion_artefacts")
     with pytest.raises(InputError, match="unknown effects"):
         v2.without("sunlight")
     with pytest.raises(InputError):
