@@ -36,7 +36,9 @@ def _cameras(seed):
 def sim_session(tmp_path_factory):
     rng, intr, cams = _cameras(11)
     session = Session.create(tmp_path_factory.mktemp("calib") / "s", {c: intr for c in cams})
-    simulate_background(session, cams, rng, n_frames=3)
+    # Ten empty-room frames, as simulate_session records: with the Kinect v2 image-edge noise a
+    # median of three is too noisy a reference for the 2.5 mm camera-moved limit.
+    simulate_background(session, cams, np.random.default_rng(111), n_frames=10)
     simulate_board_recording(session, cams, rng, n_poses=7, hold_s=HOLD_S, transition_s=MOVE_S)
     return session
 
