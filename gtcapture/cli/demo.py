@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--motion", default="upper-arms", help="motion type of the trial (default upper-arms)")
     p.add_argument("--seconds", type=float, default=20.0, help="trial length, s (default 20)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--joint-map", metavar="FILE.json", help="with --motion FILE.bvh: its joint map (docs/bvh.md)")
     p.set_defaults(func=run)
 
 
@@ -63,14 +64,14 @@ def run(args: argparse.Namespace) -> int:
 
     out = str(args.out)
     stage("simulate", ["simulate", out, "--motion", args.motion, "--seconds", str(args.seconds),
-                       "--seed", str(args.seed), "--quiet"])
+                       "--seed", str(args.seed), *(["--joint-map", args.joint_map] if args.joint_map else [])])
     session = Session.open(args.out)
     stage("calibrate", ["calibrate", out])
     rot_deg, trans_mm = extrinsics_error(session)
     trial_dir = session.trial(session.trial_ids()[0]).path
     stage("ingest", ["ingest", str(trial_dir)])
     stage("fuse", ["fuse", str(trial_dir)])
-    stage("fit", ["fit", str(trial_dir), "--quiet"])
+    stage("fit", ["fit", str(trial_dir)])  # minutes: its progress bar shows them
     stage("evaluate", ["evaluate", str(trial_dir)])
     print(f"\nDemo finished in {time.perf_counter() - started:.0f} s.", file=sys.stdout)
     print(f"Calibration against the simulator's truth: T_cam0_cam1 off by {rot_deg:.3f}° and {trans_mm:.2f} mm.")

@@ -39,8 +39,9 @@ from gtcapture.errors import InputError
 from gtcapture.layout import Session, extrinsics_to_json
 from gtcapture.sim.body_surface import BodySurface, IrRayCaster
 from gtcapture.sim.garment import DisplacementModel, GarmentTruth, simulate_garment
-from gtcapture.sim.motion import Motion, bvh_motion
+from gtcapture.sim.motion import TPOSE_HOLD_S, Motion, bvh_motion
 from gtcapture.sim.programs import MOTION_TYPES, procedural_motion
+from gtcapture.skeleton_maps import load_joint_map
 
 if TYPE_CHECKING:  # gtcapture.sim.kinect (open3d) is imported only when depth is rendered
     from gtcapture.sim.kinect import CameraClock, DepthCamera
@@ -62,6 +63,7 @@ class SimulationConfig:
     each); 1 = in this process.
     effects_off : Kinect effects to switch off (gtcapture.sim.sensor_effects.EFFECT_NAMES);
     () = every effect of the sensor on.
+    joint_map : a JSON file {body joint: source joint} for a BVH skeleton no built-in map fits.
     """
 
     motion: str = "upper-arms"
@@ -76,13 +78,24 @@ class SimulationConfig:
     background_frames: int = 10
     workers: int = 2
     effects_off: tuple[str, ...] = ()
+    joint_map: str | None = None
     displacement: DisplacementModel = field(default_factory=DisplacementModel)
 
     def validate(self) -> None:
+        """Cheap checks of the settings (the motions themselves are made, and so checked, before
+        simulate_session writes or renders anything)."""
         if self.motion not in MOTION_TYPES and not str(self.motion).lower().endswith(".bvh"):
             raise InputError(f"--motion must be one of {list(MOTION_TYPES)} or a .bvh file, got {self.motion!r}")
         if self.motion not in MOTION_TYPES and not Path(self.motion).is_file():
             raise InputError("no such BVH file", source=str(self.motion))
+        if self.joint_map is not None and self.motion in MOTION_TYPES:
+            raise InputError(f"a joint map retargets a BVH file; motion {self.motion!r} is procedural")
+        if self.seconds is not None and not self.seconds > TPOSE_HOLD_S:
+            raise InputError(f"seconds must exceed the {TPOSE_HOLD_S} s T-pose hold, got {self.seconds}")
+        if not 0.2 <= self.speed <= 3.0:
+            raise InputError(f"speed factor must be within 0.2–3, got {self.speed}")
+        if self.repetitions is not None and self.repetitions < 1:
+            raise InputError(f"repetitions must be ≥ 1, got {self.repetitions}")
         if self.trials < 1:
             raise InputError(f"trials must be ≥ 1, got {self.trials}")
         if self.workers < 1:
@@ -135,7 +148,8 @@ def make_motion(config: SimulationConfig, dims: BodyDimensions, rng: np.random.G
         start = (0.0, -1.0) if config.motion == "walking" else (0.0, 0.0)
         return procedural_motion(config.motion, dims=dims, repetitions=config.repetitions, speed=config.speed,
                                  seconds=config.seconds, rng=rng, start_world_m=start)
-    return bvh_motion(config.motion, dims=dims, seconds=config.seconds, speed=config.speed)
+    joint_map = load_joint_map(config.joint_map) if config.joint_map else None
+    return bvh_motion(config.motion, dims=dims, seconds=config.seconds, speed=config.speed, joint_map=joint_map)
 
 
 def write_truth(trial_truth_dir: Path, motion: Motion, truth: GarmentTruth) -> None:
@@ -199,13 +213,12 @@ class _Studio:
                 for cam, c in self.clocks.items()}
 
 
-def _build_studio(out: str | Path, config: SimulationConfig, s_subject, s_cameras) -> _Studio:
-    """Step 1: draw the subject and the camera placement and clocks; create the session with
-    truth/extrinsics.json; build the body surface and the IR ray caster."""
+def _build_studio(out: str | Path, config: SimulationConfig, subject: Subject, s_cameras) -> _Studio:
+    """Step 1: draw the camera placement and clocks; create the session with
+    truth/extrinsics.json; build the subject's body surface and the IR ray caster."""
     from gtcapture.sim.kinect import CameraClock, kinect_intrinsics, place_cameras, studio_cameras
     from gtcapture.sim.sensor_effects import default_effects
 
-    subject = Subject.random(np.random.default_rng(s_subject))
     rng_cam = np.random.default_rng(s_cameras)
     intr = kinect_intrinsics(config.kinect)
     T_world_cam = place_cameras(2, rng=rng_cam)
@@ -257,17 +270,17 @@ def _motion_name(config: SimulationConfig) -> str:
     return config.motion if config.motion in MOTION_TYPES else Path(config.motion).stem
 
 
-def _simulate_trial(studio: _Studio, config: SimulationConfig, trial_id: str, repetition: int, s_trial,
-                    timeline_s: float, bar) -> dict:
-    """Step 3: one trial starting at timeline_s: motion, garment sensors, truth/<trial_id>/,
-    the UDP capture and (config.depth) both cameras' depth.  Returns its recordings entry."""
-    s_motion, s_garment, s_packets, s_render = s_trial.spawn(4)
-    r_motion, r_garment, r_packets = (np.random.default_rng(s) for s in (s_motion, s_garment, s_packets))
+def _simulate_trial(studio: _Studio, config: SimulationConfig, trial_id: str, repetition: int, trial_seeds,
+                    motion: Motion, timeline_s: float, bar) -> dict:
+    """Step 3: one trial of `motion` starting at timeline_s: garment sensors, truth/<trial_id>/,
+    the UDP capture and (config.depth) both cameras' depth.  trial_seeds : the trial's four
+    SeedSequences (motion, garment, packets, rendering).  Returns its recordings entry."""
+    _, s_garment, s_packets, s_render = trial_seeds
+    r_garment, r_packets = (np.random.default_rng(s) for s in (s_garment, s_packets))
     motion_name = _motion_name(config)
-    bar.set_description(f"{trial_id} motion+IMU")
+    bar.set_description(f"{trial_id} IMU")
     t0 = time.perf_counter()
     timing = {}
-    motion = make_motion(config, studio.subject.dims, r_motion)
     truth = simulate_garment(motion, studio.garment, r_garment, displacement=config.displacement,
                              truth_rate_hz=TRUTH_RATE_HZ, ir_distance=studio.ir)
     timing["motion_imu"] = time.perf_counter() - t0
@@ -305,17 +318,24 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
     Steps: the studio (`_build_studio`), the calibration recordings (`_record_calibration`,
     with config.depth), every trial (`_simulate_trial`), then truth/session.json."""
     config.validate()
+    if (Path(out) / "session.json").exists():
+        raise InputError("already holds a session; choose a new directory", source=str(out))
     s_subject, s_cameras, s_board, s_trials = np.random.SeedSequence(config.seed).spawn(4)
-    studio = _build_studio(out, config, s_subject, s_cameras)
+    subject = Subject.random(np.random.default_rng(s_subject))
+    # every trial's motion first: a motion that cannot be made (a BVH no joint map fits, a trial
+    # too short) is refused before anything is written or rendered
+    trial_seeds = [s_trial.spawn(4) for s_trial in s_trials.spawn(config.trials)]
+    motions = [make_motion(config, subject.dims, np.random.default_rng(s_motion)) for s_motion, *_ in trial_seeds]
+    studio = _build_studio(out, config, subject, s_cameras)
     bar = tqdm(total=0, unit="frame", desc="simulate", disable=not progress, dynamic_ncols=True)
     recordings: dict = {}
     timeline_s = 0.0
     if config.depth:
         timeline_s = _record_calibration(studio, config, np.random.default_rng(s_board), recordings, bar)
     motion_name = _motion_name(config)
-    for i, s_trial in enumerate(s_trials.spawn(config.trials)):
+    for i, (seeds, motion) in enumerate(zip(trial_seeds, motions)):
         trial_id = f"{motion_name}-{i + 1:02d}"
-        recordings[trial_id] = _simulate_trial(studio, config, trial_id, i + 1, s_trial, timeline_s, bar)
+        recordings[trial_id] = _simulate_trial(studio, config, trial_id, i + 1, seeds, motion, timeline_s, bar)
         timeline_s += recordings[trial_id]["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
     bar.close()
     _write_json(studio.session.truth_dir / "session.json", {
