@@ -20,7 +20,8 @@ from gtcapture.body import PAPER_JOINTS, SEGMENTS
 from gtcapture.errors import InputError
 from gtcapture.frames import euler_deg_from_quat_xyzw
 from gtcapture.sim.garment import Site, simulate_garment
-from gtcapture.sim.motion import TPOSE_HOLD_S, procedural_motion
+from gtcapture.sim.motion import TPOSE_HOLD_S
+from gtcapture.sim.programs import procedural_motion
 from tests.synthetic import geodesic_deg, true_q_earth_imu, window_on
 
 RATE_HZ = 760.0

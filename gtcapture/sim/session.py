@@ -23,25 +23,28 @@ truth of a trial does not depend on whether depth is rendered.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from fusion.emulator import write_capture
-from fusion.garment import load_garment
+from fusion.garment import Garment, load_garment
 from gtcapture import atomic
 from gtcapture.body import PAPER_JOINTS, SEGMENTS, BodyDimensions, body_pose_world
 from gtcapture.errors import InputError
 from gtcapture.layout import Session, extrinsics_to_json
 from gtcapture.sim.body_surface import BodySurface, IrRayCaster
 from gtcapture.sim.garment import DisplacementModel, GarmentTruth, simulate_garment
-from gtcapture.sim.motion import MOTION_TYPES, TPOSE_HOLD_S, Motion, bvh_motion, procedural_motion
+from gtcapture.sim.motion import TPOSE_HOLD_S, Motion, bvh_motion
+from gtcapture.sim.programs import MOTION_TYPES, procedural_motion
 from gtcapture.skeleton_maps import load_joint_map
+
+if TYPE_CHECKING:  # gtcapture.sim.kinect (open3d) is imported only when depth is rendered
+    from gtcapture.sim.kinect import CameraClock, DepthCamera
 
 TRUTH_RATE_HZ = 100.0
 PAUSE_BETWEEN_RECORDINGS_S = 20.0
@@ -56,7 +59,10 @@ class SimulationConfig:
     kinect : "v2" or "v1".  seed : the session's seed.  depth : render the Kinect streams
     (False = skip board, background and trial depth: fast runs for tests and fusion work).
     repetitions : per trial (None = as many as fit in `seconds`, else 3).
-    workers : processes rendering the trial depth (one camera each); 1 = in this process.
+    workers : processes rendering depth (the board recording and each trial; one camera
+    each); 1 = in this process.
+    effects_off : Kinect effects to switch off (gtcapture.sim.sensor_effects.EFFECT_NAMES);
+    () = every effect of the sensor on.
     joint_map : a JSON file {body joint: source joint} for a BVH skeleton no built-in map fits.
     """
 
@@ -71,6 +77,7 @@ class SimulationConfig:
     board_poses: int = 24
     background_frames: int = 10
     workers: int = 2
+    effects_off: tuple[str, ...] = ()
     joint_map: str | None = None
     displacement: DisplacementModel = field(default_factory=DisplacementModel)
 
@@ -95,6 +102,11 @@ class SimulationConfig:
             raise InputError(f"workers must be ≥ 1, got {self.workers}")
         if self.kinect not in ("v1", "v2"):
             raise InputError(f"kinect must be v1 or v2, got {self.kinect!r}")
+        from gtcapture.sim.sensor_effects import EFFECT_NAMES
+
+        unknown = [n for n in self.effects_off if n not in EFFECT_NAMES]
+        if unknown:
+            raise InputError(f"unknown Kinect effects {unknown}; expected some of {list(EFFECT_NAMES)}")
 
 
 @dataclass(frozen=True)
@@ -159,59 +171,61 @@ def write_truth(trial_truth_dir: Path, motion: Motion, truth: GarmentTruth) -> N
                      segment_names=np.array(SEGMENTS))
 
 
-def _render_camera(stream, intrinsics, T_world_cam, model, clock, motion: Motion, surface: BodySurface,
-                   rng: np.random.Generator, host_offset_s: float, progress=None) -> dict:
-    """Render one camera's depth stream of a trial (runs in a worker process or inline)."""
-    from gtcapture.sim.kinect import DepthCamera, record_stream
+def _render_camera(stream, camera, clock, motion: Motion, surface: BodySurface, rng: np.random.Generator,
+                   host_offset_s: float, progress=None) -> dict:
+    """Render one camera's (DepthCamera) depth stream of a trial (in a worker process or inline)."""
+    from gtcapture.sim.kinect import record_stream
 
     def scene_at(t_s: float):
         root, R_local = motion.pose(np.array([t_s]))
         p, R = body_pose_world(motion.dims, root, R_local)
         return [surface.posed(p[0], R[0])]
 
-    return record_stream(stream, DepthCamera(intrinsics, T_world_cam, model), clock, scene_at, motion.duration_s,
-                         rng, host_offset_s, progress=progress)
+    return record_stream(stream, camera, clock, scene_at, motion.duration_s, rng, host_offset_s, progress=progress)
 
 
-def _render_trial(trial, cameras: dict, model: str, clocks: dict, motion: Motion, surface: BodySurface,
-                  rngs: dict, host_offset_s: float, workers: int, bar) -> dict:
-    """Both cameras of a trial, in parallel processes when workers > 1 (progress: PNGs on disk)."""
-    args = {cam: (trial.kinect(cam), dc.intrinsics, dc.T_world_cam, model, clocks[cam], motion, surface, rngs[cam],
-                  host_offset_s) for cam, dc in cameras.items()}
-    if workers <= 1:
-        return {cam: _render_camera(*a, progress=bar.update) for cam, a in args.items()}
-    with ProcessPoolExecutor(max_workers=min(workers, len(cameras)),
-                             mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {cam: pool.submit(_render_camera, *a) for cam, a in args.items()}
-        done = 0
-        while not all(f.done() for f in futures.values()):
-            time.sleep(0.5)
-            n = sum(len(list(trial.kinect(cam).depth_dir.glob("*.png"))) for cam in cameras
-                    if trial.kinect(cam).depth_dir.is_dir())
-            bar.update(n - done)
-            done = n
-        return {cam: f.result() for cam, f in futures.items()}
+def _render_trial(trial, cameras: dict, clocks: dict, motion: Motion, surface: BodySurface, rngs: dict,
+                  host_offset_s: float, workers: int, bar) -> dict:
+    """Both cameras of a trial, in parallel processes when workers > 1."""
+    from gtcapture.sim.kinect import record_in_parallel
+
+    jobs = {cam: (_render_camera, (trial.kinect(cam), dc, clocks[cam], motion, surface, rngs[cam], host_offset_s))
+            for cam, dc in cameras.items()}
+    return record_in_parallel(jobs, {cam: trial.kinect(cam) for cam in cameras}, workers, bar.update)
 
 
-def simulate_session(out: str | Path, config: SimulationConfig, *, progress: bool = True) -> Session:
-    """Write a whole simulated session to `out` (a new directory); returns the Session."""
-    from gtcapture.sim.board import simulate_background, simulate_board_recording
-    from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
+@dataclass
+class _Studio:
+    """One session's fixed setup: the subject, the cameras on their clocks, the garment."""
 
-    config.validate()
-    if (Path(out) / "session.json").exists():
-        raise InputError("already holds a session; choose a new directory", source=str(out))
-    seeds = np.random.SeedSequence(config.seed)
-    s_subject, s_cameras, s_board, s_trials = seeds.spawn(4)
-    subject = Subject.random(np.random.default_rng(s_subject))
-    # every trial's motion first: a motion that cannot be made (a BVH no joint map fits, a trial
-    # too short) is refused before anything is written or rendered
-    trial_seeds = [s_trial.spawn(4) for s_trial in s_trials.spawn(config.trials)]
-    motions = [make_motion(config, subject.dims, np.random.default_rng(s_motion)) for s_motion, *_ in trial_seeds]
+    session: Session
+    subject: Subject
+    cameras: dict[str, DepthCamera]
+    clocks: dict[str, CameraClock]  # at session time 0
+    host_offset0_s: float
+    garment: Garment
+    surface: BodySurface
+    ir: IrRayCaster
+
+    def clocks_at(self, t0_s: float) -> dict[str, CameraClock]:
+        """Each camera's clock for a recording starting at t0_s on the session timeline."""
+        return {cam: replace(c, offset_s=c.offset_s + (1.0 + c.drift_ppm * 1e-6) * t0_s)
+                for cam, c in self.clocks.items()}
+
+
+def _build_studio(out: str | Path, config: SimulationConfig, subject: Subject, s_cameras) -> _Studio:
+    """Step 1: draw the camera placement and clocks; create the session with
+    truth/extrinsics.json; build the subject's body surface and the IR ray caster."""
+    from gtcapture.sim.kinect import CameraClock, kinect_intrinsics, place_cameras, studio_cameras
+    from gtcapture.sim.sensor_effects import default_effects
+
     rng_cam = np.random.default_rng(s_cameras)
     intr = kinect_intrinsics(config.kinect)
     T_world_cam = place_cameras(2, rng=rng_cam)
-    cameras = {cam: DepthCamera(intr, T, config.kinect) for cam, T in T_world_cam.items()}
+    # Each device's own errors from a child seed: the placement and clocks stay as they were.
+    effects = default_effects(config.kinect, intr).without(*config.effects_off)
+    cameras = studio_cameras(T_world_cam, config.kinect, rng=np.random.default_rng(s_cameras.spawn(1)[0]),
+                             effects=effects)
     clocks = {cam: CameraClock.random(rng_cam) for cam in cameras}
     host_offset0_s = float(rng_cam.uniform(1.0e4, 1.0e5))
     garment = load_garment()
@@ -222,75 +236,113 @@ def simulate_session(out: str | Path, config: SimulationConfig, *, progress: boo
     atomic.write_json(session.truth_dir / "extrinsics.json", {"cameras": extrinsics_to_json(T_world_cam)},
                       overwrite=False)
     surface = BodySurface.build(subject.dims, girth_scale=subject.girth_scale)
-    ir = IrRayCaster(surface, garment, subject.dims)
+    return _Studio(session, subject, cameras, clocks, host_offset0_s, garment, surface,
+                   IrRayCaster(surface, garment, subject.dims))
+
+
+def _record_calibration(studio: _Studio, config: SimulationConfig, rng_board: np.random.Generator,
+                        recordings: dict, bar) -> float:
+    """Step 2: the whiteboard recording and the empty-room frames at the start of the session
+    timeline; adds them to `recordings` and returns the timeline (s) after them."""
+    from gtcapture.sim.board import simulate_background, simulate_board_recording
 
     timeline_s = 0.0
+    bar.set_description("board")
+    bar.total = len(studio.cameras) * int(30.0 * config.board_poses * 2.0)  # ≈ 1 s hold + 1 s move per pose
+    bar.refresh()
+    t0 = time.perf_counter()
+    board = simulate_board_recording(studio.session, studio.cameras, rng_board, n_poses=config.board_poses,
+                                     clocks=studio.clocks_at(timeline_s),
+                                     host_offset_s=studio.host_offset0_s + timeline_s, progress=bar.update,
+                                     workers=config.workers)
+    recordings["board"] = {"t_start_s": timeline_s, "duration_s": board["duration_s"],
+                           "wall_time_s": time.perf_counter() - t0}
+    timeline_s += board["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
+    bar.set_description("background")
+    simulate_background(studio.session, studio.cameras, rng_board, n_frames=config.background_frames,
+                        clocks=studio.clocks_at(timeline_s), host_offset_s=studio.host_offset0_s + timeline_s)
+    recordings["background"] = {"t_start_s": timeline_s}
+    return timeline_s + config.background_frames / 30.0 + PAUSE_BETWEEN_RECORDINGS_S
 
-    def clocks_at(t0: float) -> dict[str, CameraClock]:
-        """Each camera's clock for a recording starting at t0 on the session timeline."""
-        return {cam: replace(c, offset_s=c.offset_s + (1.0 + c.drift_ppm * 1e-6) * t0) for cam, c in clocks.items()}
 
-    bar = tqdm(total=0, unit="frame", desc="simulate", disable=not progress, dynamic_ncols=True)
-    session_truth = {"host_offset_s": host_offset0_s, "cameras": {cam: c.to_dict() for cam, c in clocks.items()},
-                     "recordings": {}}
+def _motion_name(config: SimulationConfig) -> str:
+    """The motion's name in trial ids and trial.json: a motion type, or the BVH file's stem."""
+    return config.motion if config.motion in MOTION_TYPES else Path(config.motion).stem
+
+
+def _simulate_trial(studio: _Studio, config: SimulationConfig, trial_id: str, repetition: int, trial_seeds,
+                    motion: Motion, timeline_s: float, bar) -> dict:
+    """Step 3: one trial of `motion` starting at timeline_s: garment sensors, truth/<trial_id>/,
+    the UDP capture and (config.depth) both cameras' depth.  trial_seeds : the trial's four
+    SeedSequences (motion, garment, packets, rendering).  Returns its recordings entry."""
+    _, s_garment, s_packets, s_render = trial_seeds
+    r_garment, r_packets = (np.random.default_rng(s) for s in (s_garment, s_packets))
+    motion_name = _motion_name(config)
+    bar.set_description(f"{trial_id} IMU")
+    t0 = time.perf_counter()
+    timing = {}
+    truth = simulate_garment(motion, studio.garment, r_garment, displacement=config.displacement,
+                             truth_rate_hz=TRUTH_RATE_HZ, ir_distance=studio.ir)
+    timing["motion_imu"] = time.perf_counter() - t0
+    host_offset_s = studio.host_offset0_s + timeline_s
+    rates = dict(studio.garment.rates_hz, kinect=30.0, truth=TRUTH_RATE_HZ)
+    trial = studio.session.create_trial(trial_id, subject=studio.subject.name, motion=motion_name,
+                                        repetition=repetition,
+                                        repetitions=getattr(motion, "meta", {}).get("repetitions"),
+                                        speed=config.speed, seconds=motion.duration_s,
+                                        t_start_host_s=host_offset_s, rates=rates, simulated=True)
+    tdir = studio.session.truth_dir / trial_id
+    write_truth(tdir, motion, truth)
+    timing["truth"] = time.perf_counter() - t0 - timing["motion_imu"]
+    bar.set_description(f"{trial_id} packets")
+    cpu_truth = write_capture(truth.samples, studio.garment, trial.packets_path, rng=r_packets,
+                              host_offset_s=host_offset_s)
+    cam_truth = {}
+    timing["packets"] = time.perf_counter() - t0 - timing["motion_imu"] - timing["truth"]
     if config.depth:
-        rng_board = np.random.default_rng(s_board)
-        bar.set_description("board")
-        bar.total = len(cameras) * int(30.0 * config.board_poses * 2.0)  # ≈ 1 s hold + 1 s move per pose
+        bar.set_description(f"{trial_id} depth")
+        bar.total = (bar.total or 0) + int(np.ceil(motion.duration_s * 30.0)) * len(studio.cameras)
         bar.refresh()
-        t0 = time.perf_counter()
-        board = simulate_board_recording(session, cameras, rng_board, n_poses=config.board_poses,
-                                         clocks=clocks_at(timeline_s), host_offset_s=host_offset0_s + timeline_s,
-                                         progress=bar.update)
-        session_truth["recordings"]["board"] = {"t_start_s": timeline_s, "duration_s": board["duration_s"],
-                                                "wall_time_s": time.perf_counter() - t0}
-        timeline_s += board["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
-        bar.set_description("background")
-        simulate_background(session, cameras, rng_board, n_frames=config.background_frames,
-                            clocks=clocks_at(timeline_s), host_offset_s=host_offset0_s + timeline_s)
-        session_truth["recordings"]["background"] = {"t_start_s": timeline_s}
-        timeline_s += config.background_frames / 30.0 + PAUSE_BETWEEN_RECORDINGS_S
+        rngs = dict(zip(studio.cameras, (np.random.default_rng(s) for s in s_render.spawn(len(studio.cameras)))))
+        cam_truth = _render_trial(trial, studio.cameras, studio.clocks_at(timeline_s), motion, studio.surface, rngs,
+                                  host_offset_s, config.workers, bar)
+        timing["depth"] = time.perf_counter() - t0 - sum(timing.values())
+    _write_json(tdir / "clocks.json", {"host_offset_s": host_offset_s, "t_start_session_s": timeline_s,
+                                       "cameras": cam_truth, "cpus": cpu_truth})
+    return {"t_start_s": timeline_s, "duration_s": motion.duration_s, "wall_time_s": timing}
 
-    motion_name = config.motion if config.motion in MOTION_TYPES else Path(config.motion).stem
-    for i, ((_, s_garment, s_packets, s_render), motion) in enumerate(zip(trial_seeds, motions)):
-        r_garment, r_packets = (np.random.default_rng(s) for s in (s_garment, s_packets))
+
+def simulate_session(out: str | Path, config: SimulationConfig, *, progress: bool = True) -> Session:
+    """Write a whole simulated session to `out` (a new directory); returns the Session.
+
+    Steps: the studio (`_build_studio`), the calibration recordings (`_record_calibration`,
+    with config.depth), every trial (`_simulate_trial`), then truth/session.json."""
+    config.validate()
+    if (Path(out) / "session.json").exists():
+        raise InputError("already holds a session; choose a new directory", source=str(out))
+    s_subject, s_cameras, s_board, s_trials = np.random.SeedSequence(config.seed).spawn(4)
+    subject = Subject.random(np.random.default_rng(s_subject))
+    # every trial's motion first: a motion that cannot be made (a BVH no joint map fits, a trial
+    # too short) is refused before anything is written or rendered
+    trial_seeds = [s_trial.spawn(4) for s_trial in s_trials.spawn(config.trials)]
+    motions = [make_motion(config, subject.dims, np.random.default_rng(s_motion)) for s_motion, *_ in trial_seeds]
+    studio = _build_studio(out, config, subject, s_cameras)
+    bar = tqdm(total=0, unit="frame", desc="simulate", disable=not progress, dynamic_ncols=True)
+    recordings: dict = {}
+    timeline_s = 0.0
+    if config.depth:
+        timeline_s = _record_calibration(studio, config, np.random.default_rng(s_board), recordings, bar)
+    motion_name = _motion_name(config)
+    for i, (seeds, motion) in enumerate(zip(trial_seeds, motions)):
         trial_id = f"{motion_name}-{i + 1:02d}"
-        bar.set_description(f"{trial_id} IMU")
-        t0 = time.perf_counter()
-        timing = {}
-        truth = simulate_garment(motion, garment, r_garment, displacement=config.displacement,
-                                 truth_rate_hz=TRUTH_RATE_HZ, ir_distance=ir)
-        timing["motion_imu"] = time.perf_counter() - t0
-        host_offset_s = host_offset0_s + timeline_s
-        rates = dict(garment.rates_hz, kinect=30.0, truth=TRUTH_RATE_HZ)
-        trial = session.create_trial(trial_id, subject=subject.name, motion=motion_name, repetition=i + 1,
-                                     repetitions=getattr(motion, "meta", {}).get("repetitions"),
-                                     speed=config.speed, seconds=motion.duration_s, t_start_host_s=host_offset_s,
-                                     rates=rates, simulated=True)
-        tdir = session.truth_dir / trial_id
-        write_truth(tdir, motion, truth)
-        timing["truth"] = time.perf_counter() - t0 - timing["motion_imu"]
-        bar.set_description(f"{trial_id} packets")
-        cpu_truth = write_capture(truth.samples, garment, trial.packets_path, rng=r_packets,
-                                  host_offset_s=host_offset_s)
-        cam_truth = {}
-        timing["packets"] = time.perf_counter() - t0 - timing["motion_imu"] - timing["truth"]
-        if config.depth:
-            bar.set_description(f"{trial_id} depth")
-            bar.total = (bar.total or 0) + int(np.ceil(motion.duration_s * 30.0)) * len(cameras)
-            bar.refresh()
-            rngs = dict(zip(cameras, (np.random.default_rng(s) for s in s_render.spawn(len(cameras)))))
-            cam_truth = _render_trial(trial, cameras, config.kinect, clocks_at(timeline_s), motion, surface, rngs,
-                                      host_offset_s, config.workers, bar)
-            timing["depth"] = time.perf_counter() - t0 - sum(timing.values())
-        _write_json(tdir / "clocks.json", {"host_offset_s": host_offset_s, "t_start_session_s": timeline_s,
-                                           "cameras": cam_truth, "cpus": cpu_truth})
-        session_truth["recordings"][trial_id] = {"t_start_s": timeline_s, "duration_s": motion.duration_s,
-                                                 "wall_time_s": timing}
-        timeline_s += motion.duration_s + PAUSE_BETWEEN_RECORDINGS_S
+        recordings[trial_id] = _simulate_trial(studio, config, trial_id, i + 1, seeds, motion, timeline_s, bar)
+        timeline_s += recordings[trial_id]["duration_s"] + PAUSE_BETWEEN_RECORDINGS_S
     bar.close()
-    _write_json(session.truth_dir / "session.json", {**session_truth, "subject": subject.to_dict(),
-                                                     "config": {k: v for k, v in asdict(config).items()
-                                                                if k != "displacement"},
-                                                     "displacement": asdict(config.displacement)})
-    return session
+    _write_json(studio.session.truth_dir / "session.json", {
+        "host_offset_s": studio.host_offset0_s, "cameras": {cam: c.to_dict() for cam, c in studio.clocks.items()},
+        "devices": {cam: dc.device.to_dict() for cam, dc in studio.cameras.items()},
+        "sensor_effects": list(next(iter(studio.cameras.values())).effects.enabled),
+        "recordings": recordings, "subject": studio.subject.to_dict(),
+        "config": {k: v for k, v in asdict(config).items() if k != "displacement"},
+        "displacement": asdict(config.displacement)})
+    return studio.session
