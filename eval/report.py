@@ -200,3 +200,44 @@ def motion_table_from_reports(reports: list[tuple[str, Path]], path: Path) -> Pa
     motions = sorted(sums)
     table = np.array([np.where(counts[m] > 0, sums[m] / np.maximum(counts[m], 1), np.nan) for m in motions])
     return _write_table(path, motions, table)
+
+
+def trial_joint_means(csv_path: Path) -> np.ndarray:
+    """(12,) mean Euler-norm error per joint, degrees, of one trial's eval/per_joint.csv (JOINT_LABELS order)."""
+    _, rows = read_csv_rows(csv_path, required=PER_JOINT_HEADER, what="per-joint errors (run `gtcapture evaluate`)")
+    by_joint = {r[0]: parse_number(r[1]) for r in rows}
+    return np.array([by_joint.get(label, np.nan) for label in JOINT_LABELS], dtype=np.float64)
+
+
+def motion_table_over_trials(reports: list[tuple[str, Path]]) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """Table III as the paper gives it: per motion type, the mean ± std over trials of each trial's
+    mean error per joint.  reports: (motion, TRIAL/eval/per_joint.csv) pairs.  Returns motions,
+    n_trials (M,), mean_deg (M, 12) and std_deg (M, 12) (sample std, NaN for a single trial)."""
+    per_motion: dict[str, list[np.ndarray]] = {}
+    for motion, csv_path in reports:
+        per_motion.setdefault(motion, []).append(trial_joint_means(csv_path))
+    motions = sorted(per_motion)
+    stacks = [np.array(per_motion[m]) for m in motions]
+    mean = np.array([np.nanmean(s, axis=0) for s in stacks]).reshape(len(motions), len(JOINT_LABELS))
+    std = np.array([np.nanstd(s, axis=0, ddof=1) if len(s) > 1 else np.full(len(JOINT_LABELS), np.nan)
+                    for s in stacks]).reshape(len(motions), len(JOINT_LABELS))
+    return motions, np.array([len(s) for s in stacks]), mean, std
+
+
+def write_motion_table_over_trials(reports: list[tuple[str, Path]], csv_path: Path, md_path: Path) -> tuple[Path, Path]:
+    """table_iii_trials.csv (motion, n_trials, then <joint> mean and <joint> std columns, degrees)
+    and a Markdown table of "mean ± std" cells, motions as rows, as the paper's Table III."""
+    motions, n, mean, std = motion_table_over_trials(reports)
+    header = ["motion", "n_trials", *[f"{j} {s}_deg" for j in JOINT_LABELS for s in ("mean", "std")]]
+    rows = [[m, k, *np.stack([mu, sd], axis=1).reshape(-1)] for m, k, mu, sd in zip(motions, n, mean, std)]
+    write_csv(csv_path, header, rows)
+
+    def cell(mu: float, sd: float) -> str:
+        return "–" if not np.isfinite(mu) else f"{mu:.1f}" + (f" ± {sd:.1f}" if np.isfinite(sd) else "")
+
+    lines = ["Mean error (Euler norm, degrees) per motion type and joint, mean ± std over trials.", "",
+             "| motion | trials | " + " | ".join(JOINT_LABELS) + " |", "|---|---|" + "---|" * len(JOINT_LABELS)]
+    lines += [f"| {m} | {k} | " + " | ".join(cell(a, b) for a, b in zip(mu, sd)) + " |"
+              for m, k, mu, sd in zip(motions, n, mean, std)]
+    atomic.write_text(md_path, "\n".join(lines) + "\n")
+    return Path(csv_path), Path(md_path)

@@ -1,103 +1,238 @@
-"""`gtcapture batch SESSION...`: regenerate the wearable and evaluation outputs of whole datasets.
+"""`gtcapture batch SESSION...`: regenerate the outputs of whole datasets, on a Dask cluster.
 
-For every trial of every session it runs the stages in order — ingest (packets.bin →
-imu.npz), fuse (→ orientations.npz, joint_angles.csv), fit (both Kinects → gt/skeleton.bvh;
-skipped for a trial without depth streams), evaluate (→ eval/) — and then each session's
-Table III.  It is resumable: a stage whose outputs are all newer than its
-inputs is skipped, so an interrupted batch picks up where it stopped (`--force` redoes
-everything).  A trial that fails is reported and the batch goes on with the next one; the exit
-code is 1 if any trial failed.
+For every trial of every session the stages ingest (packets.bin → imu.npz), fuse
+(→ orientations.npz, joint_angles.csv), fit (both Kinects → gt/skeleton.bvh, in overlapping
+chunks; only for trials with depth streams) and evaluate (→ eval/, trial.rrd) run as Dask tasks,
+then each session's Table III is written.  A stage runs exactly when its key changes: a digest
+of its inputs' contents, its settings and its code (docs/batch.md); `--dry-run` lists what would
+run and why.  The tasks run on a local cluster of worker processes (`--workers`, default one per
+core) or on an existing Dask cluster (`--scheduler tcp://HOST:PORT`).  A failed task is retried
+once, then reported with its trial and stage, and the batch goes on; the exit code is 1 if any
+trial failed.  Every run writes a manifest; `--diff OLD_MANIFEST` reports how far each trial's
+ground truth moved since that run.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
+import os
 import sys
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
-from eval.report import motion_table_from_reports
+from eval.report import motion_table_from_reports, write_motion_table_over_trials
+from gtcapture import atomic
+from gtcapture.cli import batch_tasks, manifest
+from gtcapture.cli.chunked_fit import DEFAULT_CHUNK_FRAMES, DEFAULT_OVERLAP_FRAMES, plan_chunks
+from gtcapture.cli.stage_keys import STAGE_NAMES, StagePlan, plan_trial
+from gtcapture.content_hash import DigestCache
 from gtcapture.errors import InputError
 from gtcapture.layout import Session, Trial
 
 
-@dataclass(frozen=True)
-class Stage:
-    name: str
-    inputs: Callable[[Trial], list[Path]]
-    outputs: Callable[[Trial], list[Path]]
-    argv: Callable[[Trial], list[str]]
-    applies: Callable[[Trial], bool] = lambda trial: True
-
-
-STAGES = (
-    Stage("ingest", lambda t: [t.packets_path], lambda t: [t.imu_path, t.ingest_report_path],
-          lambda t: ["ingest", str(t.path)]),
-    Stage("fuse", lambda t: [t.imu_path],
-          lambda t: [t.orientations_path, t.joint_angles_path],
-          lambda t: ["fuse", str(t.path)]),
-    Stage("fit", lambda t: [t.kinect(cam).frames_path for cam in t.session.camera_names],
-          lambda t: [t.skeleton_path, t.confidence_path],
-          lambda t: ["fit", str(t.path), "--quiet", "--force"],
-          lambda t: all(t.kinect(cam).frames_path.is_file() for cam in t.session.camera_names)),
-    Stage("evaluate", lambda t: [t.joint_angles_path, t.orientations_path, t.skeleton_path],
-          lambda t: [t.report_path], lambda t: ["evaluate", str(t.path), "--no-rrd"]),
-)
-
-
-def is_current(stage: Stage, trial: Trial) -> bool:
-    """True when every output exists and is newer than every input (the stage can be skipped)."""
-    outs, ins = stage.outputs(trial), [p for p in stage.inputs(trial) if p.exists()]
-    if not all(p.is_file() for p in outs):
-        return False
-    return not ins or min(p.stat().st_mtime for p in outs) >= max(p.stat().st_mtime for p in ins)
-
-
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("batch", help="ingest, fuse and evaluate every trial of whole sessions, resumably")
+    p = sub.add_parser("batch", help="regenerate every trial of whole sessions on a Dask cluster, by stage keys",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sessions", nargs="+", type=Path, help="session directories")
-    p.add_argument("--stages", default="ingest,fuse,fit,evaluate",
-                   help="comma-separated subset (default all: ingest, fuse, fit, evaluate)")
-    p.add_argument("--force", action="store_true", help="redo stages whose outputs are up to date")
+    p.add_argument("--stages", default=",".join(STAGE_NAMES),
+                   help=f"comma-separated subset (default all: {', '.join(STAGE_NAMES)})")
+    p.add_argument("--force", action="store_true", help="rerun the selected stages even where their keys match")
+    p.add_argument("--dry-run", action="store_true", help="list what would run and which input changed; run nothing")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes of the local cluster (default: one per core)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this existing Dask cluster instead")
+    p.add_argument("--no-rrd", action="store_true", help="evaluate without writing trial.rrd")
+    p.add_argument("--fit-chunk-frames", type=int, default=DEFAULT_CHUNK_FRAMES,
+                   help=f"frames per fit task (default {DEFAULT_CHUNK_FRAMES})")
+    p.add_argument("--fit-overlap-frames", type=int, default=DEFAULT_OVERLAP_FRAMES,
+                   help=f"lead-in frames of every fit chunk after the first (default {DEFAULT_OVERLAP_FRAMES})")
+    p.add_argument("--manifest", type=Path, help="where to write this run's manifest "
+                   "(default FIRST_SESSION/batch/manifest-<UTC time>.json)")
+    p.add_argument("--diff", type=Path, metavar="OLD_MANIFEST",
+                   help="report which trials' ground truth moved since that manifest, and by how much")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from gtcapture.cli import main as gtcapture_main
+def digest_cache(session: Session) -> DigestCache:
+    return DigestCache(session.path, session.path / "batch" / "digests.json")
 
-    wanted = [s.strip() for s in args.stages.split(",") if s.strip()]
-    unknown = sorted(set(wanted) - {s.name for s in STAGES})
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None, workers: int | None):
+    """A distributed.Client on the cluster at `scheduler`, or on a new local cluster of
+    `workers` single-threaded worker processes (default os.cpu_count())."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        with Client(scheduler) as client:
+            yield client
+        return
+    n = workers or os.cpu_count() or 1
+    if n < 1:
+        raise InputError(f"--workers must be ≥ 1, got {n}")
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        yield client
+
+
+def _submit_trial(client, plans: list[StagePlan]) -> tuple[dict, dict]:
+    """Submit a trial's stages that run, chained (one writer of trial.json at a time; the fit's
+    chunks run beside the earlier stages).  Returns {future: stage} and {chunk future: frames}."""
+    futures, chunk_frames, prev = {}, {}, []
+    for plan in plans:
+        if not plan.runs:
+            continue
+        trial, path = plan.trial, str(plan.trial.path)
+        tag = f"{manifest.trial_name(trial)}-{plan.key[:12]}"
+        if plan.stage.name == "fit":
+            settings = plan.parts["settings"]
+            n_frames = len(_pairs(trial))
+            chunks = plan_chunks(n_frames, settings["chunk_frames"], settings["overlap_frames"])
+            height = client.submit(batch_tasks.fit_height, path, settings["height"], key=f"fit-height-{tag}",
+                                   retries=1)
+            chunk_futs = [client.submit(batch_tasks.fit_chunk, path, c, height, key=f"fit-chunk{c.index}-{tag}",
+                                        retries=1) for c in chunks]
+            fut = client.submit(batch_tasks.fit_stitch, path, plan.key, plan.parts, height, chunk_futs, *prev,
+                                key=f"fit-{tag}", retries=1)
+            futures.update({height: "fit", **{f: "fit" for f in chunk_futs}})
+            chunk_frames.update({f: c.stop - c.start for f, c in zip(chunk_futs, chunks)})
+        else:
+            outputs = [str(p) for p in plan.stage.outputs(trial, plan.options)]
+            fut = client.submit(batch_tasks.run_command, path, plan.stage.name, plan.stage.argv(trial, plan.options),
+                                outputs, plan.key, plan.parts, *prev, key=f"{plan.stage.name}-{tag}", retries=1)
+        futures[fut] = plan.stage.name
+        prev = [fut]
+    return futures, chunk_frames
+
+
+def _pairs(trial: Trial):
+    from gtcapture.fit.person import pair_frames
+
+    return pair_frames({cam: trial.kinect(cam) for cam in trial.session.camera_names})
+
+
+def execute(client, plans: dict[Trial, list[StagePlan]], *, progress: bool = True
+            ) -> tuple[list[batch_tasks.StageResult], dict[Trial, str]]:
+    """Run every plan that runs on the client's cluster; returns the finished stages' results
+    and {trial: error} of the trials that failed (their later stages did not run)."""
+    from distributed import as_completed
+
+    owner, chunk_frames, remaining = {}, {}, {}
+    for trial, trial_plans in plans.items():
+        futures, chunks = _submit_trial(client, trial_plans)
+        owner.update({f: (trial, stage) for f, stage in futures.items()})
+        chunk_frames.update(chunks)
+        if futures:
+            remaining[trial] = len(futures)
+    bar_trials = tqdm(total=len(remaining), desc="trials", unit="trial", file=sys.stderr, disable=not progress)
+    bar_frames = tqdm(total=sum(chunk_frames.values()), desc="frames fitted", unit="frame", file=sys.stderr,
+                      disable=not progress or not chunk_frames)
+    results, failures = [], {}
+    for fut in as_completed(list(owner), raise_errors=False):
+        trial, stage = owner[fut]
+        if fut.status == "finished":
+            if fut in chunk_frames:
+                bar_frames.update(chunk_frames[fut])
+            result = fut.result()
+            if isinstance(result, batch_tasks.StageResult):
+                results.append(result)
+        elif trial not in failures:
+            exc = fut.exception()
+            failures[trial] = str(exc) if isinstance(exc, batch_tasks.StageError) else \
+                f"{trial.path} [{stage}]: {type(exc).__name__}: {exc}"
+        remaining[trial] -= 1
+        if remaining[trial] == 0:
+            bar_trials.update()
+        fut.release()
+    bar_frames.close()
+    bar_trials.close()
+    return results, failures
+
+
+def run(args: argparse.Namespace) -> int:
+    selected = tuple(s.strip() for s in args.stages.split(",") if s.strip())
+    unknown = sorted(set(selected) - set(STAGE_NAMES))
     if unknown:
-        raise InputError(f"unknown stages {unknown}; known: {[s.name for s in STAGES]}")
-    stages = [s for s in STAGES if s.name in wanted]
+        raise InputError(f"unknown stages {unknown}; known: {list(STAGE_NAMES)}")
+    old_manifest = manifest.read_manifest(args.diff) if args.diff else None
     sessions = [Session.open(p) for p in args.sessions]
-    work = [(session, session.trial(tid)) for session in sessions for tid in session.trial_ids()]
-    failed, ran, skipped, not_applicable = [], 0, 0, 0
-    for session, trial in tqdm(work, desc="trials", unit="trial", file=sys.stderr):
-        for stage in stages:
-            if not stage.applies(trial):
-                not_applicable += 1
-                continue
-            if not args.force and is_current(stage, trial):
-                skipped += 1
-                continue
-            code = gtcapture_main(stage.argv(trial))
-            ran += 1
-            if code:
-                failed.append(f"{trial.path} ({stage.name}, exit {code})")
-                break
-    if any(s.name == "evaluate" for s in stages):
-        for session in sessions:
-            reports = [(str(t.meta.get("motion", "")), t.eval_dir / "per_joint.csv")
-                       for t in (session.trial(tid) for tid in session.trial_ids())
-                       if (t.eval_dir / "per_joint.csv").is_file()]
-            if reports:
-                motion_table_from_reports(reports, session.path / "eval" / "table_iii.csv")
-    print(f"batch: {len(work)} trials, {ran} stage runs, {skipped} up to date, {not_applicable} not applicable, "
-          f"{len(failed)} failed", file=sys.stderr)
-    for line in failed:
-        print(f"  failed: {line}", file=sys.stderr)
-    return 1 if failed else 0
+    caches = {s.path: digest_cache(s) for s in sessions}
+    options = {"no_rrd": args.no_rrd, "chunk_frames": args.fit_chunk_frames, "overlap_frames": args.fit_overlap_frames}
+    plan_chunks(1, args.fit_chunk_frames, args.fit_overlap_frames)  # check the chunk settings before any work
+    plans = {trial: plan_trial(trial, options, caches[s.path], selected, args.force)
+             for s in sessions for trial in (s.trial(tid) for tid in s.trial_ids())}
+    for cache in caches.values():
+        cache.save()
+    n_runs = sum(p.runs for ps in plans.values() for p in ps)
+    if args.dry_run:
+        for trial, trial_plans in plans.items():
+            for p in trial_plans:
+                if p.stage.name in selected:
+                    print(f"{manifest.trial_name(trial)} {p.stage.name}: "
+                          f"{'runs — ' + p.reason if p.runs else 'current'}")
+        print(f"batch --dry-run: {len(plans)} trials, {n_runs} stage runs would run")
+        return 0
+
+    results, failures = [], {}
+    if n_runs:
+        with dask_client(args.scheduler, args.workers) as client:
+            print(f"batch: Dask dashboard {client.dashboard_link}", file=sys.stderr)
+            results, failures = execute(client, plans, progress=not args.quiet)
+    for r in results:
+        trial_path = Path(r.trial_path)
+        cache = caches[trial_path.parent.parent]
+        for rel, (fingerprint, digest) in r.digests.items():
+            cache.put(trial_path / rel, fingerprint, digest)
+    for cache in caches.values():
+        cache.save()
+
+    if "evaluate" in selected:
+        _write_tables(sessions)
+    seconds = {(r.trial_path, r.stage): r.seconds for r in results}
+    entries = {}
+    for trial, trial_plans in plans.items():
+        entry = manifest.trial_entry(trial, trial_plans, failures.get(trial))
+        for stage, e in entry["stages"].items():
+            e["seconds"] = seconds.get((str(trial.path), stage))
+        entries[manifest.trial_name(trial)] = entry
+    manifest_path = manifest.write_manifest(args.manifest or manifest.default_manifest_path(sessions[0]), entries,
+                                            argv=sys.argv[1:])
+    print(f"manifest: {manifest_path}", file=sys.stderr)
+    if old_manifest is not None:
+        _report_diff(old_manifest, manifest.read_manifest(manifest_path), manifest_path)
+
+    n_stages = sum(p.stage.name in selected for ps in plans.values() for p in ps)
+    n_not_applicable = len(plans) * len(selected) - n_stages
+    print(f"batch: {len(plans)} trials, {n_runs} stage runs, {n_stages - n_runs} up to date, "
+          f"{n_not_applicable} not applicable, {len(failures)} failed", file=sys.stderr)
+    for error in failures.values():
+        print(f"  failed: {error}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _write_tables(sessions: list[Session]) -> None:
+    for session in sessions:
+        reports = [(str(t.meta.get("motion", "")), t.eval_dir / "per_joint.csv")
+                   for t in (session.trial(tid) for tid in session.trial_ids())
+                   if (t.eval_dir / "per_joint.csv").is_file()]
+        if reports:
+            motion_table_from_reports(reports, session.path / "eval" / "table_iii.csv")
+            write_motion_table_over_trials(reports, session.path / "eval" / "table_iii_trials.csv",
+                                           session.path / "eval" / "table_iii.md")
+
+
+def _report_diff(old: dict, new: dict, new_path: Path) -> None:
+    diff = manifest.diff_manifests(old, new)
+    out = atomic.write_json(new_path.with_name(new_path.stem + "-diff.json"), diff, overwrite=False)
+    for name, d in diff.items():
+        if d["status"] == "moved":
+            print(f"{name}: ground truth moved: joints {d['mean_joint_position_change_mm']:.1f} mm mean "
+                  f"({d['max_joint_position_change_mm']:.1f} max), joint angles {d['mean_joint_angle_change_deg']:.2f}° "
+                  f"mean ({d['max_joint_angle_change_deg']:.2f}° max) over {d['frames']} frames")
+        else:
+            print(f"{name}: {d['status']}")
+    print(f"diff: {out}", file=sys.stderr)

@@ -36,18 +36,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = False) -> tuple[SequenceFit, np.ndarray]:
-    """Segment and fit every paired frame of a trial; returns the fit and t_host_s (F,) of its frames."""
+def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = False,
+              frames: range | None = None) -> tuple[SequenceFit, np.ndarray]:
+    """Segment and fit the paired frames of a trial (all, or the pair indices `frames`; the
+    first one fitted from the T-pose, see fit_sequence); returns the fit and t_host_s (F,) of
+    its frames."""
     seg = PersonSegmenter.for_trial(trial)
     pairs = pair_frames(seg.streams)
     cams = pairs.cameras
-    bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
+    frames = range(len(pairs)) if frames is None else frames
+    if len(frames) == 0 or frames.start < 0 or frames.stop > len(pairs):
+        raise InputError(f"frames {frames} are not within the trial's {len(pairs)} paired frames", source=str(trial.path))
+    bar = tqdm(total=len(frames), unit="frame", desc="fitting", disable=not progress)
     # Segmentation (PNG decoding, open3d) runs in a thread ahead of the fit.
     with ThreadPoolExecutor(max_workers=1) as pool:
-        clouds = pool.map(lambda i: seg.segment_frames({c: pairs.frames[c][i] for c in cams}), range(len(pairs)))
+        clouds = pool.map(lambda i: seg.segment_frames({c: pairs.frames[c][i] for c in cams}), frames)
         fit = fit_sequence(clouds, height_m=height_m, progress=bar.update)
     bar.close()
-    return fit, pairs.t_host_s
+    return fit, pairs.t_host_s[np.asarray(frames)]
 
 
 def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, *, overwrite: bool = False) -> Path:

@@ -1,0 +1,120 @@
+"""The batch's tasks, as Dask runs them on its workers (module-level functions of picklable
+arguments, so any worker process — local or on another machine — can import and run them).
+
+Every task that writes a trial's outputs hashes them and records the stage key in trial.json
+(gtcapture.cli.stage_keys.record_key) after the stage's own `Trial.record_outputs`: an output
+without a recorded key is never taken as current, so a task killed mid-way is simply redone.
+A task raises StageError naming the trial, the stage and the error; Dask retries it once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gtcapture.cli import chunked_fit
+from gtcapture.cli.fit import write_ground_truth
+from gtcapture.cli.stage_keys import record_key
+from gtcapture.content_hash import file_digest, stat_fingerprint
+from gtcapture.layout import Trial
+
+LOG_TAIL_CHARS = 2000
+
+
+class StageError(Exception):
+    """A stage of a trial failed: the message names the trial, the stage and the error."""
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What a finished task reports: trial path, stage, seconds it took, frames it fitted, and
+    {output path inside the trial: (stat fingerprint, digest)} for the client's digest cache."""
+
+    trial_path: str
+    stage: str
+    seconds: float
+    frames: int = 0
+    digests: dict = field(default_factory=dict)
+
+
+@contextlib.contextmanager
+def _stage_context(trial: Trial, stage: str):
+    """Capture the stage's printing; turn any error into a StageError with the log's tail."""
+    log = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            yield
+    except Exception as e:  # noqa: BLE001 — every failure of a stage is reported, not fatal
+        tail = log.getvalue()[-LOG_TAIL_CHARS:].strip()
+        detail = f"{type(e).__name__}: {e}" + (f"\n{tail}" if tail else "")
+        if not isinstance(e, (OSError, ValueError)):
+            detail += "\n" + "".join(traceback.format_exception(e)[-3:])
+        raise StageError(f"{trial.path} [{stage}]: {detail}") from None
+
+
+def _record(trial: Trial, outputs: list[str], key: str, parts: dict) -> dict:
+    digests, rel = {}, {}
+    for p in outputs:
+        name = Path(p).relative_to(trial.path).as_posix()
+        digests[name] = (stat_fingerprint(p), file_digest(p))
+        rel[name] = digests[name][1]
+    record_key(trial, [Path(p) for p in outputs], key, parts, rel)
+    return digests
+
+
+def run_command(trial_path: str, stage: str, argv: list[str], outputs: list[str], key: str, parts: dict,
+                *after) -> StageResult:
+    """Run a stage's gtcapture command on a trial; `after`: results of the tasks it waits for."""
+    from gtcapture.cli import build_parser
+
+    trial = Trial.open(trial_path)
+    t0 = time.perf_counter()
+    with _stage_context(trial, stage):
+        args = build_parser().parse_args(argv)
+        code = int(args.func(args) or 0)
+        if code:
+            raise RuntimeError(f"`gtcapture {' '.join(argv)}` exited with {code}")
+        digests = _record(trial, outputs, key, parts)
+    return StageResult(trial_path, stage, time.perf_counter() - t0, 0, digests)
+
+
+def fit_height(trial_path: str, height_m: float | None) -> tuple[float, float]:
+    """The subject's height, m, and the seconds it took to find it."""
+    trial = Trial.open(trial_path)
+    t0 = time.perf_counter()
+    with _stage_context(trial, "fit"):
+        return chunked_fit.fit_height(trial, height_m), time.perf_counter() - t0
+
+
+def fit_chunk(trial_path: str, chunk: chunked_fit.Chunk, height: tuple[float, float]):
+    """One chunk's fit: (chunk, SequenceFit, t_host_s, seconds)."""
+    trial = Trial.open(trial_path)
+    t0 = time.perf_counter()
+    with _stage_context(trial, "fit"):
+        fit, t_host_s = chunked_fit.fit_chunk(trial, chunk, height[0])
+    return chunk, fit, t_host_s, time.perf_counter() - t0
+
+
+def fit_stitch(trial_path: str, key: str, parts: dict, height: tuple[float, float], chunks: list,
+               *after) -> StageResult:
+    """Stitch the chunks' fits, write gt/skeleton.bvh and gt/confidence.csv, record them."""
+    trial = Trial.open(trial_path)
+    t0 = time.perf_counter()
+    with _stage_context(trial, "fit"):
+        fit, t_host_s, seam_mm = chunked_fit.stitch([c[0] for c in chunks], [c[1] for c in chunks],
+                                                    [c[2] for c in chunks])
+        write_ground_truth(trial, fit, t_host_s, overwrite=True)
+        outputs = [trial.skeleton_path, trial.confidence_path]
+        settings = parts["settings"]
+        trial.record_outputs("fit", outputs, height_m=fit.dims.height_m, chunk_frames=settings["chunk_frames"],
+                             overlap_frames=settings["overlap_frames"],
+                             seam_mm=[None if not np.isfinite(s) else round(float(s), 2) for s in seam_mm])
+        digests = _record(trial, [str(p) for p in outputs], key, parts)
+    seconds = height[1] + sum(c[3] for c in chunks) + time.perf_counter() - t0
+    return StageResult(trial_path, "fit", seconds, len(t_host_s), digests)
