@@ -1,26 +1,247 @@
+"""gtcapture batch: stage keys, Dask runs (a LocalCluster; a `dask scheduler` with two `dask worker`
+processes), kill -9 of the batch and of a worker, failures, the manifest and its diff.
+
+One small simulated dataset (2 trials × 4 s, no depth, so the fit does not apply) is shared by
+the tests; each runs on its own copy and compares the outputs' digests with a single-process run
+of the stage commands."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from gtcapture.cli import main
+from gtcapture.cli.manifest import skeleton_change
+from gtcapture.content_hash import DigestCache, changed_parts, file_digest, stage_key
+
+ROOT = Path(__file__).resolve().parents[1]
+OUTPUTS = ("wearable/imu.npz", "wearable/ingest_report.json", "wearable/orientations.npz",
+           "wearable/joint_angles.csv", "eval/per_joint.csv", "eval/report.md", "eval/profile.csv")
 
 
-def test_batch_runs_every_stage_then_resumes_without_redoing(tmp_path, capsys):
-    out = tmp_path / "s"
-    assert main(["simulate", str(out), "--motion", "arm-swing", "--seconds", "10", "--trials", "2",
+def output_digests(session: Path) -> dict[str, str]:
+    return {f"{t.name}/{rel}": file_digest(t / rel) for t in sorted((session / "trials").iterdir()) for rel in OUTPUTS}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """(session, digests of a single-process run of ingest, fuse, evaluate on every trial)."""
+    base = tmp_path_factory.mktemp("batch")
+    session = base / "s"
+    assert main(["simulate", str(session), "--motion", "arm-swing", "--seconds", "4", "--trials", "2",
                  "--no-depth", "--quiet", "--seed", "5"]) == 0
-    assert main(["batch", str(out)]) == 0
-    # no depth was simulated, so the skeleton fit does not apply
-    assert "6 stage runs, 0 up to date, 2 not applicable, 0 failed" in capsys.readouterr().err
-    table = (out / "eval" / "table_iii.csv").read_text().splitlines()
-    assert table[0].startswith("motion,Middle spine") and table[1].startswith("arm-swing,")
-    # the table from the trials' reports equals the one evaluate computes over all samples
-    assert main(["evaluate", str(out), "--no-rrd"]) == 0
-    again = (out / "eval" / "table_iii.csv").read_text().splitlines()
-    np.testing.assert_allclose([float(v) for v in table[1].split(",")[1:]],
-                               [float(v) for v in again[1].split(",")[1:]], atol=1e-3)
-    capsys.readouterr()
-    assert main(["batch", str(out)]) == 0  # everything is up to date now
-    assert "0 stage runs, 6 up to date" in capsys.readouterr().err
-    trial = next((out / "trials").iterdir())
-    (trial / "wearable" / "imu.npz").unlink()  # a lost output is regenerated, and what follows it
-    assert main(["batch", str(out)]) == 0
-    assert "3 stage runs, 3 up to date" in capsys.readouterr().err
+    reference = base / "reference"
+    shutil.copytree(session, reference)
+    for trial in sorted((reference / "trials").iterdir()):
+        for argv in (["ingest", str(trial)], ["fuse", str(trial)], ["evaluate", str(trial), "--no-rrd"]):
+            assert main(argv) == 0
+    return session, output_digests(reference)
+
+
+def copy_session(src: Path, dst: Path) -> Path:
+    """A copy as rsync without -t makes it: new inodes and mtimes."""
+    shutil.copytree(src, dst, copy_function=shutil.copy)
+    return dst
+
+
+def python_env() -> dict:
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def recorded_keys(session: Path) -> int:
+    return sum("key" in e for t in (session / "trials").iterdir()
+               for e in json.loads((t / "trial.json").read_text()).get("provenance", {}).values())
+
+
+# -- content digests and keys ---------------------------------------------------------------
+
+def test_npz_digest_is_of_the_arrays_not_the_container(tmp_path):
+    a = {"t_s": np.arange(5.0), "q": np.ones((5, 4), dtype=np.float32)}
+    np.savez(tmp_path / "a.npz", **a)
+    np.savez_compressed(tmp_path / "b.npz", **a)
+    assert (tmp_path / "a.npz").read_bytes() != (tmp_path / "b.npz").read_bytes()
+    assert file_digest(tmp_path / "a.npz") == file_digest(tmp_path / "b.npz")
+    np.savez(tmp_path / "c.npz", t_s=np.arange(5.0), q=np.ones((5, 4)))  # float64 now
+    assert file_digest(tmp_path / "c.npz") != file_digest(tmp_path / "a.npz")
+
+
+def test_digest_cache_rereads_only_what_changed(tmp_path, monkeypatch):
+    import gtcapture.content_hash as ch
+
+    stream = tmp_path / "cam0"
+    (stream / "depth").mkdir(parents=True)
+    for i in range(3):
+        (stream / "depth" / f"{i:06d}.png").write_bytes(bytes([i]) * 100)
+    reads = []
+    monkeypatch.setattr(ch, "file_digest", lambda p: reads.append(Path(p).name) or file_digest(p))
+    cache = DigestCache(tmp_path, tmp_path / "cache.json")
+    first = cache.digest(stream)
+    assert len(reads) == 3
+    cache.save()
+    again = DigestCache(tmp_path, tmp_path / "cache.json")  # a new run reads the saved cache
+    assert again.digest(stream) == first and len(reads) == 3
+    (stream / "depth" / "000001.png").write_bytes(b"x" * 100)  # same size, new content and mtime
+    changed = again.digest(stream)
+    assert changed != first and reads[3:] == ["000001.png"]
+    assert again.digest(tmp_path / "absent") == "missing"
+
+
+def test_stage_key_and_changed_parts():
+    parts = {"inputs": {"calibration.json": "a"}, "settings": {"beta": 0.1}, "code": {"source": "c"}}
+    moved = {**parts, "inputs": {"calibration.json": "b"}}
+    assert stage_key(parts) == stage_key(json.loads(json.dumps(parts)))
+    assert stage_key(parts) != stage_key(moved)
+    assert changed_parts(parts, moved) == ["inputs.calibration.json"]
+    assert changed_parts(None, {"x": 1}) == ["x"]
+
+
+# -- runs on Dask -----------------------------------------------------------------------------
+
+def test_local_cluster_matches_single_process_then_keys_decide(dataset, tmp_path, capsys):
+    session, reference = dataset
+    out = copy_session(session, tmp_path / "s")
+    assert main(["batch", str(out), "--workers", "2", "--no-rrd", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "Dask dashboard http" in err
+    assert "6 stage runs, 0 up to date, 2 not applicable, 0 failed" in err
+    assert output_digests(out) == reference
+    trial = json.loads((out / "trials" / "arm-swing-01" / "trial.json").read_text())
+    entry = trial["provenance"]["wearable/joint_angles.csv"]
+    assert entry["stage"] == "fuse" and entry["sha256"] == reference["arm-swing-01/wearable/joint_angles.csv"]
+    assert entry["key"] == stage_key(entry["key_parts"])
+    assert entry["key_parts"]["inputs"]["wearable/imu.npz"] == \
+        "key:" + trial["provenance"]["wearable/imu.npz"]["key"]
+    table = (out / "eval" / "table_iii.md").read_text()
+    assert "| arm-swing | 2 |" in table and " ± " in table
+    manifests = sorted((out / "batch").glob("manifest-*.json"))
+    m = json.loads(manifests[-1].read_text())
+    assert set(m["trials"]["s/arm-swing-01"]["stages"]) == {"ingest", "fuse", "evaluate"}
+    assert m["trials"]["s/arm-swing-01"]["table_iii_row_deg"]["Head"] > 0
+
+    moved = copy_session(out, tmp_path / "moved")  # new inodes and mtimes: nothing reruns
+    assert main(["batch", str(moved), "--no-rrd", "--dry-run"]) == 0
+    assert "0 stage runs would run" in capsys.readouterr().out
+    assert main(["batch", str(moved), "--dry-run"]) == 0  # a setting of evaluate changes
+    lines = capsys.readouterr().out
+    assert "moved/arm-swing-01 evaluate: runs — changed: settings.no_rrd" in lines and "2 stage runs" in lines
+    (moved / "trials" / "arm-swing-02" / "wearable" / "imu.npz").unlink()
+    assert main(["batch", str(moved), "--no-rrd", "--dry-run"]) == 0
+    # ingest redoes its lost output; its key is unchanged, so fuse and evaluate stay current
+    assert "moved/arm-swing-02 ingest: runs — output wearable/imu.npz missing" in capsys.readouterr().out
+    assert main(["batch", str(moved), "--no-rrd", "--workers", "1", "--quiet"]) == 0
+    assert "1 stage runs, 5 up to date" in capsys.readouterr().err
+    assert output_digests(moved) == reference
+
+
+def test_a_failing_trial_is_reported_and_the_batch_goes_on(dataset, tmp_path, capsys):
+    session, reference = dataset
+    out = copy_session(session, tmp_path / "s")
+    shutil.rmtree(out / "trials" / "arm-swing-02")
+    (out / "trials" / "arm-swing-01" / "wearable" / "packets.bin").write_bytes(b"not a capture log")
+    bad = out / "trials" / "arm-swing-01"
+    good = copy_session(session / "trials" / "arm-swing-02", out / "trials" / "arm-swing-02")
+    assert main(["batch", str(out), "--workers", "1", "--no-rrd", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "6 stage runs, 0 up to date, 2 not applicable, 1 failed" in err
+    assert f"failed: {bad} [ingest]:" in err
+    assert file_digest(good / "eval" / "per_joint.csv") == reference["arm-swing-02/eval/per_joint.csv"]
+
+
+def _wait(predicate, timeout_s: float, what: str):
+    t_end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > t_end:
+            raise TimeoutError(what)
+        time.sleep(0.2)
+
+
+def test_kill_9_of_the_batch_then_the_rerun_finishes_identically(dataset, tmp_path, capsys):
+    session, reference = dataset
+    out = copy_session(session, tmp_path / "s")
+    batch = subprocess.Popen([sys.executable, "-m", "gtcapture", "batch", str(out), "--workers", "2", "--no-rrd",
+                              "--quiet"], cwd=ROOT, env=python_env(), start_new_session=True,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait(lambda: recorded_keys(out) > 0 or batch.poll() is not None, 300, "no stage finished")
+    finally:
+        os.kill(batch.pid, signal.SIGKILL)  # the batch only: its worker processes see it die and exit
+        batch.wait()
+    _wait(lambda: subprocess.run(["pgrep", "-g", str(batch.pid)], capture_output=True).returncode != 0, 60,
+          "the local cluster's workers outlived the batch")
+    done = recorded_keys(out) // 2  # every stage records two outputs
+    assert main(["batch", str(out), "--workers", "2", "--no-rrd", "--quiet"]) == 0
+    assert f"{6 - done} stage runs, {done} up to date" in capsys.readouterr().err
+    assert output_digests(out) == reference
+
+
+def test_scheduler_and_two_workers_survive_kill_9_of_a_worker(dataset, tmp_path, capsys):
+    from distributed import Client
+
+    session, reference = dataset
+    out = copy_session(session, tmp_path / "s")
+    scheduler_file = tmp_path / "scheduler.json"
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    procs = [subprocess.Popen(dask + ["--scheduler-file", str(scheduler_file), "--port", "0", "--no-dashboard",
+                                      "--host", "127.0.0.1"], cwd=ROOT, env=python_env(),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        _wait(scheduler_file.is_file, 60, "the scheduler did not start")
+        worker = [sys.executable, "-m", "distributed.cli.dask_worker", "--scheduler-file", str(scheduler_file),
+                  "--nworkers", "1", "--nthreads", "1", "--no-dashboard"]
+        procs += [subprocess.Popen(worker, cwd=ROOT, env=python_env(), stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.DEVNULL) for _ in range(2)]
+        with Client(scheduler_file=str(scheduler_file), timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)
+            address = client.scheduler.address
+            batch = subprocess.Popen([sys.executable, "-m", "gtcapture", "batch", str(out), "--scheduler", address,
+                                      "--no-rrd", "--quiet"], cwd=ROOT, env=python_env(),
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            # kill -9 the worker process (not its nanny) while it runs one of the batch's tasks
+            _wait(lambda: any(client.processing().values()) or batch.poll() is not None, 300, "no task started")
+            busy = next(addr for addr, keys in client.processing().items() if keys)
+            os.kill(client.scheduler_info()["workers"][busy]["pid"], signal.SIGKILL)
+            _, err = batch.communicate(timeout=600)
+        assert batch.returncode == 0, err
+        assert "6 stage runs, 0 up to date, 2 not applicable, 0 failed" in err
+        assert output_digests(out) == reference
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=60)
+
+
+# -- audit ------------------------------------------------------------------------------------
+
+def test_skeleton_change_is_the_difference_of_the_poses():
+    from eval.evaluate import GroundTruth
+    from gtcapture.body import BodyDimensions, JOINT_NAMES, tpose_offsets
+    from gtcapture.bvh import parse_bvh, format_bvh
+    from gtcapture.retarget import body_bvh
+
+    dims = BodyDimensions(1.75)
+    n = 4
+    R = np.tile(np.eye(3), (n, len(JOINT_NAMES), 1, 1))
+    root = np.tile([0.0, 1.0, 0.0], (n, 1))
+    old = GroundTruth.from_bvh(parse_bvh(format_bvh(body_bvh(dims, root, R, 1 / 30))), 0.0)
+    angle = np.radians(10.0)
+    R2 = R.copy()
+    R2[:, JOINT_NAMES.index("LForearm")] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                                            [0, 0, 1]]
+    new = GroundTruth.from_bvh(parse_bvh(format_bvh(body_bvh(dims, root + [0.0, 0.0, 0.01], R2, 1 / 30))), 0.0)
+    change = skeleton_change(old, new)
+    assert change["frames"] == n
+    # one of the 12 joint angles turned by 10°
+    np.testing.assert_allclose(change["max_joint_angle_change_deg"], 10.0, atol=1e-3)
+    np.testing.assert_allclose(change["mean_joint_angle_change_deg"], 10.0 / 12, atol=1e-3)
+    # every joint moved 1 cm with the root; the hand also swung about the elbow
+    assert change["mean_joint_position_change_mm"] > 10.0 - 1e-6
+    forearm_mm = 1000 * np.linalg.norm(tpose_offsets(dims)[0][JOINT_NAMES.index("LHand")])
+    assert change["max_joint_position_change_mm"] >= 2 * np.sin(angle / 2) * forearm_mm - 1e-6

@@ -1,0 +1,128 @@
+"""gtcapture batch on a small dataset with 1 and 2 workers: speed-up, per-frame cost of every
+stage, the projected wall time of the paper's dataset, and how far the chunked fit is from the
+unchunked one.
+
+Prints JSON: wall time of the whole batch on a fresh copy of the dataset with each worker count
+(the 1-worker run is the reference measured in the same run; speed-up = its time over the other's),
+the load average around each run (the machine may be shared), each stage's seconds per Kinect
+frame (from the 1-worker run's manifest: task time over the trials' frames), and from their sum
+the projected wall time of 215 trials × 75 s at 30 Hz on 1, 8 and 64 workers (ideal division of
+the work: the fit's chunks make one trial 8 tasks at the default 300 frames, so 64 workers have
+work).  With --check-trial it also fits that trial unchunked (`gtcapture fit`) and reports the
+joint-position difference of the batch's stitched fit from it.
+
+    .venv/bin/gtcapture simulate /tmp/b4 --motion arm-swing --seconds 5 --trials 4 --seed 1 --quiet
+    .venv/bin/gtcapture calibrate /tmp/b4
+    .venv/bin/python bench/bench_batch.py /tmp/b4 --fit-chunk-frames 60 --fit-overlap-frames 20 --check-trial arm-swing-01
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from eval.evaluate import GroundTruth
+from gtcapture.bvh import read_bvh
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_TRIALS, PAPER_TRIAL_S, KINECT_HZ = 215, 75.0, 30.0
+
+
+def run_batch(session: Path, workers: int, extra: list[str]) -> dict:
+    load_before = os.getloadavg()
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "gtcapture", "batch", str(session), "--workers", str(workers),
+                           "--quiet", *extra], cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode:
+        sys.exit(f"batch failed:\n{proc.stderr}")
+    return {"workers": workers, "wall_s": round(wall, 2), "loadavg_1_5_15_before": load_before,
+            "loadavg_1_5_15_after": os.getloadavg(), "summary": proc.stderr.strip().splitlines()[-1]}
+
+
+def stage_costs(session: Path) -> dict:
+    manifest = json.loads(sorted((session / "batch").glob("manifest-*.json"))[-1].read_text())
+    seconds: dict[str, float] = {}
+    frames = 0
+    for name, entry in manifest["trials"].items():
+        trial = session / "trials" / entry["trial_id"]
+        frames += sum(1 for _ in (trial / "kinect" / "cam0" / "frames.csv").open()) - 1
+        for stage, e in entry["stages"].items():
+            seconds[stage] = seconds.get(stage, 0.0) + (e["seconds"] or 0.0)
+    return {"frames": frames, "stage_s": {k: round(v, 2) for k, v in seconds.items()},
+            "stage_s_per_frame": {k: v / frames for k, v in seconds.items()}}
+
+
+def chunk_check(session: Path, trial_id: str) -> dict:
+    """Unchunked `gtcapture fit` of the trial against the batch's stitched gt/skeleton.bvh."""
+    trial = session / "trials" / trial_id
+    chunked = GroundTruth.from_bvh(read_bvh(trial / "gt" / "skeleton.bvh"), 0.0)
+    settings = json.loads((trial / "trial.json").read_text())["provenance"]["gt/skeleton.bvh"]["settings"]
+    whole = Path(tempfile.mkdtemp()) / "s"
+    shutil.copytree(session, whole)
+    proc = subprocess.run([sys.executable, "-m", "gtcapture", "fit", str(whole / "trials" / trial_id), "--force",
+                           "--quiet"], cwd=ROOT, capture_output=True, text=True)
+    if proc.returncode:
+        sys.exit(f"fit failed:\n{proc.stderr}")
+    unchunked = GroundTruth.from_bvh(read_bvh(whole / "trials" / trial_id / "gt" / "skeleton.bvh"), 0.0)
+    d_mm = 1000 * np.linalg.norm(chunked.positions_m - unchunked.positions_m, axis=-1)
+    shutil.rmtree(whole.parent)
+    return {"trial": trial_id, "chunk_frames": settings["chunk_frames"], "overlap_frames": settings["overlap_frames"],
+            "seam_mm": settings["seam_mm"], "mean_joint_difference_mm": float(d_mm.mean()),
+            "p95_joint_difference_mm": float(np.percentile(d_mm, 95)), "max_joint_difference_mm": float(d_mm.max())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("session", type=Path, help="a calibrated session (copied, never changed)")
+    ap.add_argument("--workers", default="1,2", help="worker counts to compare (default 1,2)")
+    ap.add_argument("--fit-chunk-frames", type=int, default=None)
+    ap.add_argument("--fit-overlap-frames", type=int, default=None)
+    ap.add_argument("--check-trial", help="also compare this trial's chunked fit with an unchunked one")
+    args = ap.parse_args()
+    extra = []
+    if args.fit_chunk_frames is not None:
+        extra += ["--fit-chunk-frames", str(args.fit_chunk_frames)]
+    if args.fit_overlap_frames is not None:
+        extra += ["--fit-overlap-frames", str(args.fit_overlap_frames)]
+    runs, costs, check = [], None, None
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (int(w) for w in args.workers.split(",")):
+            copy = Path(tmp) / f"w{n}"
+            shutil.copytree(args.session, copy)
+            for generated in ("batch", "eval"):
+                shutil.rmtree(copy / generated, ignore_errors=True)
+            print(f"batch with {n} workers …", file=sys.stderr)
+            runs.append(run_batch(copy, n, extra))
+            if costs is None:
+                costs = stage_costs(copy)
+                if args.check_trial:
+                    check = chunk_check(copy, args.check_trial)
+    per_frame = sum(costs["stage_s_per_frame"].values())
+    paper_frames = PAPER_TRIALS * PAPER_TRIAL_S * KINECT_HZ
+    out = {
+        "dataset": str(args.session), "trials": len(list((args.session / "trials").iterdir())),
+        "cpu_count": os.cpu_count(), "runs": runs,
+        "speedup": {f"{r['workers']}_vs_{runs[0]['workers']}": round(runs[0]["wall_s"] / r["wall_s"], 3)
+                    for r in runs[1:]},
+        "reference": f"the {runs[0]['workers']}-worker run of the same dataset, measured in the same run",
+        **costs,
+        "projected_paper_dataset_h": {str(n): round(per_frame * paper_frames / n / 3600, 2) for n in (1, 8, 64)},
+        "projection": f"{PAPER_TRIALS} trials × {PAPER_TRIAL_S:.0f} s × {KINECT_HZ:.0f} Hz = {paper_frames:.0f} frames "
+                      "at the summed per-frame cost of the stages, divided evenly over the workers",
+        "chunked_vs_unchunked_fit": check,
+    }
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
