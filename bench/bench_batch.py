@@ -13,7 +13,8 @@ joint-position difference of the batch's stitched fit from it.
 
     .venv/bin/gtcapture simulate /tmp/b4 --motion arm-swing --seconds 5 --trials 4 --seed 1 --quiet
     .venv/bin/gtcapture calibrate /tmp/b4
-    .venv/bin/python bench/bench_batch.py /tmp/b4 --fit-chunk-frames 60 --fit-overlap-frames 20 --check-trial arm-swing-01
+    .venv/bin/python bench/bench_batch.py /tmp/b4 --fit-chunk-frames 60 --fit-overlap-frames 20 \
+        --check-trial arm-swing-01
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def run_batch(session: Path, workers: int, extra: list[str]) -> dict:
     load_before = os.getloadavg()
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "gtcapture", "batch", str(session), "--workers", str(workers),
-                           "--quiet", *extra], cwd=ROOT, capture_output=True, text=True)
+                           "--quiet", *extra], cwd=ROOT, check=False, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode:
         sys.exit(f"batch failed:\n{proc.stderr}")
@@ -53,7 +54,7 @@ def stage_costs(session: Path) -> dict:
     manifest = json.loads(sorted((session / "batch").glob("manifest-*.json"))[-1].read_text())
     seconds: dict[str, float] = {}
     frames = 0
-    for name, entry in manifest["trials"].items():
+    for entry in manifest["trials"].values():
         trial = session / "trials" / entry["trial_id"]
         frames += sum(1 for _ in (trial / "kinect" / "cam0" / "frames.csv").open()) - 1
         for stage, e in entry["stages"].items():
@@ -70,7 +71,7 @@ def chunk_check(session: Path, trial_id: str) -> dict:
     whole = Path(tempfile.mkdtemp()) / "s"
     shutil.copytree(session, whole)
     proc = subprocess.run([sys.executable, "-m", "gtcapture", "fit", str(whole / "trials" / trial_id), "--force",
-                           "--quiet"], cwd=ROOT, capture_output=True, text=True)
+                           "--quiet"], cwd=ROOT, check=False, capture_output=True, text=True)
     if proc.returncode:
         sys.exit(f"fit failed:\n{proc.stderr}")
     unchunked = GroundTruth.from_bvh(read_bvh(whole / "trials" / trial_id / "gt" / "skeleton.bvh"), 0.0)

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from gtcapture.cli import main
-from gtcapture.cli.manifest import skeleton_change
+from gtcapture.cli.manifest import diff_manifests
 from gtcapture.content_hash import DigestCache, changed_parts, file_digest, stage_key
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -173,7 +173,7 @@ def test_kill_9_of_the_batch_then_the_rerun_finishes_identically(dataset, tmp_pa
     finally:
         os.kill(batch.pid, signal.SIGKILL)  # the batch only: its worker processes see it die and exit
         batch.wait()
-    _wait(lambda: subprocess.run(["pgrep", "-g", str(batch.pid)], capture_output=True).returncode != 0, 60,
+    _wait(lambda: subprocess.run(["pgrep", "-g", str(batch.pid)], check=False, capture_output=True).returncode != 0, 60,
           "the local cluster's workers outlived the batch")
     done = recorded_keys(out) // 2  # every stage records two outputs
     assert main(["batch", str(out), "--workers", "2", "--no-rrd", "--quiet"]) == 0
@@ -220,23 +220,33 @@ def test_scheduler_and_two_workers_survive_kill_9_of_a_worker(dataset, tmp_path,
 
 # -- audit ------------------------------------------------------------------------------------
 
-def test_skeleton_change_is_the_difference_of_the_poses():
-    from eval.evaluate import GroundTruth
-    from gtcapture.body import BodyDimensions, JOINT_NAMES, tpose_offsets
-    from gtcapture.bvh import parse_bvh, format_bvh
+def test_diff_of_manifests_measures_how_far_ground_truth_moved(tmp_path):
+    import gzip
+
+    from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_offsets
+    from gtcapture.bvh import format_bvh
     from gtcapture.retarget import body_bvh
 
     dims = BodyDimensions(1.75)
     n = 4
     R = np.tile(np.eye(3), (n, len(JOINT_NAMES), 1, 1))
     root = np.tile([0.0, 1.0, 0.0], (n, 1))
-    old = GroundTruth.from_bvh(parse_bvh(format_bvh(body_bvh(dims, root, R, 1 / 30))), 0.0)
     angle = np.radians(10.0)
     R2 = R.copy()
     R2[:, JOINT_NAMES.index("LForearm")] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
                                             [0, 0, 1]]
-    new = GroundTruth.from_bvh(parse_bvh(format_bvh(body_bvh(dims, root + [0.0, 0.0, 0.01], R2, 1 / 30))), 0.0)
-    change = skeleton_change(old, new)
+
+    def entry(name, root_m, R_local, row):
+        obj = tmp_path / f"{name}.bvh.gz"
+        obj.write_bytes(gzip.compress(format_bvh(body_bvh(dims, root_m, R_local, 1 / 30)).encode()))
+        return {"trial_id": "t1", "session_created_utc": "2026-01-01T00:00:00+00:00", "table_iii_row_deg": row,
+                "ground_truth": {"sha256": name, "object": str(obj)}}
+
+    old = {"trials": {"s/t1": entry("a", root, R, {"Head": 5.0})}}
+    new = {"trials": {"copy/t1": entry("b", root + [0.0, 0.0, 0.01], R2, {"Head": 4.5})}}  # the session's copy
+    assert diff_manifests(old, old) == {"s/t1": {"status": "unchanged"}}
+    change = diff_manifests(old, new)["copy/t1"]
+    assert change["status"] == "moved" and change["table_iii_change_deg"] == {"Head": -0.5}
     assert change["frames"] == n
     # one of the 12 joint angles turned by 10°
     np.testing.assert_allclose(change["max_joint_angle_change_deg"], 10.0, atol=1e-3)

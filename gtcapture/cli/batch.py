@@ -199,8 +199,10 @@ def run(args: argparse.Namespace) -> int:
         for stage, e in entry["stages"].items():
             e["seconds"] = seconds.get((str(trial.path), stage))
         entries[manifest.trial_name(trial)] = entry
+    run_options = {k: [str(p) for p in v] if k == "sessions" else str(v) if isinstance(v, Path) else v
+                   for k, v in vars(args).items() if k not in ("func", "command")}
     manifest_path = manifest.write_manifest(args.manifest or manifest.default_manifest_path(sessions[0]), entries,
-                                            argv=sys.argv[1:])
+                                            options=run_options)
     print(f"manifest: {manifest_path}", file=sys.stderr)
     if old_manifest is not None:
         _report_diff(old_manifest, manifest.read_manifest(manifest_path), manifest_path)
@@ -231,7 +233,8 @@ def _report_diff(old: dict, new: dict, new_path: Path) -> None:
     for name, d in diff.items():
         if d["status"] == "moved":
             print(f"{name}: ground truth moved: joints {d['mean_joint_position_change_mm']:.1f} mm mean "
-                  f"({d['max_joint_position_change_mm']:.1f} max), joint angles {d['mean_joint_angle_change_deg']:.2f}° "
+                  f"({d['max_joint_position_change_mm']:.1f} max), "
+                  f"joint angles {d['mean_joint_angle_change_deg']:.2f}° "
                   f"mean ({d['max_joint_angle_change_deg']:.2f}° max) over {d['frames']} frames")
         else:
             print(f"{name}: {d['status']}")

@@ -62,7 +62,7 @@ def fit_height(trial: Trial, height_m: float | None = None) -> float:
     """The subject's height, m: `height_m` when given, else from the fit of frame 0 (the T-pose)."""
     if height_m is not None:
         return float(height_m)
-    fit, _ = fit_trial(trial, frames=range(0, 1))
+    fit, _ = fit_trial(trial, frames=range(1))
     return float(fit.dims.height_m)
 
 

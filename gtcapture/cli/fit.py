@@ -46,7 +46,8 @@ def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = F
     cams = pairs.cameras
     frames = range(len(pairs)) if frames is None else frames
     if len(frames) == 0 or frames.start < 0 or frames.stop > len(pairs):
-        raise InputError(f"frames {frames} are not within the trial's {len(pairs)} paired frames", source=str(trial.path))
+        raise InputError(f"frames {frames} are not within the trial's {len(pairs)} paired frames",
+                         source=str(trial.path))
     bar = tqdm(total=len(frames), unit="frame", desc="fitting", disable=not progress)
     # Segmentation (PNG decoding, open3d) runs in a thread ahead of the fit.
     with ThreadPoolExecutor(max_workers=1) as pool:

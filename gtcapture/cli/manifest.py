@@ -72,6 +72,7 @@ def trial_entry(trial: Trial, plans: list[StagePlan], failure: str | None) -> di
                for label, v in zip(JOINT_LABELS, trial_joint_means(per_joint))}
     return {
         "session": trial.session.path.resolve().as_posix(),
+        "session_created_utc": trial.session.meta.get("created_utc"),
         "trial_id": trial.trial_id,
         "motion": trial.meta.get("motion"),
         "stages": {p.stage.name: {"key": p.key, "ran": p.runs, "reason": p.reason, "code": p.parts["code"],
@@ -83,10 +84,11 @@ def trial_entry(trial: Trial, plans: list[StagePlan], failure: str | None) -> di
     }
 
 
-def write_manifest(path: Path, entries: dict[str, dict], *, argv: list[str]) -> Path:
+def write_manifest(path: Path, entries: dict[str, dict], *, options: dict) -> Path:
+    """Write a new manifest (never over an existing one); options: the batch's command-line options."""
     return atomic.write_json(path, {
         "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "software_version": gtcapture.__version__,
-        "utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "argv": argv, "trials": entries},
+        "utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "options": options, "trials": entries},
         overwrite=False)
 
 
@@ -129,13 +131,22 @@ def skeleton_change(old: GroundTruth, new: GroundTruth) -> dict:
             "max_joint_angle_change_deg": float(angle_deg.max()) if len(angle_deg) else float("nan")}
 
 
+def _by_identity(manifest: dict) -> dict[tuple, tuple[str, dict]]:
+    """{(session creation time, trial id): (name, entry)}: a trial keeps its identity when its
+    session is copied or moved (a new fitter is best tried on a copy)."""
+    return {(e.get("session_created_utc"), e["trial_id"]): (name, e) for name, e in manifest["trials"].items()}
+
+
 def diff_manifests(old: dict, new: dict) -> dict[str, dict]:
-    """Per trial of either manifest: "status" (unchanged, moved, new, gone, no ground truth) and,
-    for a moved ground truth, `skeleton_change` of the old against the new gt/skeleton.bvh, and
-    the change of its Table III row (degrees per joint)."""
+    """Per trial of either manifest (by the new manifest's name when it has the trial): "status"
+    (unchanged, moved, new, gone, no ground truth…) and, for a moved ground truth,
+    `skeleton_change` of the old against the new gt/skeleton.bvh and the change of its Table III
+    row (degrees per joint).  Trials are matched by session creation time and trial id."""
+    old_by, new_by = _by_identity(old), _by_identity(new)
     out = {}
-    for name in sorted(set(old["trials"]) | set(new["trials"])):
-        a, b = old["trials"].get(name), new["trials"].get(name)
+    for ident in sorted(set(old_by) | set(new_by), key=lambda i: (new_by.get(i) or old_by[i])[0]):
+        name = (new_by.get(ident) or old_by[ident])[0]
+        a, b = old_by.get(ident, (None, None))[1], new_by.get(ident, (None, None))[1]
         if a is None or b is None:
             out[name] = {"status": "new" if a is None else "gone"}
             continue
