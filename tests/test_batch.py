@@ -206,7 +206,7 @@ def test_scheduler_and_two_workers_survive_kill_9_of_a_worker(dataset, tmp_path,
             # kill -9 the worker process (not its nanny) while it runs one of the batch's tasks
             _wait(lambda: any(client.processing().values()) or batch.poll() is not None, 300, "no task started")
             busy = next(addr for addr, keys in client.processing().items() if keys)
-            os.kill(client.scheduler_info()["workers"][busy]["pid"], signal.SIGKILL)
+            os.kill(client.run(os.getpid, workers=[busy])[busy], signal.SIGKILL)
             _, err = batch.communicate(timeout=600)
         assert batch.returncode == 0, err
         assert "6 stage runs, 0 up to date, 2 not applicable, 0 failed" in err
