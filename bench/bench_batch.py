@@ -5,7 +5,8 @@ unchunked one.
 Prints JSON: wall time of the whole batch on a fresh copy of the dataset with each worker count
 (the 1-worker run is the reference measured in the same run; speed-up = its time over the other's),
 the load average around each run (the machine may be shared), each stage's seconds per Kinect
-frame (from the 1-worker run's manifest: task time over the trials' frames), and from their sum
+frame (from the 1-worker run's manifest: task time over the trials' frames, or over their length
+× 30 Hz for trials without depth), and from their sum
 the projected wall time of 215 trials × 75 s at 30 Hz on 1, 8 and 64 workers (ideal division of
 the work: the fit's chunks make one trial 8 tasks at the default 300 frames, so 64 workers have
 work).  With --check-trial it also fits that trial unchunked (`gtcapture fit`) and reports the
@@ -56,7 +57,12 @@ def stage_costs(session: Path) -> dict:
     frames = 0
     for entry in manifest["trials"].values():
         trial = session / "trials" / entry["trial_id"]
-        frames += sum(1 for _ in (trial / "kinect" / "cam0" / "frames.csv").open()) - 1
+        frames_csv = trial / "kinect" / "cam0" / "frames.csv"
+        if frames_csv.is_file():
+            frames += sum(1 for _ in frames_csv.open()) - 1
+        else:  # no depth: the Kinect frames the trial's length would have
+            meta = json.loads((trial / "trial.json").read_text())
+            frames += round(meta["seconds"] * meta.get("rates", {}).get("kinect", KINECT_HZ))
         for stage, e in entry["stages"].items():
             seconds[stage] = seconds.get(stage, 0.0) + (e["seconds"] or 0.0)
     return {"frames": frames, "stage_s": {k: round(v, 2) for k, v in seconds.items()},

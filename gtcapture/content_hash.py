@@ -3,7 +3,8 @@
 A digest names what a file holds, not where or when it was written: copying a dataset (rsync
 without -t, a fresh clone, a tar extract) keeps every digest.  A ``.npz`` file's digest covers its
 arrays (name, dtype, shape, bytes) and not the zip container, whose members carry the time they
-were written.  A directory's digest covers the relative path and digest of every file under it.
+were written (a damaged one's digest is of its bytes).  A directory's digest covers the relative
+path and digest of every file under it.
 
 Hashing a 75 s trial's depth streams reads gigabytes, so `DigestCache` keeps digests in a JSON
 file keyed by path and reuses one while the file's size, inode and mtime (for a directory: those
@@ -23,13 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from gtcapture import atomic
-from gtcapture.errors import FormatError
 
 CHUNK_BYTES = 1 << 20
 
 
 def file_digest(path: str | os.PathLike) -> str:
-    """SHA-256 hex digest of a file's content (of its arrays for ``.npz``)."""
+    """SHA-256 hex digest of a file's content (of its arrays for a readable ``.npz``)."""
     path = Path(path)
     h = hashlib.sha256()
     if path.suffix == ".npz":
@@ -39,9 +39,9 @@ def file_digest(path: str | os.PathLike) -> str:
                     a = np.ascontiguousarray(z[name])
                     h.update(json.dumps([name, a.dtype.str, a.shape]).encode())
                     h.update(a.tobytes())
-        except (ValueError, OSError) as e:
-            raise FormatError(f"not a readable .npz ({e})", source=str(path)) from e
-        return h.hexdigest()
+            return h.hexdigest()
+        except (ValueError, OSError, EOFError):  # not an array archive (damaged?): its bytes
+            h = hashlib.sha256()
     with path.open("rb") as f:
         while block := f.read(CHUNK_BYTES):
             h.update(block)

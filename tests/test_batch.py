@@ -102,6 +102,56 @@ def test_stage_key_and_changed_parts():
     assert changed_parts(None, {"x": 1}) == ["x"]
 
 
+def test_keys_follow_the_calibration_the_subject_and_the_outputs(dataset, tmp_path):
+    """Planning only: a trial given depth streams and a calibration, every stage's outputs
+    recorded as made with its key; then the changes that motivate a regeneration."""
+    from gtcapture.cli.stage_keys import plan_trial, record_key
+    from gtcapture.layout import Session
+
+    session, _ = dataset
+    out = copy_session(session, tmp_path / "s")
+    shutil.copy(out / "truth" / "extrinsics.json", out / "calibration.json")
+    s = Session.open(out)
+    trial = s.trial("arm-swing-01")
+    for cam in s.camera_names:
+        stream = trial.kinect(cam)
+        intr = s.intrinsics(cam)
+        stream.write_frame(0, np.full((intr.height, intr.width), 2000, np.uint16), 0.0, 0.0)
+        stream.close()
+    options = {"no_rrd": True, "chunk_frames": 300, "overlap_frames": 30}
+    cache = DigestCache(out)
+
+    def plan():
+        return {p.stage.name: p for p in plan_trial(trial, options, cache)}
+
+    for p in plan().values():  # pretend every stage ran
+        outputs = p.stage.outputs(trial, options)
+        for path in outputs:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if path.suffix == ".npz":
+                np.savez(path, stage=np.array(p.stage.name))
+            else:
+                path.write_text(p.stage.name)
+        record_key(trial, outputs, p.key, p.parts,
+                   {path.relative_to(trial.path).as_posix(): file_digest(path) for path in outputs})
+    assert {n: p.reason for n, p in plan().items()} == dict.fromkeys(("ingest", "fuse", "fit", "evaluate"), "current")
+
+    calibration = json.loads((out / "calibration.json").read_text())
+    calibration["cameras"]["cam1"]["T_world_cam"][0][3] += 0.001  # `gtcapture calibrate --force`: 1 mm
+    (out / "calibration.json").write_text(json.dumps(calibration))
+    plans = plan()
+    assert not plans["ingest"].runs and not plans["fuse"].runs
+    assert plans["fit"].reason == "changed: inputs.calibration.json"
+    assert plans["evaluate"].reason == ("changed: inputs.calibration.json, inputs.gt/confidence.csv, "
+                                        "inputs.gt/skeleton.bvh")
+
+    meta = json.loads((trial.path / "trial.json").read_text())
+    (trial.path / "trial.json").write_text(json.dumps({**meta, "subject": "another"}))
+    assert "trial.subject" in plan()["fit"].reason
+    (trial.path / "wearable" / "orientations.npz").write_text("edited")
+    assert plan()["fuse"].reason == "output wearable/orientations.npz changed since it was written"
+
+
 # -- runs on Dask -----------------------------------------------------------------------------
 
 def test_local_cluster_matches_single_process_then_keys_decide(dataset, tmp_path, capsys):
