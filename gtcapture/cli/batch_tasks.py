@@ -13,7 +13,7 @@ import contextlib
 import io
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,14 +33,13 @@ class StageError(Exception):
 
 @dataclass(frozen=True)
 class StageResult:
-    """What a finished task reports: trial path, stage, seconds it took, frames it fitted, and
+    """What a finished stage reports: trial path, stage, seconds its tasks took, and
     {output path inside the trial: (stat fingerprint, digest)} for the client's digest cache."""
 
     trial_path: str
     stage: str
     seconds: float
-    frames: int = 0
-    digests: dict = field(default_factory=dict)
+    digests: dict
 
 
 @contextlib.contextmanager
@@ -81,7 +80,7 @@ def run_command(trial_path: str, stage: str, argv: list[str], outputs: list[str]
         if code:
             raise RuntimeError(f"`gtcapture {' '.join(argv)}` exited with {code}")
         digests = _record(trial, outputs, key, parts)
-    return StageResult(trial_path, stage, time.perf_counter() - t0, 0, digests)
+    return StageResult(trial_path, stage, time.perf_counter() - t0, digests)
 
 
 def fit_height(trial_path: str, height_m: float | None) -> tuple[float, float]:
@@ -117,4 +116,4 @@ def fit_stitch(trial_path: str, key: str, parts: dict, height: tuple[float, floa
                              seam_mm=[None if not np.isfinite(s) else round(float(s), 2) for s in seam_mm])
         digests = _record(trial, [str(p) for p in outputs], key, parts)
     seconds = height[1] + sum(c[3] for c in chunks) + time.perf_counter() - t0
-    return StageResult(trial_path, "fit", seconds, len(t_host_s), digests)
+    return StageResult(trial_path, "fit", seconds, digests)
