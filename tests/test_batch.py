@@ -26,8 +26,11 @@ OUTPUTS = ("wearable/imu.npz", "wearable/ingest_report.json", "wearable/orientat
            "wearable/joint_angles.csv", "eval/per_joint.csv", "eval/report.md", "eval/profile.csv")
 
 
+TRIALS = ("arm-swing-01", "arm-swing-02")
+
+
 def output_digests(session: Path) -> dict[str, str]:
-    return {f"{t.name}/{rel}": file_digest(t / rel) for t in sorted((session / "trials").iterdir()) for rel in OUTPUTS}
+    return {f"{t}/{rel}": file_digest(session / "trials" / t / rel) for t in TRIALS for rel in OUTPUTS}
 
 
 @pytest.fixture(scope="module")
@@ -190,20 +193,6 @@ def test_local_cluster_matches_single_process_then_keys_decide(dataset, tmp_path
     assert output_digests(moved) == reference
 
 
-def test_a_failing_trial_is_reported_and_the_batch_goes_on(dataset, tmp_path, capsys):
-    session, reference = dataset
-    out = copy_session(session, tmp_path / "s")
-    shutil.rmtree(out / "trials" / "arm-swing-02")
-    (out / "trials" / "arm-swing-01" / "wearable" / "packets.bin").write_bytes(b"not a capture log")
-    bad = out / "trials" / "arm-swing-01"
-    good = copy_session(session / "trials" / "arm-swing-02", out / "trials" / "arm-swing-02")
-    assert main(["batch", str(out), "--workers", "1", "--no-rrd", "--quiet"]) == 1
-    err = capsys.readouterr().err
-    assert "6 stage runs, 0 up to date, 2 not applicable, 1 failed" in err
-    assert f"failed: {bad} [ingest]:" in err
-    assert file_digest(good / "eval" / "per_joint.csv") == reference["arm-swing-02/eval/per_joint.csv"]
-
-
 def _wait(predicate, timeout_s: float, what: str):
     t_end = time.monotonic() + timeout_s
     while not predicate():
@@ -212,7 +201,7 @@ def _wait(predicate, timeout_s: float, what: str):
         time.sleep(0.2)
 
 
-def test_kill_9_of_the_batch_then_the_rerun_finishes_identically(dataset, tmp_path, capsys):
+def test_kill_9_of_the_batch_then_the_rerun_finishes_identically_past_a_failing_trial(dataset, tmp_path, capsys):
     session, reference = dataset
     out = copy_session(session, tmp_path / "s")
     batch = subprocess.Popen([sys.executable, "-m", "gtcapture", "batch", str(out), "--workers", "2", "--no-rrd",
@@ -226,8 +215,13 @@ def test_kill_9_of_the_batch_then_the_rerun_finishes_identically(dataset, tmp_pa
     _wait(lambda: subprocess.run(["pgrep", "-g", str(batch.pid)], check=False, capture_output=True).returncode != 0, 60,
           "the local cluster's workers outlived the batch")
     done = recorded_keys(out) // 2  # every stage records two outputs
-    assert main(["batch", str(out), "--workers", "2", "--no-rrd", "--quiet"]) == 0
-    assert f"{6 - done} stage runs, {done} up to date" in capsys.readouterr().err
+    # a third trial whose capture log is damaged: retried, reported, and the batch goes on
+    broken = copy_session(session / "trials" / "arm-swing-02", out / "trials" / "broken-01")
+    (broken / "wearable" / "packets.bin").write_bytes(b"not a capture log")
+    assert main(["batch", str(out), "--workers", "2", "--no-rrd", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert f"{6 - done + 3} stage runs, {done} up to date, 3 not applicable, 1 failed" in err
+    assert f"failed: {broken} [ingest]: FormatError" in err
     assert output_digests(out) == reference
 
 
