@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.evaluate import GroundTruth
-from gtcapture.bvh import read_bvh
+from gtcapture.bvh_parse import read_bvh
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_TRIALS, PAPER_TRIAL_S, KINECT_HZ = 215, 75.0, 30.0

@@ -172,6 +172,16 @@ class DepthStream:
         return table
 
 
+def recording_name(into: str) -> tuple[str, str | None]:
+    """A recording's name → ("board" | "background" | "trial", the trial id or None); checked
+    before anything is opened or created."""
+    if into in ("board", "background"):
+        return into, None
+    if into.startswith("trial:") and len(into) > len("trial:"):
+        return "trial", into.split(":", 1)[1]
+    raise InputError(f"the recording must be board, background or trial:ID, got {into!r}")
+
+
 def read_depth_png(path: Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
     """Read a 16-bit single-channel depth PNG; (H, W) uint16 millimetres."""
     path = Path(path)
@@ -187,6 +197,25 @@ def read_depth_png(path: Path, intrinsics: CameraIntrinsics | None = None) -> np
         raise FormatError(f"image is {img.shape[1]}×{img.shape[0]}, camera is {intrinsics.width}×{intrinsics.height}",
                           source=str(path))
     return img
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the last chunk of every complete PNG (length 0, CRC)
+
+
+def depth_png_complete(path: Path) -> bool:
+    """Whether a depth PNG exists with a PNG signature and ends with its IEND chunk: a cheap check
+    (16 bytes read) that finds missing and truncated frames before any is decoded."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_PNG_SIGNATURE))
+            f.seek(0, 2)
+            if f.tell() < len(_PNG_SIGNATURE) + len(_PNG_IEND):
+                return False
+            f.seek(-len(_PNG_IEND), 2)
+            return head == _PNG_SIGNATURE and f.read() == _PNG_IEND
+    except OSError:
+        return False
 
 
 class Trial:
@@ -353,15 +382,13 @@ class Session:
     def recording(self, camera: str, into: str, *, source: str) -> DepthStream:
         """The stream `into` names for one camera: "board", "background" or "trial:ID" (a trial's
         kinect stream; the trial is created, noting `source` in trial.json, if it does not exist)."""
-        if into == "board":
+        kind, trial_id = recording_name(into)
+        if kind == "board":
             return self.board(camera)
-        if into == "background":
+        if kind == "background":
             return self.background(camera)
-        if into.startswith("trial:") and len(into) > len("trial:"):
-            trial_id = into.split(":", 1)[1]
-            trial = self.trial(trial_id) if trial_id in self.trial_ids() else self.create_trial(trial_id, source=source)
-            return trial.kinect(camera)
-        raise InputError(f"the recording must be board, background or trial:ID, got {into!r}")
+        trial = self.trial(trial_id) if trial_id in self.trial_ids() else self.create_trial(trial_id, source=source)
+        return trial.kinect(camera)
 
     @property
     def truth_dir(self) -> Path:

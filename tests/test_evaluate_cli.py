@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gtcapture.bvh import Bvh, read_bvh, write_bvh
+from gtcapture.bvh import Bvh, write_bvh
+from gtcapture.bvh_parse import read_bvh
 from gtcapture.cli import main
 from gtcapture.errors import FormatError
 from gtcapture.stage_files import read_joint_angles_csv, write_confidence_csv, write_joint_angles_csv

@@ -92,12 +92,12 @@ def fit_height(trial_path: str, height_m: float | None) -> tuple[float, float]:
 
 
 def fit_chunk(trial_path: str, chunk: chunked_fit.Chunk, height: tuple[float, float]):
-    """One chunk's fit: (chunk, SequenceFit, t_host_s, seconds)."""
+    """One chunk's fit: (chunk, SequenceFit, t_host_s, damaged, seconds)."""
     trial = Trial.open(trial_path)
     t0 = time.perf_counter()
     with _stage_context(trial, "fit"):
-        fit, t_host_s = chunked_fit.fit_chunk(trial, chunk, height[0])
-    return chunk, fit, t_host_s, time.perf_counter() - t0
+        fit, t_host_s, damaged = chunked_fit.fit_chunk(trial, chunk, height[0])
+    return chunk, fit, t_host_s, damaged, time.perf_counter() - t0
 
 
 def fit_stitch(trial_path: str, key: str, parts: dict, height: tuple[float, float], chunks: list,
@@ -108,12 +108,13 @@ def fit_stitch(trial_path: str, key: str, parts: dict, height: tuple[float, floa
     with _stage_context(trial, "fit"):
         fit, t_host_s, seam_mm = chunked_fit.stitch([c[0] for c in chunks], [c[1] for c in chunks],
                                                     [c[2] for c in chunks])
-        write_ground_truth(trial, fit, t_host_s, overwrite=True)
+        damaged = np.concatenate([c[3][c[0].lead_in:] for c in chunks])
+        write_ground_truth(trial, fit, t_host_s, damaged, overwrite=True)
         outputs = [trial.skeleton_path, trial.confidence_path]
         settings = parts["settings"]
         trial.record_outputs("fit", outputs, height_m=fit.dims.height_m, chunk_frames=settings["chunk_frames"],
                              overlap_frames=settings["overlap_frames"],
                              seam_mm=[None if not np.isfinite(s) else round(float(s), 2) for s in seam_mm])
         digests = _record(trial, [str(p) for p in outputs], key, parts)
-    seconds = height[1] + sum(c[3] for c in chunks) + time.perf_counter() - t0
+    seconds = height[1] + sum(c[4] for c in chunks) + time.perf_counter() - t0
     return StageResult(trial_path, "fit", seconds, digests)

@@ -62,12 +62,12 @@ def fit_height(trial: Trial, height_m: float | None = None) -> float:
     """The subject's height, m: `height_m` when given, else from the fit of frame 0 (the T-pose)."""
     if height_m is not None:
         return float(height_m)
-    fit, _ = fit_trial(trial, frames=range(1))
+    fit, _, _ = fit_trial(trial, frames=range(1))
     return float(fit.dims.height_m)
 
 
-def fit_chunk(trial: Trial, chunk: Chunk, height_m: float) -> tuple[SequenceFit, np.ndarray]:
-    """The fit of chunk.frames (lead-in included) and their t_host_s (F,) s."""
+def fit_chunk(trial: Trial, chunk: Chunk, height_m: float) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
+    """The fit of chunk.frames (lead-in included), their t_host_s (F,) s and damaged (F,) bool."""
     return fit_trial(trial, height_m=height_m, frames=chunk.frames)
 
 

@@ -22,7 +22,7 @@ import gtcapture
 from eval.evaluate import GroundTruth
 from eval.report import JOINT_LABELS, trial_joint_means
 from gtcapture import atomic
-from gtcapture.bvh import parse_bvh
+from gtcapture.bvh_parse import parse_bvh
 from gtcapture.cli.stage_keys import StagePlan, recorded
 from gtcapture.content_hash import file_digest
 from gtcapture.errors import FormatError, InputError
