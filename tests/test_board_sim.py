@@ -13,6 +13,7 @@ from gtcapture.layout import Session, read_extrinsics
 from gtcapture.sim.board import BoardTrajectory, holder_meshes, simulate_background, simulate_board_recording
 from gtcapture.sim.depth_noise import measure_plane_noise
 from gtcapture.sim.kinect import CameraClock, DepthCamera, kinect_intrinsics, place_cameras
+from gtcapture.sim.sensor_effects import SensorEffects
 
 N_POSES = 20
 HOLD_S, MOVE_S = 0.4, 0.2
@@ -23,7 +24,9 @@ RATE_HZ = 5.0  # a slow clock keeps the test fast; the layout does not care abou
 def recorded(tmp_path_factory):
     rng = np.random.default_rng(2024)
     intr = kinect_intrinsics("v2")
-    cameras = {c: DepthCamera(intr, T, "v2") for c, T in place_cameras(rng=rng).items()}
+    # The truth bookkeeping is checked on the noise model alone (SensorEffects()); the effects of
+    # a two-Kinect studio have their own tests (test_sensor_effects, test_calibration_session).
+    cameras = {c: DepthCamera(intr, T, "v2", effects=SensorEffects()) for c, T in place_cameras(rng=rng).items()}
     session = Session.create(tmp_path_factory.mktemp("board") / "session", {c: intr for c in cameras})
     clocks = {c: CameraClock(offset_s=10.0 * i + 3.0, drift_ppm=30.0 - 60.0 * i, jitter_s=0.001, drop_prob=0.02,
                              rate_hz=RATE_HZ, latency_s=0.02) for i, c in enumerate(cameras)}
@@ -91,13 +94,13 @@ def test_held_board_is_where_the_truth_says(recorded):
             inner = (np.abs(p_b[:, 0]) < 0.4 * w) & (np.abs(p_b[:, 1]) < 0.4 * h) & (np.abs(p_b[:, 2]) < 0.05)
             assert inner.sum() > 500
             fit = measure_plane_noise(apply_transform(invert_transform(dc.T_world_cam), points_world[inner]))
-            n_cam = fit.plane_cam[:3]
+            n_cam = fit.plane_cam.normal
             n_true_cam = dc.T_world_cam[:3, :3].T @ n_w
             assert np.rad2deg(np.arccos(min(abs(n_cam @ n_true_cam), 1.0))) < 1.0
             # Front face: the fitted plane passes within 1 cm of the true one.
             c_world = np.array(pose["T_world_board"])[:3, 3]
             c_cam = apply_transform(invert_transform(dc.T_world_cam), c_world[None])[0]
-            assert abs(n_cam @ c_cam + fit.plane_cam[3]) < 0.01
+            assert abs(fit.plane_cam.distance_m(c_cam[None])[0]) < 0.01
             assert n_w @ c_world + d_w == pytest.approx(0.0, abs=1e-9)
 
 
@@ -156,3 +159,14 @@ def test_holder_stands_on_the_floor_behind_the_board():
     for hand in (hands_l, hands_r):  # over a side edge, in front of the face
         c_b = apply_transform(invert_transform(T_wb), hand.bounds.mean(axis=0)[None])[0]
         assert abs(abs(c_b[0]) - 0.6) < 0.05 and c_b[2] > 0
+
+
+def test_board_needs_cameras_with_a_common_view_point(tmp_path):
+    """Parallel optical axes have no common view point (calibration.world's world origin)."""
+    intr = kinect_intrinsics("v2")
+    T0 = make_transform(np.eye(3), (0.0, 1.5, 3.0))
+    T1 = make_transform(np.eye(3), (1.0, 1.5, 3.0))
+    cameras = {"cam0": DepthCamera(intr, T0, "v2"), "cam1": DepthCamera(intr, T1, "v2")}
+    session = Session.create(tmp_path / "s", {c: intr for c in cameras})
+    with pytest.raises(InputError, match="parallel"):
+        simulate_board_recording(session, cameras, np.random.default_rng(0), n_poses=3)

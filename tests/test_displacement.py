@@ -13,7 +13,7 @@ from fusion.garment import load_garment
 from fusion.tpose import calibrate_segments, detect_tpose_window
 from gtcapture.body import SEGMENTS
 from gtcapture.sim.garment import simulate_garment
-from gtcapture.sim.motion import procedural_motion
+from gtcapture.sim.programs import procedural_motion
 from tests.synthetic import geodesic_deg, true_q_earth_imu, window_on
 
 GLOVE_SEGMENTS = ("LHand", "RHand")

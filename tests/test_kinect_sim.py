@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import trimesh
 
+from calibration.planes import oriented
 from gtcapture.depth_formats import read_depth
+from gtcapture.depth_model import axial_sigma_m, noise_model
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.layout import Session
-from gtcapture.sim.depth_noise import axial_sigma_m, noise_model
 from gtcapture.sim.kinect import (
     CameraClock,
     DepthCamera,
@@ -23,6 +24,7 @@ from gtcapture.sim.kinect import (
     record_stream,
     simulated_plane_noise,
 )
+from gtcapture.sim.sensor_effects import SensorEffects
 from gtcapture.sim.studio import studio_scene
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -85,11 +87,11 @@ def test_render_clean_plane_depth_and_incidence():
     tilt = np.deg2rad(35.0)
     n = np.array([np.sin(tilt), 0.0, -np.cos(tilt)])
     d = 2.0 * np.cos(tilt)  # passes through (0, 0, 2)
-    depth = cam.render_clean([plane_mesh(np.append(n, d), [0, 0, 2.0])])
+    depth = cam.render_clean([plane_mesh(oriented(n, -d), [0, 0, 2.0])])
     rays = intr.pixel_rays()
     expected = -d / (rays @ n)
     assert np.nanmax(np.abs(depth - expected)) < 1e-5
-    theta = cam.incidence_clean([plane_mesh(np.append(n, d), [0, 0, 2.0])])
+    theta = cam.incidence_clean([plane_mesh(oriented(n, -d), [0, 0, 2.0])])
     assert theta[intr.height // 2, int(intr.cx)] == pytest.approx(tilt, abs=2e-3)
 
 
@@ -122,7 +124,7 @@ def test_static_cache_and_roi_equal_a_full_cast():
 
 
 def test_render_is_uint16_mm_and_seeded():
-    cam = DepthCamera(kinect_intrinsics("v2"), place_cameras()["cam0"], "v2")
+    cam = DepthCamera(kinect_intrinsics("v2"), place_cameras()["cam0"], "v2", effects=SensorEffects())
     a = cam.render([], np.random.default_rng(1))
     b = cam.render([], np.random.default_rng(1))
     assert a.dtype == np.uint16 and a.shape == (424, 512) and np.array_equal(a, b)
@@ -161,12 +163,15 @@ def test_realism_against_real_kinect_planes(relpath, rect):
     assert r["inlier_fraction"] > 0.85
     assert 0.5 <= r["real_sigma_m"] / r["sim_sigma_m"] <= 2.0
     assert 0.5 <= r["real_sigma_m"] / r["model_sigma_m"] <= 2.0
-    assert r["sim_sigma_m"] == pytest.approx(r["model_sigma_m"], rel=0.1)
+    # Without the v1 corner distortion the simulated patch has the model's σ.
+    r0 = plane_realism(img.depth_mm, img.intrinsics, rect, model="v1", rng=np.random.default_rng(0),
+                       effects=SensorEffects())
+    assert r0["sim_sigma_m"] == pytest.approx(r0["model_sigma_m"], rel=0.1)
 
 
 def test_v1_projector_shadow_falls_left_of_objects():
     intr = kinect_intrinsics("v1")
-    cam = DepthCamera(intr, np.eye(4), "v1", static_world=[plane_mesh(np.array([0, 0, -1.0, 3.0]), [0, 0, 3.0])])
+    cam = DepthCamera(intr, np.eye(4), "v1", static_world=[plane_mesh(oriented(np.array([0, 0, 1.0]), 3.0), [0, 0, 3.0])])
     box = trimesh.creation.box(extents=(0.4, 0.4, 0.1), transform=make_transform(np.eye(3), [0, 0, 1.5]))
     depth = cam.render_m([box], np.random.default_rng(0))
     clean = cam.render_clean([box])
@@ -211,6 +216,10 @@ def test_record_stream_writes_a_valid_layout_stream(tmp_path):
 
     truth = record_stream(session.background("cam0"), cam, clock, scene_at, 2.0, np.random.default_rng(2),
                           host_offset_s=3.0, progress=lambda n: None)
+    # Motion artefacts (on for v2): each frame's scene, and the scene one capture span earlier.
+    span = cam.effects.capture_span_s
+    assert np.allclose(calls[0::2], np.maximum(np.array(truth["t_true_s"]) - span, 0.0))
+    calls = calls[1::2]
     stream = session.background("cam0")
     table = stream.validate()
     assert list(table.frame) == truth["frame"] and truth["n_frames"] == len(table)
