@@ -59,43 +59,52 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = False
-              ) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
-    """capsules-v1: segment and fit every paired frame of a trial, skipping damaged ones (module docstring).
+def fit_trial(trial: Trial, *, height_m: float | None = None, progress: bool = False,
+              frames: range | None = None) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
+    """capsules-v1: segment and fit the paired frames of a trial (all, or the pair indices `frames`;
+    the first readable one fitted from the T-pose, see fit_sequence), skipping damaged ones (module docstring).
 
     Returns the fit, t_host_s (F,) of its frames and damaged (F,) bool.
     """
     seg = PersonSegmenter.for_trial(trial)
     pairs = pair_frames(seg.streams)
     cams = pairs.cameras
-    paths, damaged = _damaged_frames(seg, pairs)
+    frames = range(len(pairs)) if frames is None else frames
+    if len(frames) == 0 or frames.start < 0 or frames.stop > len(pairs):
+        raise InputError(f"frames {frames} are not within the trial's {len(pairs)} paired frames",
+                         source=str(trial.path))
+    index = np.asarray(frames)
+    paths, damaged = _damaged_frames(seg, pairs, index)
     start = int(np.argmin(damaged))  # the fit starts at the first readable frame (the held T-pose)
 
     def cloud(i: int) -> np.ndarray:
         if not damaged[i]:
             try:
-                return seg.segment_frames({c: pairs.frames[c][i] for c in cams})
+                return seg.segment_frames({c: pairs.frames[c][index[i]] for c in cams})
             except FormatError:  # complete on disk but not decodable
                 damaged[i] = True
         return np.zeros((0, 3))
 
-    bar = tqdm(total=len(pairs), initial=start, unit="frame", desc="fitting", disable=not progress)
+    bar = tqdm(total=len(index), initial=start, unit="frame", desc="fitting", disable=not progress)
     # Segmentation (PNG decoding, open3d) runs in a thread ahead of the fit.
     with ThreadPoolExecutor(max_workers=1) as pool:
-        fit = fit_sequence(pool.map(cloud, range(start, len(pairs))), height_m=height_m, progress=bar.update)
+        fit = fit_sequence(pool.map(cloud, range(start, len(index))), height_m=height_m, progress=bar.update)
     bar.close()
     _check_damaged(damaged, paths)
     if start:
         fit = SequenceFit(fit.dims, np.concatenate([np.repeat(fit.x[:1], start, axis=0), fit.x]),
                           np.r_[np.zeros(start, dtype=fit.n_points.dtype), fit.n_points],
                           np.r_[np.full(start, np.nan), fit.mean_residual_m], np.r_[np.zeros(start), fit.inlier_fraction])
-    return fit, pairs.t_host_s, damaged
+    return fit, pairs.t_host_s[index], damaged
 
 
-def _damaged_frames(seg: PersonSegmenter, pairs) -> tuple[dict[str, list[Path]], np.ndarray]:
-    """Every pair's PNG paths per camera and damaged (F,) bool (a PNG missing or truncated); refused by _check_damaged."""
-    paths = {c: [seg.streams[c].frame_path(int(i)) for i in pairs.frames[c]] for c in pairs.cameras}
-    damaged = np.array([not all(depth_png_complete(paths[c][i]) for c in pairs.cameras) for i in range(len(pairs))])
+def _damaged_frames(seg: PersonSegmenter, pairs, index: np.ndarray | None = None
+                    ) -> tuple[dict[str, list[Path]], np.ndarray]:
+    """The PNG paths per camera of the pairs `index` (default all) and damaged (F,) bool (a PNG
+    missing or truncated); refused by _check_damaged."""
+    index = np.arange(len(pairs)) if index is None else index
+    paths = {c: [seg.streams[c].frame_path(int(i)) for i in pairs.frames[c][index]] for c in pairs.cameras}
+    damaged = np.array([not all(depth_png_complete(paths[c][i]) for c in pairs.cameras) for i in range(len(index))])
     _check_damaged(damaged, paths)
     return paths, damaged
 
