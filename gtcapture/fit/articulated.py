@@ -141,7 +141,6 @@ class ArticulatedFitter:
     # -- objective ----------------------------------------------------------------------------
     def _priors(self, x: np.ndarray, x_pred: np.ndarray | None, scale: float) -> tuple[np.ndarray, np.ndarray, float]:
         """The priors' normal equations: A (n, n), g (n,) and cost ½|r|² (weights per scale·N_REF_POINTS)."""
-        n = self.n_params
         diag = scale * self.rest_w**2 * self._rest_scale**2
         g = diag * x
         cost = 0.5 * float(g @ x)
