@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from eval.alignment import estimate_lag_s, resample_rotations
 from eval.metrics import mean_joint_speed_dps
 from eval.report import TrialErrors
-from fusion.displacement import displacement_summary, quantify_displacement
+from fusion.displacement import quantify_displacement
 from fusion.garment import Garment
 from gtcapture.body import PAPER_JOINTS, paper_joint_rotations
 from gtcapture.bvh import Bvh, forward_kinematics
@@ -86,16 +86,18 @@ def estimate_skeleton(gt: GroundTruth, q_est_on_gt: np.ndarray, unit_m: float = 
     return positions
 
 
-def sensor_displacement(gt: GroundTruth, lag_s: float, t_imu_s: np.ndarray, q_earth_imu: np.ndarray,
-                        q_seg_imu_calib: np.ndarray, garment: Garment, *, rate_hz: float = 30.0) -> dict:
-    """The paper's Fig. 11: every sensor's displacement from its T-pose mounting over the trial.
+def displacement_series(gt: GroundTruth, lag_s: float, t_imu_s: np.ndarray, q_earth_imu: np.ndarray,
+                        q_seg_imu_calib: np.ndarray, garment: Garment, *, rate_hz: float = 30.0
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Every sensor's mounting over the trial (paper Eqs. 3–4, Fig. 11).
 
     Ground-truth joint angles (shifted by the estimated lag) are plugged into Eqs. (3)–(4) with
     the hat as anchor.  t_imu_s (N,), q_earth_imu (N, I, 4) xyzw filter output, q_seg_imu_calib
-    (I, 4) the T-pose calibration; evaluated at ≈ rate_hz.  Returns displacement_summary's dict.
+    (I, 4) the T-pose calibration; evaluated at ≈ rate_hz.  Returns t_s (M,) s on the IMU (trial)
+    clock and q_seg_imu (M, I, 4) xyzw, NaN where unknown.
     """
     step = max(1, int(round(1.0 / (np.median(np.diff(t_imu_s)) * rate_hz))))
     t = t_imu_s[::step]
     q_gt = resample_rotations(gt.t_s, gt.q_joints, t - lag_s)
-    q_seg_imu = quantify_displacement(q_earth_imu[::step], q_gt, q_seg_imu_calib, garment)
-    return displacement_summary(q_seg_imu, q_seg_imu_calib, garment)
+    return t, quantify_displacement(q_earth_imu[::step], q_gt, q_seg_imu_calib, garment)
+

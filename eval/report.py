@@ -127,7 +127,7 @@ def _save(fig, path: Path) -> str:
 def write_trial_report(err: TrialErrors, out_dir: Path, *, title: str, notes: list[str] = (),
                        displacement: dict | None = None) -> Path:
     """Write per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv, figures and report.md;
-    with `displacement` (eval.evaluate.sensor_displacement) also displacement.csv/png."""
+    with `displacement` (fusion.displacement.displacement_summary) also displacement.csv/png."""
     out_dir = Path(out_dir)
     rows = per_joint_rows(err)
     atomic.write_text(out_dir / "per_joint.csv", _csv(PER_JOINT_HEADER, rows))
@@ -184,6 +184,15 @@ def motion_table(trials: list[TrialErrors]) -> tuple[list[str], np.ndarray]:
     table = np.array([np.nanmean(np.concatenate([t.euler_norm_deg for t in trials if t.motion == m]), axis=0)
                       for m in motions])
     return motions, table
+
+
+def motion_table_markdown(trials: list[TrialErrors]) -> str:
+    """Table III as markdown: mean Euler-norm error (degrees) per motion type and joint."""
+    motions, table = motion_table(trials)
+    lines = [f"# Table III: mean joint-angle error per motion type (Euler norm, {EULER_ORDER}, degrees)", "",
+             "| motion | " + " | ".join(JOINT_LABELS) + " |", "|---" * (len(JOINT_LABELS) + 1) + "|"]
+    lines += [f"| {m} | " + " | ".join(f"{v:.1f}" for v in row) + " |" for m, row in zip(motions, table)]
+    return "\n".join(lines) + "\n"
 
 
 def write_motion_table(trials: list[TrialErrors], path: Path) -> Path:

@@ -9,33 +9,43 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 
-def write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool = True) -> Path:
-    """Write `data` to `path` atomically; raises FileExistsError if it exists and not overwrite."""
+@contextmanager
+def replacing(path: str | os.PathLike, *, overwrite: bool = True) -> Iterator[Path]:
+    """Yield a temporary path beside `path` for a writer that needs a file name (a library that
+    writes the file itself); when the block ends normally the file is fsynced and takes the final
+    name, otherwise it is removed.  Raises FileExistsError if `path` exists and not overwrite."""
     path = Path(path)
     if not overwrite and path.exists():
         raise FileExistsError(f"{path} exists; refusing to overwrite it")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
+        yield Path(tmp)
+        with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         if overwrite:
             os.replace(tmp, path)
         else:  # link fails if the name exists, even if another writer created it after our check
             os.link(tmp, path)
             os.unlink(tmp)
-    except BaseException:
+    finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        raise
-    return path
+
+
+def write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool = True) -> Path:
+    """Write `data` to `path` atomically; raises FileExistsError if it exists and not overwrite."""
+    with replacing(path, overwrite=overwrite) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
 
 
 def write_text(path: str | os.PathLike, text: str, *, overwrite: bool = True) -> Path:

@@ -1,12 +1,7 @@
 import numpy as np
-import rerun as rr
 from scipy.spatial.transform import Rotation
 
-from eval.report import TrialErrors, motion_table, write_motion_table, write_trial_report
-from eval.rerun_log import bone_strips, write_trial_recording
-from gtcapture.body import JOINT_NAMES, PARENT_INDEX, tpose_positions
-from gtcapture.camera import CameraIntrinsics
-from gtcapture.frames import make_transform
+from eval.report import TrialErrors, motion_table, motion_table_markdown, write_motion_table, write_trial_report
 
 
 def fake_trial(motion, offset_deg, n=300):
@@ -39,17 +34,9 @@ def test_motion_table_groups_by_motion(tmp_path):
     assert (tmp_path / "table.csv").read_text().startswith("motion,Middle spine")
 
 
-def test_rerun_recording_is_readable(tmp_path):
-    n = 10
-    pos = np.repeat(tpose_positions()[None], n, axis=0)
-    assert bone_strips(pos[0], PARENT_INDEX).shape == (len(JOINT_NAMES) - 1, 2, 3)
-    cam = CameraIntrinsics(64, 48, 50, 50, 32, 24)
-    path = write_trial_recording(
-        tmp_path / "trial.rrd", t_s=np.arange(n) / 30, parents=PARENT_INDEX, positions_gt_m=pos,
-        positions_est_m=pos + 0.01, joint_labels=["Head", "Left shin"], errors_deg=np.ones((n, 2)),
-        cameras={"cam0": (cam, make_transform(np.eye(3), [0, 1, -3]))},
-        clouds_at=lambda f: {"cam0": np.random.default_rng(f).normal(size=(50, 3))})
-    schema = str(rr.chunk.RrdReader(str(path)).store().schema())
-    for entity in ("/world/ground_truth/skeleton", "/world/garment/skeleton", "/world/cam0/points", "/errors/Left_shin"):
-        assert entity in schema
-    assert not list(tmp_path.glob(".*.tmp"))
+def test_motion_table_markdown_rows():
+    text = motion_table_markdown([fake_trial("boxing", 5.0), fake_trial("walking", 2.0)])
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    assert rows[0].startswith("| motion | Middle spine |")
+    assert rows[1] == "| boxing | " + " | ".join(["5.0"] * 12) + " |"
+    assert rows[2].startswith("| walking | 2.0 |")

@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "gtcapture.cli.import_depth",
     "gtcapture.cli.fit",
     "gtcapture.cli.batch",
+    "gtcapture.cli.view",
 )
 
 

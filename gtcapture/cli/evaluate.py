@@ -22,19 +22,19 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.evaluate import GroundTruth, compare, estimate_skeleton, sensor_displacement
-from eval.report import JOINT_LABELS, TrialErrors, write_motion_table, write_trial_report
-from eval.rerun_log import write_trial_recording
+from eval.evaluate import GroundTruth, compare, displacement_series
+from eval.report import JOINT_LABELS, TrialErrors, motion_table_markdown, write_motion_table, write_trial_report
+from eval.rerun_log import CapsuleTrack
+from eval.trial_recording import SESSION_RRD, Displacement, recording_frames, write_recording, write_session_recording
+from fusion.displacement import displacement_summary
 from fusion.garment import load_garment
 from gtcapture import layout
-from gtcapture.body import PAPER_JOINTS
-from gtcapture.bvh import read_bvh
-from gtcapture.camera import depth_to_points
+from gtcapture.body import PAPER_JOINTS, BodyDimensions
+from gtcapture.bvh import forward_kinematics, read_bvh
 from gtcapture.errors import FormatError, InputError
+from gtcapture.fit.skeleton import CapsuleBody
 
-RECORDING_RATE_HZ = 30.0  # skeleton frames in trial.rrd (the Kinect rate)
-CLOUD_RATE_HZ = 10.0
-CLOUD_STRIDE_PX = 4
+FIT_NOTE = "Ground truth: the skeleton fitted to both Kinects"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -118,7 +118,7 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
             raise InputError("no ground truth: run `gtcapture fit` on the trial first", source=str(trial.path))
         return simulated_ground_truth(trial), ["Ground truth: the simulator's true motion (truth/…/motion.bvh)."]
     gt = fitted_ground_truth(trial)
-    notes = ["Ground truth: the skeleton fitted to both Kinects (gt/skeleton.bvh, `gtcapture fit`)."]
+    notes = [f"{FIT_NOTE} (gt/skeleton.bvh, `gtcapture fit`)."]
     if (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
         fit_err = compare(simulated_ground_truth(trial), gt.t_s, gt.q_joints)
         notes.append(f"Against the simulator's true motion the fit's joint angles are off by "
@@ -127,63 +127,51 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
     return gt, notes
 
 
-def _nearest_frames(stream: layout.DepthStream, t_s: np.ndarray) -> np.ndarray:
-    table = stream.frames()
-    i = np.clip(np.searchsorted(table.t_host_s, t_s), 1, len(table) - 1)
-    left_closer = (t_s - table.t_host_s[i - 1]) < (table.t_host_s[i] - t_s)
-    return table.frame[np.where(left_closer, i - 1, i)]
-
-
 def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "auto") -> TrialErrors:
     """Evaluate one trial; writes TRIAL/eval/ and (unless rrd=False) TRIAL/trial.rrd."""
     gt, notes = ground_truth(trial, gt_source)
     t_est, q_est = read_joint_angles_csv(trial.wearable_dir / "joint_angles.csv")
     err = compare(gt, t_est, q_est, motion=str(trial.meta.get("motion", "")))
-    displacement = None
+    disp, summary, garment = None, None, load_garment()
     orientations = trial.wearable_dir / "orientations.npz"
     if orientations.is_file():
         with np.load(orientations) as z:
-            displacement = sensor_displacement(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"],
-                                               load_garment())
-    write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
-                       notes=notes, displacement=displacement)
+            t_disp, q_seg_imu = displacement_series(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"], garment)
+            disp = Displacement(t_disp, q_seg_imu, z["q_seg_imu"])
+        summary = displacement_summary(disp.q_seg_imu, disp.q_seg_imu_calib, garment)
+    report = write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
+                                notes=notes, displacement=summary)
     outputs = [trial.eval_dir / "report.md", trial.eval_dir / "per_joint.csv"]
+    settings = {}
     if rrd:
-        _write_recording(trial, gt, err)
+        fitted = notes[0].startswith(FIT_NOTE)
+        truth = simulated_ground_truth(trial) if fitted and _has_truth(trial) else None
+        dims = _fitted_dimensions(trial) if fitted else None
+        body = _fitted_body(gt, recording_frames(gt, err), dims) if dims is not None else None
+        _, settings["motion_start_s"] = write_recording(
+            trial, gt, err, gt_label="ground truth (Kinect fit)" if fitted else "ground truth (simulator)",
+            truth=truth, displacement=disp, garment=garment, body=body, dims=dims, report_md=report.read_text())
         outputs.append(trial.rrd_path)
-    trial.record_outputs("evaluate", outputs, ground_truth=notes[0], lag_s=round(err.lag_s, 4))
+    trial.record_outputs("evaluate", outputs, ground_truth=notes[0], lag_s=round(err.lag_s, 4), **settings)
     return err
 
 
-def _write_recording(trial: layout.Trial, gt: GroundTruth, err: TrialErrors) -> None:
-    session = trial.session
-    step = max(1, int(round(1.0 / (gt.bvh.frame_time_s * RECORDING_RATE_HZ))))
-    frames = np.arange(0, len(gt.t_s), step)
-    positions_est = estimate_skeleton(gt, err.q_est)
-    cameras, streams, nearest = {}, {}, {}
-    extrinsics_path = session.calibration_path if session.calibration_path.is_file() \
-        else session.truth_dir / "extrinsics.json"
-    if extrinsics_path.is_file():
-        T_world = layout.read_extrinsics(extrinsics_path, session.camera_names)
-        for cam in session.camera_names:
-            stream = trial.kinect(cam)
-            if (stream.path / "frames.csv").is_file():
-                cameras[cam] = (session.intrinsics(cam), T_world[cam])
-                streams[cam] = stream
-                nearest[cam] = _nearest_frames(stream, gt.t_s[frames])
+def _has_truth(trial: layout.Trial) -> bool:
+    return (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file()
 
-    def clouds_at(k: int) -> dict[str, np.ndarray]:
-        out = {}
-        for cam, stream in streams.items():
-            pts, _ = depth_to_points(stream.read_frame(int(nearest[cam][k])), cameras[cam][0], stride=CLOUD_STRIDE_PX)
-            out[cam] = pts
-        return out
 
-    write_trial_recording(
-        trial.rrd_path, t_s=gt.t_s[frames], parents=gt.bvh.skeleton.parents, positions_gt_m=gt.positions_m[frames],
-        positions_est_m=positions_est[frames], joint_labels=JOINT_LABELS, errors_deg=err.euler_norm_deg[frames],
-        cameras=cameras, clouds_at=clouds_at if streams else None,
-        cloud_every=max(1, int(round(RECORDING_RATE_HZ / CLOUD_RATE_HZ))))
+def _fitted_dimensions(trial: layout.Trial) -> BodyDimensions | None:
+    """The body the fit used (its height, from trial.json's provenance of gt/skeleton.bvh)."""
+    height = trial.meta.get("provenance", {}).get("gt/skeleton.bvh", {}).get("settings", {}).get("height_m")
+    return None if height is None else BodyDimensions(float(height))
+
+
+def _fitted_body(gt: GroundTruth, frames: np.ndarray, dims: BodyDimensions) -> CapsuleTrack:
+    """The fit's capsules posed by the ground truth at `frames` (its frame indices)."""
+    positions, R_world = forward_kinematics(gt.bvh)
+    model = CapsuleBody(dims)
+    a, b = model.axes_world(positions[frames], R_world[frames])
+    return CapsuleTrack(a, b, 0.5 * (model.r0 + model.r1))
 
 
 def print_summary(trial_id: str, err: TrialErrors, out=sys.stdout) -> None:
@@ -214,4 +202,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("no trial has joint angles to evaluate", source=str(path))
     table = write_motion_table(results, session.path / "eval" / "table_iii.csv")
     print(f"Table III (mean error per motion type and joint): {table}")
+    if not args.no_rrd:
+        rrd = write_session_recording(session.path / SESSION_RRD, motion_table_markdown(results), session.path.name)
+        print(f"session recording (Table III; `gtcapture view {session.path}` opens it with every trial): {rrd}")
     return 0

@@ -114,6 +114,13 @@ class CapsuleBody:
         p, R = body_pose_world(self.dims, x[None, :3], local_rotations(x)[None])
         return p[0], R[0]
 
+    def axes_world(self, p_world_joint: np.ndarray, R_world_joint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Capsule axis end points a, b (..., P, 3) world metres for a pose given as joint positions
+        (..., J, 3) metres and orientations (..., J, 3, 3) (any leading frame axes)."""
+        Rb, pb = R_world_joint[..., self.bone, :, :], p_world_joint[..., self.bone, :]
+        return (np.einsum("...pij,pj->...pi", Rb, self._a_local) + pb,
+                np.einsum("...pij,pj->...pi", Rb, self._b_local) + pb)
+
     def signed_distance(self, x: np.ndarray, points: np.ndarray) -> np.ndarray:
         """(N,) signed distance, metres, of world points (N, 3) to the nearest capsule surface."""
         return self.distance_and_jacobian(x, points, jacobian=False)[0]
@@ -129,9 +136,7 @@ class CapsuleBody:
         nearest axis point c by ω × (c − p_joint); the distance changes by −n · that, n the unit
         direction from c to the point (the taper's change along the axis is neglected)."""
         p, R = self.pose(x)
-        Rb, pb = R[self.bone], p[self.bone]
-        a = np.einsum("pij,pj->pi", Rb, self._a_local) + pb
-        b = np.einsum("pij,pj->pi", Rb, self._b_local) + pb
+        a, b = self.axes_world(p, R)
         ab = b - a
         d = points[:, None, :] - a[None]  # (N, P, 3)
         t = np.clip(np.einsum("npi,pi->np", d, ab) / np.einsum("pi,pi->p", ab, ab), 0.0, 1.0)
