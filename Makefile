@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test bench
+.PHONY: setup demo test bench viewer-check
 
 $(STAMP): pyproject.toml
 	@# open3d imports libusb-1.0.so.0 (Debian package libusb-1.0-0)
@@ -25,3 +25,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	for b in bench/bench_*.py; do $(BIN)/python $$b; done
+
+# The recording in a real browser (docs/viewing.md): Debian's Chromium and its driver, installed when missing.
+viewer-check: $(STAMP)
+	@command -v chromium >/dev/null && command -v chromedriver >/dev/null || \
+		{ apt-get update -qq && apt-get install -y -qq chromium chromium-driver; }
+	$(BIN)/python bench/check_viewer_browser.py --out docs/figures/viewer-trial.png

@@ -11,7 +11,7 @@ browser (chromium, chromedriver, selenium) it prints the reason and exits 0 (ski
 
     python bench/check_viewer_browser.py [TRIAL] [--out docs/figures/viewer-trial.png]
 
-Without TRIAL it simulates a short session and runs the pipeline on it (a few minutes).
+Without TRIAL it simulates an 8 s upper-arms session and runs the pipeline on it (minutes).
 `make viewer-check` installs Chromium when it is missing and runs this.
 """
 
@@ -31,9 +31,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.rerun_log import CAMERA_COLORS, GT_COLOR, error_colors  # noqa: E402
-from gtcapture import layout  # noqa: E402
-from gtcapture.cli.view import recordings, serve_web  # noqa: E402
+from eval.rerun_log import CAMERA_COLORS, GT_COLOR, error_colors
+from gtcapture import layout
+from gtcapture.cli.view import recordings, serve_web
 
 CHROMIUM_FLAGS = ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
                   "--use-gl=angle", "--enable-unsafe-swiftshader", "--window-size=1600,1000")
@@ -102,7 +102,7 @@ def simulate_trial(root: Path) -> Path:
     from gtcapture.cli import main
 
     out = root / "session"
-    steps = [["simulate", str(out), "--motion", "upper-arms", "--seconds", "6", "--trials", "1", "--quiet"],
+    steps = [["simulate", str(out), "--motion", "upper-arms", "--seconds", "8", "--trials", "1", "--quiet"],
              ["calibrate", str(out)]]
     for argv in steps:
         if main(argv):

@@ -46,7 +46,8 @@ SESSION_APPLICATION_ID = "gtcapture-session"  # its own blueprint (Table III)
 GT_COLOR = (60, 200, 90)
 TRUTH_COLOR = (100, 100, 100)  # dark grey, drawn thin
 UNTRACKED_BONE_COLOR = (190, 190, 190)
-CAMERA_COLORS = ((0, 170, 200), (240, 90, 160), (150, 150, 60), (120, 90, 60))  # teal, pink, olive, brown
+CAMERA_COLOR_NAMES = {(0, 170, 200): "teal", (240, 90, 160): "pink", (150, 150, 60): "olive", (120, 90, 60): "brown"}
+CAMERA_COLORS = tuple(CAMERA_COLOR_NAMES)  # camera k of the session gets colour k
 AXIS_COLORS = np.array([(230, 40, 40), (40, 200, 40), (50, 90, 255)], dtype=np.uint8)
 ERROR_COLORMAP = "plasma"  # its first 85 %: dark blue at 0°, orange at the top of the range (visible on
 ERROR_COLORMAP_SPAN = 0.85  # the viewer's light and dark backgrounds, and unlike the green ground truth)
@@ -197,7 +198,7 @@ def _time(t_s: np.ndarray, t0_s: float) -> rr.TimeColumn:
 
 
 def _log_skeleton(rec: rr.RecordingStream, times: rr.TimeColumn, sk: SkeletonTrack, parents: np.ndarray) -> None:
-    F, J, _ = sk.positions_m.shape
+    J = sk.positions_m.shape[1]
     shown = np.all(np.isfinite(sk.positions_m), axis=(1, 2))
     strips = bone_strips(sk.positions_m[shown], parents)  # (F', B, 2, 3)
     B = strips.shape[1]

@@ -23,6 +23,7 @@ from eval.alignment import resample_rotations
 from eval.evaluate import GroundTruth, estimate_skeleton
 from eval.report import JOINT_LABELS, TrialErrors
 from eval.rerun_log import (
+    CAMERA_COLOR_NAMES,
     CAMERA_COLORS,
     ERROR_COLORMAP,
     ERROR_COLORMAP_SPAN,
@@ -232,13 +233,12 @@ def ir_series(trial: layout.Trial, garment: Garment) -> list[Series]:
 def legend_markdown(gt_label: str, cameras: dict[str, CameraTrack], has_truth: bool) -> str:
     """What each colour means, including the error colour map and its range."""
     lo, hi = ERROR_RANGE_DEG
-    names = ("teal", "pink", "olive", "brown")
     parts = [f"**{gt_label}**: green, thick · **garment IMUs**: each bone coloured by its joint's error, colour map "
              f"`{ERROR_COLORMAP}` (its first {ERROR_COLORMAP_SPAN:.0%}) from dark blue at {lo:.0f}° to orange at "
              f"≥ {hi:.0f}°, bones without a joint angle light grey"]
     if has_truth:
         parts.append("**simulator truth**: thin, dark grey")
-    clouds = ", ".join(f"{cam} {names[CAMERA_COLORS.index(t.color)] if t.color in CAMERA_COLORS else ''}"
+    clouds = ", ".join(f"{cam} {CAMERA_COLOR_NAMES.get(tuple(t.color), str(tuple(t.color)))}"
                        for cam, t in cameras.items())
     text = " · ".join(parts)
     if clouds:

@@ -74,5 +74,5 @@ def run(args: argparse.Namespace) -> int:
     stage("evaluate", ["evaluate", str(trial_dir)])
     print(f"\nDemo finished in {time.perf_counter() - started:.0f} s.", file=sys.stdout)
     print(f"Calibration against the simulator's truth: T_cam0_cam1 off by {rot_deg:.3f}° and {trans_mm:.2f} mm.")
-    print(f"Open the recording with `rerun {trial_dir / 'trial.rrd'}`; the report is {trial_dir / 'eval' / 'report.md'}.")
+    print(f"Open the recording with `gtcapture view {trial_dir}` (docs/viewing.md); the report is {trial_dir / 'eval' / 'report.md'}.")
     return 0
