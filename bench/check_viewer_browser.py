@@ -5,8 +5,8 @@ selenium and chromedriver (WebGL through SwiftShader: --use-angle=swiftshader --
 --enable-unsafe-swiftshader), waits until the data has streamed (the 3D view's pixel counts stop
 changing), saves a screenshot of the default layout and checks from its pixels that the 3D view
 draws both clouds (each camera's colour), the ground-truth skeleton and the garment skeleton,
-and that no view shows a warning badge (the viewer's warning orange outside its top bar, where
-"Software rasterizer" is expected here).  Prints JSON; exits 1 if a check fails.  Without a
+and that no view shows a warning or error badge (the viewer's badge colours outside its top bar,
+where "Software rasterizer" is expected here).  Prints JSON; exits 1 if a check fails.  Without a
 browser (chromium, chromedriver, selenium) it prints the reason and exits 0 (skipped).
 
     python bench/check_viewer_browser.py [TRIAL] [--out docs/figures/viewer-trial.png]
@@ -37,11 +37,17 @@ from gtcapture.cli.view import recordings, serve_web
 
 CHROMIUM_FLAGS = ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
                   "--use-gl=angle", "--enable-unsafe-swiftshader", "--window-size=1600,1000")
-WARNING_RGB = np.array([255, 122, 12])  # the viewer's warning orange (light theme), measured on its badge
+# The viewer's badge colours (light theme), measured on its badges in this browser: a view that
+# cannot show some of its content carries the error badge (as the 3D view did with points under
+# a pinhole); warnings are orange.
+BADGE_RGB = {"warning": (255, 122, 12), "error": (236, 0, 79)}
+BADGE_MIN_PIXELS = 3
 TOP_BAR_PX = 36
 # The 3D view in the stored layout: the left 3/5 of the window, above the legend.
 VIEW3D_FRACTION = (0.0, 0.09, 0.58, 0.64)  # x0, y0, x1, y1
-MIN_PIXELS = {"cam0": 300, "cam1": 300, "ground_truth": 150, "garment": 60}
+# Well below the counts in docs/figures/viewer-trial.png (cam0 1504, cam1 1397, ground truth 180,
+# garment 392) and well above those of a view that lacks them (≤ 10 measured).
+MIN_PIXELS = {"cam0": 300, "cam1": 300, "ground_truth": 60, "garment": 100}
 
 
 def browser() -> tuple[str, str] | str:
@@ -82,10 +88,19 @@ def colour_counts(image_rgb: np.ndarray, colours: dict[str, list[tuple[int, int,
     return {name: int(np.sum(best_name == name)) for name in colours}
 
 
-def warning_pixels(image_rgb: np.ndarray) -> int:
-    """Pixels in the viewer's warning orange below its top bar (a view's warning badge)."""
+def badge_pixels(image_rgb: np.ndarray) -> dict[str, int]:
+    """Pixels in each badge colour below the viewer's top bar (its "Software rasterizer" note is
+    an expected warning here)."""
     below = image_rgb[TOP_BAR_PX:].astype(np.int64)
-    return int(np.sum(np.all(np.abs(below - WARNING_RGB) <= 12, axis=-1)))
+    return {name: int(np.sum(np.all(np.abs(below - np.array(rgb)) <= 12, axis=-1))) for name, rgb in BADGE_RGB.items()}
+
+
+def line_pixel_counts(image_rgb: np.ndarray, colours: dict[str, np.ndarray], tol: int = 14) -> dict[str, int]:
+    """Pixels within `tol` levels (every channel) of one of a family's colours (K, 3): the
+    skeletons' bones are thick, flat-shaded lines, so their inner pixels are the colours logged."""
+    px = image_rgb.reshape(-1, 1, 3).astype(np.int64)
+    return {name: int(np.sum(np.any(np.all(np.abs(px - np.asarray(c, np.int64)[None]) <= tol, axis=-1), axis=1)))
+            for name, c in colours.items()}
 
 
 def analyse(png: bytes) -> dict:
@@ -93,9 +108,10 @@ def analyse(png: bytes) -> dict:
     H, W, _ = image.shape
     x0, y0, x1, y1 = VIEW3D_FRACTION
     view = image[int(y0 * H):int(y1 * H), int(x0 * W):int(x1 * W)]
-    families = {"cam0": [CAMERA_COLORS[0]], "cam1": [CAMERA_COLORS[1]], "ground_truth": [GT_COLOR],
-                "garment": [tuple(c) for c in error_colors(np.linspace(0.0, 45.0, 10))]}
-    return {"view3d_pixels": colour_counts(view, families), "warning_badge_pixels": warning_pixels(image)}
+    counts = colour_counts(view, {"cam0": [CAMERA_COLORS[0]], "cam1": [CAMERA_COLORS[1]]})
+    counts.update(line_pixel_counts(view, {"ground_truth": np.array([GT_COLOR]),
+                                           "garment": error_colors(np.linspace(0.0, 45.0, 91))}))
+    return {"view3d_pixels": counts, "badge_pixels": badge_pixels(image)}
 
 
 def simulate_trial(root: Path) -> Path:
@@ -162,7 +178,7 @@ def check(trial: Path, out_png: Path, *, timeout_s: float = 300.0, poll_s: float
         raise SystemExit(f"check: no screenshot of {url} within {timeout_s:.0f} s")
     counts = result["view3d_pixels"]
     checks = {f"{k}_drawn": counts[k] >= MIN_PIXELS[k] for k in MIN_PIXELS}
-    checks["no_warning_badge"] = result["warning_badge_pixels"] == 0
+    checks["no_warning_or_error_badge"] = all(n < BADGE_MIN_PIXELS for n in result["badge_pixels"].values())
     return {"trial": str(trial), "recording_mb": round(sum(f.stat().st_size for f in files) / 1e6, 1),
             "seconds_to_streamed": round(time.perf_counter() - started, 1), "screenshot": str(out_png),
             **result, "min_pixels": MIN_PIXELS, "checks": checks, "passed": all(checks.values())}
