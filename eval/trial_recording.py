@@ -50,6 +50,7 @@ from gtcapture.bvh import forward_kinematics
 from gtcapture.camera import CameraIntrinsics, depth_to_points
 from gtcapture.errors import FormatError
 from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
+from gtcapture.stage_files import read_confidence_csv
 
 RECORDING_RATE_HZ = 30.0
 CLOUD_RATE_HZ = 10.0
@@ -93,12 +94,6 @@ def decimated_intrinsics(intr: CameraIntrinsics, stride: int) -> CameraIntrinsic
                             intr.cx / stride, intr.cy / stride, intr.distortion, intr.depth_scale_m, intr.model)
 
 
-def _nearest_frames(frames: layout.DepthFrames, t_s: np.ndarray) -> np.ndarray:
-    i = np.clip(np.searchsorted(frames.t_host_s, t_s), 1, len(frames) - 1)
-    left_closer = (t_s - frames.t_host_s[i - 1]) < (frames.t_host_s[i] - t_s)
-    return frames.frame[np.where(left_closer, i - 1, i)]
-
-
 def person_dense_cloud(depth_raw: np.ndarray, intr: CameraIntrinsics, T_world_cam: np.ndarray,
                        joints_world_m: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) m of a depth image: every CLOUD_STRIDE_PX-th pixel inside the
@@ -132,11 +127,11 @@ def camera_tracks(trial: layout.Trial, t_s: np.ndarray, joints_world_m: np.ndarr
     tracks = {}
     for k, cam in enumerate(session.camera_names):
         stream = trial.kinect(cam)
-        if not (stream.path / "frames.csv").is_file():
+        if not stream.frames_path.is_file():
             continue
         intr = session.intrinsics(cam)
         points, images = [], []
-        for f, joints_f in zip(_nearest_frames(stream.frames(), t_cloud), joints):
+        for f, joints_f in zip(stream.frames().nearest_to_host_time(t_cloud)[0], joints):
             depth = stream.read_frame(int(f))
             points.append(person_dense_cloud(depth, intr, T_world[cam], joints_f))
             ok, png = cv2.imencode(".png", np.ascontiguousarray(depth[::IMAGE_STRIDE_PX, ::IMAGE_STRIDE_PX]))
@@ -202,26 +197,23 @@ def error_series(t_s: np.ndarray, errors_deg: np.ndarray) -> list[Series]:
 
 def confidence_series(trial: layout.Trial) -> list[Series]:
     """The fit's per-frame confidence from gt/confidence.csv: inlier share (%) and mean residual (mm)."""
-    path = trial.gt_dir / "confidence.csv"
-    if not path.is_file():
+    if not trial.confidence_path.is_file():
         return []
-    try:
-        conf = np.genfromtxt(path, delimiter=",", names=True)
-        t = np.atleast_1d(conf["t_host_s"])
-        return [Series("fit/inliers", "points within 3 cm of the body (%)", t,
-                       100.0 * np.atleast_1d(conf["inlier_fraction"]), (90, 200, 250)),
-                Series("fit/residual", "mean residual of the inliers (mm)", t,
-                       np.atleast_1d(conf["mean_residual_mm"]), (250, 200, 90))]
-    except (ValueError, KeyError) as e:
-        raise FormatError(f"unreadable per-frame confidence ({e})", source=str(path)) from None
+    conf = read_confidence_csv(trial.confidence_path)
+    missing = [c for c in ("inlier_fraction", "mean_residual_mm") if c not in conf]
+    if missing:
+        raise FormatError(f"missing columns {missing}", source=str(trial.confidence_path))
+    t = conf["t_host_s"]
+    return [Series("fit/inliers", "points within 3 cm of the body (%)", t, 100.0 * conf["inlier_fraction"],
+                   (90, 200, 250)),
+            Series("fit/residual", "mean residual of the inliers (mm)", t, conf["mean_residual_mm"], (250, 200, 90))]
 
 
 def ir_series(trial: layout.Trial, garment: Garment) -> list[Series]:
     """IR proximity distances (mm) from wearable/imu.npz at ≈ IR_RATE_HZ; NaN = nothing in range."""
-    path = trial.wearable_dir / "imu.npz"
-    if not path.is_file():
+    if not trial.imu_path.is_file():
         return []
-    with np.load(path) as z:
+    with np.load(trial.imu_path) as z:
         t, mm, valid = z["ir_t_s"], z["ir_mm"], z["ir_valid"]
     if len(t) < 2:
         return []
@@ -296,9 +288,8 @@ def write_recording(trial: layout.Trial, gt: GroundTruth, err: TrialErrors, *, g
 def _motion_start_s(trial: layout.Trial, t_s: np.ndarray, est_ok: np.ndarray) -> float:
     """The trial-clock time the motion starts: the end of the T-pose window found by `fuse`
     (wearable/orientations.npz), else the first frame with a garment estimate."""
-    path = trial.wearable_dir / "orientations.npz"
-    if path.is_file():
-        with np.load(path) as z:
+    if trial.orientations_path.is_file():
+        with np.load(trial.orientations_path) as z:
             if "tpose_window_s" in z:
                 return float(np.clip(z["tpose_window_s"][1], t_s[0], t_s[-1]))
     return float(t_s[np.argmax(est_ok)] if est_ok.any() else t_s[0])

@@ -15,7 +15,6 @@ from the truth.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import sys
 from pathlib import Path
@@ -29,10 +28,11 @@ from eval.trial_recording import SESSION_RRD, Displacement, recording_frames, wr
 from fusion.displacement import displacement_summary
 from fusion.garment import load_garment
 from gtcapture import layout
-from gtcapture.body import PAPER_JOINTS, BodyDimensions
+from gtcapture.body import BodyDimensions
 from gtcapture.bvh import forward_kinematics, read_bvh
 from gtcapture.errors import FormatError, InputError
 from gtcapture.fit.skeleton import CapsuleBody
+from gtcapture.stage_files import read_confidence_csv, read_joint_angles_csv
 
 FIT_NOTE = "Ground truth: the skeleton fitted to both Kinects"
 
@@ -46,48 +46,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def read_joint_angles_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """wearable/joint_angles.csv → t_s (N,) s and q_parent_child (N, 12, 4) xyzw (NaN where empty)."""
-    if not path.is_file():
-        raise InputError("missing joint angles (run `gtcapture fuse` first)", source=str(path))
-    with path.open(newline="") as f:
-        header = next(csv.reader(f), None)
-    if not header or header[0] != "t_s":
-        raise FormatError("first column must be t_s", source=str(path), line=1)
-    columns = {name: i for i, name in enumerate(header)}
-    try:
-        q_cols = [[columns[f"{j.child}_q{c}"] for c in "xyzw"] for j in PAPER_JOINTS]
-    except KeyError as e:
-        raise FormatError(f"missing column {e.args[0]}", source=str(path), line=1) from None
-    try:
-        table = np.genfromtxt(path, delimiter=",", skip_header=1, filling_values=np.nan)
-    except ValueError as e:
-        raise FormatError(f"rows do not match the header ({e})", source=str(path)) from None
-    table = table.reshape(-1, len(header))
-    t_s = table[:, 0]
-    if len(t_s) < 2 or not np.all(np.isfinite(t_s)) or np.any(np.diff(t_s) <= 0):
-        raise FormatError("t_s must be ≥ 2 finite, strictly increasing times", source=str(path))
-    return t_s, table[:, np.array(q_cols)]
-
-
 GT_SOURCES = ("auto", "fit", "truth")
 
 
 def fitted_ground_truth(trial: layout.Trial) -> GroundTruth:
     """gt/skeleton.bvh from `gtcapture fit`; frame i is at gt/confidence.csv's t_host_s[i]."""
-    bvh_path, conf_path = trial.gt_dir / "skeleton.bvh", trial.gt_dir / "confidence.csv"
-    if not bvh_path.is_file():
-        raise InputError("no fitted skeleton (run `gtcapture fit` first)", source=str(bvh_path))
-    try:
-        conf = np.genfromtxt(conf_path, delimiter=",", names=True)
-    except (OSError, ValueError) as e:
-        raise FormatError(f"unreadable per-frame confidence ({e})", source=str(conf_path)) from None
-    bvh = read_bvh(bvh_path)
-    t_s = np.atleast_1d(conf["t_host_s"])
+    if not trial.skeleton_path.is_file():
+        raise InputError("no fitted skeleton (run `gtcapture fit` first)", source=str(trial.skeleton_path))
+    t_s = read_confidence_csv(trial.confidence_path)["t_host_s"]
+    bvh = read_bvh(trial.skeleton_path)
     if len(t_s) != bvh.n_frames:
-        raise FormatError(f"{len(t_s)} rows for the {bvh.n_frames} frames of skeleton.bvh", source=str(conf_path))
-    if not np.all(np.isfinite(t_s)) or np.any(np.diff(t_s) <= 0):
-        raise FormatError("t_host_s must be finite and strictly increasing", source=str(conf_path))
+        raise FormatError(f"{len(t_s)} rows for the {bvh.n_frames} frames of skeleton.bvh",
+                          source=str(trial.confidence_path))
     return dataclasses.replace(GroundTruth.from_bvh(bvh, float(t_s[0])), t_s=t_s)
 
 
@@ -112,14 +82,14 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
     """
     if source not in GT_SOURCES:
         raise InputError(f"ground-truth source must be one of {GT_SOURCES}, got {source!r}")
-    has_fit = (trial.gt_dir / "skeleton.bvh").is_file()
+    has_fit = trial.skeleton_path.is_file()
     if source == "truth" or (source == "auto" and not has_fit):
-        if source == "auto" and not (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
+        if source == "auto" and not _has_truth(trial):
             raise InputError("no ground truth: run `gtcapture fit` on the trial first", source=str(trial.path))
         return simulated_ground_truth(trial), ["Ground truth: the simulator's true motion (truth/…/motion.bvh)."]
     gt = fitted_ground_truth(trial)
     notes = [f"{FIT_NOTE} (gt/skeleton.bvh, `gtcapture fit`)."]
-    if (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
+    if _has_truth(trial):
         fit_err = compare(simulated_ground_truth(trial), gt.t_s, gt.q_joints)
         notes.append(f"Against the simulator's true motion the fit's joint angles are off by "
                      f"{np.nanmean(fit_err.geodesic_deg):.1f}° on average (geodesic; max joint mean "
@@ -130,18 +100,17 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
 def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "auto") -> TrialErrors:
     """Evaluate one trial; writes TRIAL/eval/ and (unless rrd=False) TRIAL/trial.rrd."""
     gt, notes = ground_truth(trial, gt_source)
-    t_est, q_est = read_joint_angles_csv(trial.wearable_dir / "joint_angles.csv")
+    t_est, q_est = read_joint_angles_csv(trial.joint_angles_path)
     err = compare(gt, t_est, q_est, motion=str(trial.meta.get("motion", "")))
     disp, summary, garment = None, None, load_garment()
-    orientations = trial.wearable_dir / "orientations.npz"
-    if orientations.is_file():
-        with np.load(orientations) as z:
+    if trial.orientations_path.is_file():
+        with np.load(trial.orientations_path) as z:
             t_disp, q_seg_imu = displacement_series(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"], garment)
             disp = Displacement(t_disp, q_seg_imu, z["q_seg_imu"])
         summary = displacement_summary(disp.q_seg_imu, disp.q_seg_imu_calib, garment)
     report = write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
                                 notes=notes, displacement=summary)
-    outputs = [trial.eval_dir / "report.md", trial.eval_dir / "per_joint.csv"]
+    outputs = [trial.report_path, trial.eval_dir / "per_joint.csv"]
     settings = {}
     if rrd:
         fitted = notes[0].startswith(FIT_NOTE)
@@ -174,7 +143,8 @@ def _fitted_body(gt: GroundTruth, frames: np.ndarray, dims: BodyDimensions) -> C
     return CapsuleTrack(a, b, 0.5 * (model.r0 + model.r1))
 
 
-def print_summary(trial_id: str, err: TrialErrors, out=sys.stdout) -> None:
+def print_summary(trial_id: str, err: TrialErrors, out=None) -> None:
+    out = sys.stdout if out is None else out  # looked up per call: a default bound at import goes stale
     mean = np.nanmean(err.euler_norm_deg, axis=0)
     print(f"{trial_id} ({err.motion}): lag {err.lag_s * 1000:+.0f} ms, mean error per joint (Euler norm, deg):", file=out)
     for label, m in zip(JOINT_LABELS, mean):
@@ -187,13 +157,13 @@ def run(args: argparse.Namespace) -> int:
         trial = layout.Trial.open(path)
         err = evaluate_trial(trial, rrd=not args.no_rrd, gt_source=args.ground_truth)
         print_summary(trial.trial_id, err)
-        print(f"report: {trial.eval_dir / 'report.md'}" + ("" if args.no_rrd else f"; recording: {trial.rrd_path}"))
+        print(f"report: {trial.report_path}" + ("" if args.no_rrd else f"; recording: {trial.rrd_path}"))
         return 0
     session = layout.Session.open(path)
     results = []
     for tid in session.trial_ids():
         trial = session.trial(tid)
-        if not (trial.wearable_dir / "joint_angles.csv").is_file():
+        if not trial.joint_angles_path.is_file():
             print(f"{tid}: no joint angles, skipped (run `gtcapture fuse`)", file=sys.stderr)
             continue
         results.append(evaluate_trial(trial, rrd=not args.no_rrd, gt_source=args.ground_truth))
