@@ -177,8 +177,9 @@ def displacement_series_deg(disp: Displacement, garment: Garment) -> list[Series
     for seg in SEGMENTS:
         ids = [m.id for m in garment.imus_on_segment(seg)]
         if ids and np.isfinite(angle_deg[:, ids]).any():
-            with np.errstate(invalid="ignore"):
-                values = np.nanmean(angle_deg[:, ids], axis=1) if len(ids) > 1 else angle_deg[:, ids[0]]
+            finite = np.isfinite(angle_deg[:, ids])
+            n = finite.sum(axis=1)
+            values = np.where(n > 0, np.where(finite, angle_deg[:, ids], 0.0).sum(axis=1) / np.maximum(n, 1), np.nan)
             out.append(Series(f"displacement/{seg}", SEGMENT_LABELS[seg], disp.t_s, values))
     return out
 

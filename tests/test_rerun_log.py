@@ -178,3 +178,44 @@ def test_bone_strips_shape():
     strips = bone_strips(np.repeat(pos[None], 3, axis=0), PARENT_INDEX)
     assert strips.shape == (3, len(JOINT_NAMES) - 1, 2, 3)
     np.testing.assert_array_equal(strips[0, 0, 1], pos[1])
+
+
+@pytest.mark.slow
+def test_evaluate_writes_the_trial_and_session_recordings(imu_session_copy):
+    """ingest → fuse → evaluate SESSION (no depth, ground truth = the simulator's): every part of
+    trial.rrd the files allow, the motion start for `gtcapture view`, and session.rrd's Table III."""
+    from eval.trial_recording import motion_start_timeline_s
+    from gtcapture.cli import main
+
+    session = imu_session_copy
+    trial = session.trial("lower-arms-01")
+    for argv in (["ingest", str(trial.path)], ["fuse", str(trial.path)]):
+        assert main(argv) == 0
+    assert main(["evaluate", str(session.path)]) == 0  # the other trial has no joint angles: skipped
+    start_s = motion_start_timeline_s(session.trial("lower-arms-01"))
+    with np.load(trial.orientations_path) as z:
+        tpose_s = z["tpose_window_s"]
+    chunks = list(rr.chunk.RrdReader(str(trial.rrd_path)).stream())
+    cols, timelines = _columns(chunks)
+    assert timelines == {TIMELINE}
+    assert {"/world/ground_truth/bones", "/world/garment/bones", "/world/imus/estimated", "/docs/report",
+            "/docs/legend"} <= set(cols)
+    assert "/world/truth/bones" not in cols  # the ground truth is the simulator's own motion here
+    assert len([e for e in cols if e.startswith("/errors/")]) == 12
+    assert len([e for e in cols if e.startswith("/ir/")]) == 8
+    assert "Trial lower-arms-01" in cols["/docs/report"]["TextDocument:text"][0].to_pylist()[0][0]
+    # the motion starts where fuse's T-pose window ends, inside the recording
+    t_ns = np.concatenate([np.asarray(c.cast("int64")) for c in cols["/world/garment/bones"][TIMELINE]])
+    assert 0.0 < start_s < t_ns.max() / 1e9
+    # during the T-pose the recovered mountings equal the calibration: no displacement yet
+    head = cols["/displacement/Head"]
+    t_disp = np.concatenate([np.asarray(c.cast("int64")) for c in head[TIMELINE]]) / 1e9
+    values = np.concatenate([np.asarray(c.flatten()) for c in head["Scalars:scalars"]])
+    t0 = np.asarray(cols["/world/garment/bones"][TIMELINE][0].cast("int64"))[0] / 1e9
+    in_tpose = (t_disp > 0.2) & (t_disp < start_s - 0.2)
+    assert in_tpose.sum() > 10 and t0 == 0.0
+    assert np.nanmax(values[in_tpose]) < 3.0
+    (table,) = [ch for ch in rr.chunk.RrdReader(str(session.path / "session.rrd")).stream()
+                if ch.entity_path == "/docs/table_iii"]
+    (text,) = table.to_record_batch().column("TextDocument:text").to_pylist()[0]
+    assert "| lower-arms |" in text
