@@ -2,8 +2,10 @@
 
 Reads TRIAL/wearable/joint_angles.csv (from `gtcapture fuse`) and the ground-truth motion, and
 writes TRIAL/eval/ (per_joint.csv, error_vs_speed.csv, error_correlation.csv, profile.csv,
-displacement.csv from TRIAL/wearable/orientations.npz, figures, report.md) and TRIAL/trial.rrd.  Given a session, it evaluates every trial that has
-joint angles and writes SESSION/eval/table_iii.csv (mean error per motion type and joint).
+displacement.csv from TRIAL/wearable/orientations.npz, figures, report.md) and TRIAL/trial.rrd
+(docs/viewing.md; the motion's start on its timeline goes into trial.json for `gtcapture view`).
+Given a session, it evaluates every trial that has joint angles and writes
+SESSION/eval/table_iii.csv (mean error per motion type and joint) and SESSION/session.rrd.
 
 Ground truth: gt/skeleton.bvh fitted to both Kinects by `gtcapture fit` (frame times in
 gt/confidence.csv), or for a simulated session the simulator's true motion
