@@ -22,6 +22,8 @@ def test_recordings_of_a_trial_and_a_session(tmp_path):
     with pytest.raises(InputError, match="no trial has a recording"):
         recordings(session.path)
     assert main(["view", str(a.path)]) == 2  # a clear error, not a traceback
+    with pytest.raises(InputError, match="neither a trial"):
+        recordings(tmp_path)
     a.rrd_path.write_bytes(b"rrd")
     a.record_outputs("evaluate", [a.rrd_path], motion_start_s=2.5)
     assert recordings(a.path) == ([a.rrd_path], 2.5)

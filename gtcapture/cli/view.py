@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -44,6 +45,8 @@ def recordings(path: Path) -> tuple[list[Path], float | None]:
         if not trial.rrd_path.is_file():
             raise InputError("no recording (run `gtcapture evaluate` on the trial)", source=str(trial.rrd_path))
         return [trial.rrd_path], motion_start_timeline_s(trial)
+    if not (path / "session.json").is_file():
+        raise InputError("neither a trial (trial.json) nor a session (session.json)", source=str(path))
     session = layout.Session.open(path)
     trials = [session.trial(tid) for tid in session.trial_ids()]
     trials = [t for t in trials if t.rrd_path.is_file()]
@@ -98,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
               ("" if start_s is None else f", time cursor at the motion start ({start_s:.2f} s)"))
         return 0
     proc, url = serve_web(files, web_port=args.port or DEFAULT_WEB_PORT)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # a plain kill also stops the server below
     print(f"serving {len(files)} recording(s); open {url}  (Ctrl-C stops)", flush=True)
     try:
         while proc.poll() is None:
