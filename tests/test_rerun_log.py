@@ -204,9 +204,10 @@ def test_evaluate_writes_the_trial_and_session_recordings(imu_session_copy):
     assert len([e for e in cols if e.startswith("/errors/")]) == 12
     assert len([e for e in cols if e.startswith("/ir/")]) == 8
     assert "Trial lower-arms-01" in cols["/docs/report"]["TextDocument:text"][0].to_pylist()[0][0]
-    # the motion starts where fuse's T-pose window ends, inside the recording (which starts before the window)
+    # the motion starts where fuse's T-pose window ends, inside the recording (which starts within
+    # half a second of the window: the first ground-truth frame with a garment estimate)
     t_ns = np.concatenate([np.asarray(c.cast("int64")) for c in cols["/world/garment/bones"][TIMELINE]])
-    assert tpose_s[1] - tpose_s[0] <= start_s < t_ns.max() / 1e9
+    assert tpose_s[1] - tpose_s[0] - 0.5 <= start_s < t_ns.max() / 1e9
     # during the T-pose the recovered mountings equal the calibration: no displacement yet
     head = cols["/displacement/Head"]
     t_disp = np.concatenate([np.asarray(c.cast("int64")) for c in head[TIMELINE]]) / 1e9
