@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "gtcapture.cli.record",
     "gtcapture.cli.fit",
     "gtcapture.cli.batch",
+    "gtcapture.cli.view",
 )
 
 

@@ -8,7 +8,8 @@ are compared side by side in TRIAL/eval/methods.csv and report.md — against th
 and, when that is a fit of a simulated session, also against the simulator's truth.  Given a
 session, it evaluates every trial that has joint angles and writes SESSION/eval/table_iii.csv
 (mean error per motion type and joint, the paper's method) and table_iii_methods.csv (the same
-per ground truth and method).
+per ground truth and method) and SESSION/session.rrd.  trial.rrd: docs/viewing.md; the motion's
+start on its timeline goes into trial.json for `gtcapture view`.
 
 Ground truth: gt/skeleton.bvh fitted to both Kinects by `gtcapture fit` (frame times in
 gt/confidence.csv), or for a simulated session the simulator's true motion
@@ -27,26 +28,29 @@ from pathlib import Path
 import numpy as np
 
 from eval.confidence import MIN_SEGMENT_POINTS, confident_joints
-from eval.evaluate import GroundTruth, compare, estimate_skeleton, sensor_displacement
+from eval.evaluate import GroundTruth, compare, displacement_series
 from eval.report import (
     JOINT_LABELS,
     TrialErrors,
     methods_motion_table_from_reports,
+    motion_table_markdown,
     write_motion_table,
     write_trial_report,
 )
-from eval.rerun_log import write_trial_recording
+from eval.rerun_log import CapsuleTrack
+from eval.trial_recording import SESSION_RRD, Displacement, recording_frames, write_recording, write_session_recording
+from fusion.displacement import displacement_summary
 from fusion.estimators import METHODS
 from fusion.garment import load_garment
 from gtcapture import layout
+from gtcapture.body import BodyDimensions
+from gtcapture.bvh import forward_kinematics
 from gtcapture.bvh_parse import read_bvh
-from gtcapture.camera import depth_to_points
 from gtcapture.errors import FormatError, InputError
+from gtcapture.fit.skeleton import CapsuleBody
 from gtcapture.stage_files import joint_angle_methods, joint_angles_path, read_confidence_csv, read_joint_angles_csv
 
-RECORDING_RATE_HZ = 30.0  # skeleton frames in trial.rrd (the Kinect rate)
-CLOUD_RATE_HZ = 10.0
-CLOUD_STRIDE_PX = 4
+FIT_NOTE = "Ground truth: the skeleton fitted to both Kinects"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -113,12 +117,12 @@ def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth
     there is one, else the simulator's truth.
     """
     if ground_truth_kind(trial, source) == "truth":
-        if source == "auto" and not (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
+        if source == "auto" and not _has_truth(trial):
             raise InputError("no ground truth: run `gtcapture fit` on the trial first", source=str(trial.path))
         return simulated_ground_truth(trial), ["Ground truth: the simulator's true motion (truth/…/motion.bvh)."]
     gt = fitted_ground_truth(trial)
     notes = [f"{FIT_NOTE} (gt/skeleton.bvh, `gtcapture fit`)."]
-    if (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
+    if _has_truth(trial):
         fit_err = compare(simulated_ground_truth(trial), gt.t_s, gt.q_joints)
         notes.append(f"Against the simulator's true motion the fit's joint angles are off by "
                      f"{np.nanmean(fit_err.geodesic_deg):.1f}° on average (geodesic; max joint mean "
@@ -138,51 +142,46 @@ def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "a
         notes.append(f"Excluded as low-confidence ground truth: {1 - ok.mean():.1%} of the joint samples "
                      f"({(~ok.all(axis=1)).mean():.1%} of the frames have at least one; a joint needs its frame "
                      f"fitted and ≥ {MIN_SEGMENT_POINTS} points on each of its two segments).")
-    displacement = None
+    disp, summary, garment = None, None, load_garment()
     if trial.orientations_path.is_file():
         with np.load(trial.orientations_path) as z:
-            displacement = sensor_displacement(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"],
-                                               load_garment())
+            t_disp, q_seg_imu = displacement_series(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"], garment)
+            disp = Displacement(t_disp, q_seg_imu, z["q_seg_imu"])
+        summary = displacement_summary(disp.q_seg_imu, disp.q_seg_imu_calib, garment)
     by_method = method_errors(trial, gt, ground_truth_kind(trial, gt_source))
-    write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
-                       notes=notes, displacement=displacement, by_method=by_method)
+    report = write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
+                                notes=notes, displacement=summary, by_method=by_method)
     outputs = [trial.report_path, trial.eval_dir / "per_joint.csv"] + ([trial.eval_dir / "methods.csv"] if by_method else [])
+    settings = {}
     if rrd:
-        _write_recording(trial, gt, err)
+        fitted = notes[0].startswith(FIT_NOTE)
+        truth = simulated_ground_truth(trial) if fitted and _has_truth(trial) else None
+        dims = _fitted_dimensions(trial) if fitted else None
+        body = _fitted_body(gt, recording_frames(gt, err), dims) if dims is not None else None
+        _, settings["motion_start_s"] = write_recording(
+            trial, gt, err, gt_label="ground truth (Kinect fit)" if fitted else "ground truth (simulator)",
+            truth=truth, displacement=disp, garment=garment, body=body, dims=dims, report_md=report.read_text())
         outputs.append(trial.rrd_path)
-    trial.record_outputs("evaluate", outputs, ground_truth=notes[0], lag_s=round(err.lag_s, 4))
+    trial.record_outputs("evaluate", outputs, ground_truth=notes[0], lag_s=round(err.lag_s, 4), **settings)
     return err
 
 
-def _write_recording(trial: layout.Trial, gt: GroundTruth, err: TrialErrors) -> None:
-    session = trial.session
-    step = max(1, int(round(1.0 / (gt.bvh.frame_time_s * RECORDING_RATE_HZ))))
-    frames = np.arange(0, len(gt.t_s), step)
-    positions_est = estimate_skeleton(gt, err.q_est)
-    cameras, streams, nearest = {}, {}, {}
-    extrinsics_path = session.calibration_path if session.calibration_path.is_file() \
-        else session.truth_dir / "extrinsics.json"
-    if extrinsics_path.is_file():
-        T_world = layout.read_extrinsics(extrinsics_path, session.camera_names)
-        for cam in session.camera_names:
-            stream = trial.kinect(cam)
-            if stream.frames_path.is_file():
-                cameras[cam] = (session.intrinsics(cam), T_world[cam])
-                streams[cam] = stream
-                nearest[cam], _ = stream.frames().nearest_to_host_time(gt.t_s[frames])
+def _has_truth(trial: layout.Trial) -> bool:
+    return (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file()
 
-    def clouds_at(k: int) -> dict[str, np.ndarray]:
-        out = {}
-        for cam, stream in streams.items():
-            pts, _ = depth_to_points(stream.read_frame(int(nearest[cam][k])), cameras[cam][0], stride=CLOUD_STRIDE_PX)
-            out[cam] = pts
-        return out
 
-    write_trial_recording(
-        trial.rrd_path, t_s=gt.t_s[frames], parents=gt.bvh.skeleton.parents, positions_gt_m=gt.positions_m[frames],
-        positions_est_m=positions_est[frames], joint_labels=JOINT_LABELS, errors_deg=err.euler_norm_deg[frames],
-        cameras=cameras, clouds_at=clouds_at if streams else None,
-        cloud_every=max(1, int(round(RECORDING_RATE_HZ / CLOUD_RATE_HZ))))
+def _fitted_dimensions(trial: layout.Trial) -> BodyDimensions | None:
+    """The body the fit used (its height, from trial.json's provenance of gt/skeleton.bvh)."""
+    height = trial.meta.get("provenance", {}).get("gt/skeleton.bvh", {}).get("settings", {}).get("height_m")
+    return None if height is None else BodyDimensions(float(height))
+
+
+def _fitted_body(gt: GroundTruth, frames: np.ndarray, dims: BodyDimensions) -> CapsuleTrack:
+    """The fit's capsules posed by the ground truth at `frames` (its frame indices)."""
+    positions, R_world = forward_kinematics(gt.bvh)
+    model = CapsuleBody(dims)
+    a, b = model.axes_world(positions[frames], R_world[frames])
+    return CapsuleTrack(a, b, 0.5 * (model.r0 + model.r1))
 
 
 def print_summary(trial_id: str, err: TrialErrors, out=None) -> None:
@@ -219,4 +218,7 @@ def run(args: argparse.Namespace) -> int:
     if reports:
         table = methods_motion_table_from_reports(reports, session.path / "eval" / "table_iii_methods.csv")
         print(f"Table III per estimator and ground truth: {table}")
+    if not args.no_rrd:
+        rrd = write_session_recording(session.path / SESSION_RRD, motion_table_markdown(results), session.path.name)
+        print(f"session recording (Table III; `gtcapture view {session.path}` opens it with every trial): {rrd}")
     return 0
