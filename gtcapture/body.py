@@ -238,3 +238,12 @@ def body_pose_world(dims: BodyDimensions, root_position_m: np.ndarray, R_local: 
             p[:, j] = p[:, par] + R[:, par] @ offsets[j]
             R[:, j] = R[:, par] @ R_local[:, j]
     return p, R
+
+
+def is_descendant(joint: int, ancestor: int) -> bool:
+    """Whether body-model joint index `joint` is `ancestor` or lies below it in the hierarchy."""
+    while joint >= 0:
+        if joint == ancestor:
+            return True
+        joint = int(PARENT_INDEX[joint])
+    return False

@@ -21,9 +21,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, tpose_offsets
+from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, is_descendant, tpose_offsets
 from gtcapture.errors import InputError
-from gtcapture.fit.capsule_kernel import rotation_and_left_jacobian, articulated_pose, normal_equations, signed_distances
+from gtcapture.fit.capsule_kernel import (
+    articulated_pose,
+    normal_equations,
+    rotation_and_left_jacobian,
+    signed_distances,
+)
 from gtcapture.fit.joints import FITTED_JOINTS, FittedJoint, parameters_from_rotvecs
 from gtcapture.fit.skeleton import CapsuleBody, _skew
 
@@ -40,14 +45,6 @@ MAX_STEP = 0.2
 # of its twist (which a hinge elbow would otherwise take up; measured on upper-arms: shoulder
 # twist error 36° / 49° with the plain pull, 10° / 4° with ×4): stronger rest pulls.
 _REST_WEAK = {"Head": 6.0, "LFoot": 6.0, "RFoot": 6.0, "LShoulder": 4.0, "RShoulder": 4.0}
-
-
-def _descends(joint: int, ancestor: int) -> bool:
-    while joint >= 0:
-        if joint == ancestor:
-            return True
-        joint = int(PARENT_INDEX[joint])
-    return False
 
 
 @dataclass(frozen=True)
@@ -84,7 +81,7 @@ class ArticulatedFitter:
         self._dof_joint = np.concatenate([[k] * j.n_dof for k, j in enumerate(joints)])  # (D,) joint of each DOF
         self._dof_start = np.cumsum([0] + [j.n_dof for j in joints])[:-1]
         self.n_params = 3 + len(self._dof_joint)
-        self.moves = np.array([[_descends(int(b), int(self._joint_index[k])) for k in self._dof_joint]
+        self.moves = np.array([[is_descendant(int(b), int(self._joint_index[k])) for k in self._dof_joint]
                                for b in self.body.bone])
         rest = np.zeros(self.n_params)
         for k, j in enumerate(joints):

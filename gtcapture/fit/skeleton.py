@@ -20,7 +20,15 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from gtcapture.body import JOINT_NAMES, PARENT_INDEX, BodyDimensions, body_pose_world, tpose_offsets, tpose_positions
+from gtcapture.body import (
+    JOINT_NAMES,
+    PARENT_INDEX,
+    BodyDimensions,
+    body_pose_world,
+    is_descendant,
+    tpose_offsets,
+    tpose_positions,
+)
 from gtcapture.errors import InputError
 
 _IDX = {n: i for i, n in enumerate(JOINT_NAMES)}
@@ -107,7 +115,7 @@ class CapsuleBody:
         self._a_local = self.a_rest - self.rest[self.bone]
         self._b_local = self.b_rest - self.rest[self.bone]
         # _moves[capsule, k]: the capsule's bone is FREE_JOINTS[k] or below it
-        self._moves = np.array([[_descends(int(b), int(k)) for k in _FREE] for b in self.bone], dtype=float)
+        self._moves = np.array([[is_descendant(int(b), int(k)) for k in _FREE] for b in self.bone], dtype=float)
 
     def pose(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Parameters x (3 + 3·len(FREE_JOINTS),) → p_world_joint (J, 3) m, R_world_joint (J, 3, 3)."""
@@ -179,14 +187,6 @@ def _left_jacobian(theta: np.ndarray) -> np.ndarray:
     c1 = np.where(small, 0.5, (1 - np.cos(ph)) / ph**2)
     c2 = np.where(small, 1.0 / 6.0, (ph - np.sin(ph)) / ph**3)
     return np.eye(3) + c1[:, None, None] * K + c2[:, None, None] * (K @ K)
-
-
-def _descends(joint: int, ancestor: int) -> bool:
-    while joint >= 0:
-        if joint == ancestor:
-            return True
-        joint = int(PARENT_INDEX[joint])
-    return False
 
 
 def local_rotations(x: np.ndarray) -> np.ndarray:
