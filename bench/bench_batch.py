@@ -90,12 +90,18 @@ def chunk_check(session: Path, trial_id: str) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("session", type=Path, help="a calibrated session (copied, never changed)")
+    ap.add_argument("session", type=Path, nargs="?",
+                    help="a calibrated session (copied, never changed); default: 4 trials × 5 s simulated without depth")
     ap.add_argument("--workers", default="1,2", help="worker counts to compare (default 1,2)")
     ap.add_argument("--fit-chunk-frames", type=int, default=None)
     ap.add_argument("--fit-overlap-frames", type=int, default=None)
     ap.add_argument("--check-trial", help="also compare this trial's chunked fit with an unchunked one")
     args = ap.parse_args()
+    if args.session is None:  # `make bench`: a small IMU-only dataset of its own
+        args.session = Path(tempfile.mkdtemp(prefix="bench_batch_")) / "s"
+        subprocess.run([sys.executable, "-m", "gtcapture", "simulate", str(args.session), "--motion", "arm-swing",
+                        "--seconds", "5", "--trials", "4", "--seed", "1", "--no-depth", "--quiet"],
+                       check=True, stdout=sys.stderr)
     extra = []
     if args.fit_chunk_frames is not None:
         extra += ["--fit-chunk-frames", str(args.fit_chunk_frames)]

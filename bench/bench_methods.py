@@ -21,6 +21,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -78,11 +79,13 @@ def evaluate_methods(trial: layout.Trial, garment, model) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("workdir", type=Path)
+    ap.add_argument("workdir", type=Path, nargs="?", help="where the sessions are simulated (default: a new temp dir)")
     ap.add_argument("--seconds", type=float, default=12.0)
     ap.add_argument("--train-seeds", type=int, nargs="+", default=[101, 102, 103, 104])
     ap.add_argument("--test-seeds", type=int, nargs="+", default=[201])
     args = ap.parse_args()
+    if args.workdir is None:
+        args.workdir = Path(tempfile.mkdtemp(prefix="bench_methods_"))
     used = set(args.train_seeds) | {301 + k for k in range(len(TRAIN_CLIPS))}
     if used & ({s + d for s in args.test_seeds for d in range(len(BVH_CLIPS) + 1)}):
         raise SystemExit("training and test seeds must be disjoint")
