@@ -16,6 +16,17 @@ from pathlib import Path
 import numpy as np
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# mkstemp creates 0600 files; a finished output gets the mode an ordinary open() would give it
+# (0666 less the umask), so the other users of a shared dataset can read it.
+_FILE_MODE = 0o666 & ~_umask()
+
+
 @contextmanager
 def replacing(path: str | os.PathLike, *, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary path beside `path` for a writer that needs a file name (a library that
@@ -29,6 +40,7 @@ def replacing(path: str | os.PathLike, *, overwrite: bool = True) -> Iterator[Pa
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, _FILE_MODE)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         if overwrite:

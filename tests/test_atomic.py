@@ -24,3 +24,12 @@ def test_replacing_refuses_to_overwrite(tmp_path):
     with pytest.raises(FileExistsError):
         atomic.write_text(target, "lost", overwrite=False)
     assert target.read_text() == "kept"
+
+
+def test_outputs_get_the_mode_of_an_ordinary_open(tmp_path):
+    import os
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")  # 0666 less the umask, as every other tool's files
+    for out in (atomic.write_text(tmp_path / "a.txt", "x"), atomic.write_npz(tmp_path / "b.npz", v=[1.0])):
+        assert os.stat(out).st_mode & 0o777 == os.stat(plain).st_mode & 0o777
