@@ -14,6 +14,7 @@ the cloud's vertical extent and its root from the cloud's centroid.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -338,7 +339,8 @@ class SequenceFit:
         return body_pose_world(self.dims, self.root_position_m(), self.R_local())[0]
 
 
-def fit_sequence(clouds, *, height_m: float | None = None, progress=None, **fitter_kwargs) -> SequenceFit:
+def fit_sequence(clouds: Iterable[np.ndarray], *, height_m: float | None = None,
+                 progress: Callable[[], object] | None = None, **fitter_kwargs) -> SequenceFit:
     """Fit an iterable of per-frame person clouds (each (N, 3) world metres); the first is the
     held T-pose facing +z.  height_m: the subject's height (default: the candidate height of
     HEIGHT_STEPS whose first-frame fit has the lowest cost).  progress: called once per frame.
