@@ -63,7 +63,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 GT_SOURCES = ("auto", "fit", "truth")
-FIT_NOTE = "Ground truth: the skeleton fitted to both Kinects"
 
 
 def fitted_ground_truth(trial: layout.Trial) -> GroundTruth:
@@ -97,16 +96,25 @@ def ground_truth_kind(trial: layout.Trial, source: str = "auto") -> str:
     return "truth" if source == "truth" or (source == "auto" and not trial.skeleton_path.is_file()) else "fit"
 
 
-def method_errors(trial: layout.Trial, gt: GroundTruth, gt_kind: str) -> dict[tuple[str, str], TrialErrors]:
-    """Errors of every estimator whose joint angles the trial has (wearable/joint_angles*.csv),
-    against `gt` and, for a fit of a simulated session, also against the simulator's truth."""
+def method_errors(trial: layout.Trial, truths: dict[str, GroundTruth], confident: np.ndarray | None
+                  ) -> dict[tuple[str, str], TrialErrors]:
+    """Errors of every estimator whose joint angles the trial has (wearable/joint_angles*.csv)
+    against each ground truth in `truths` ("fit" and/or "truth"); against the fit, the joint
+    samples not `confident` (F, 12) bool are left out, as in the trial's own tables."""
     methods = joint_angle_methods(trial.wearable_dir, METHODS)
-    truths = {gt_kind: gt}
-    if gt_kind == "fit" and (trial.session.truth_dir / trial.trial_id / "motion.bvh").is_file():
-        truths["truth"] = simulated_ground_truth(trial)
     motion = str(trial.meta.get("motion", ""))
     estimates = {m: read_joint_angles_csv(joint_angles_path(trial.wearable_dir, m)) for m in methods}
-    return {(name, m): compare(g, *estimates[m], motion=motion) for name, g in truths.items() for m in methods}
+    out = {}
+    for kind, g in truths.items():
+        for m in methods:
+            err = compare(g, *estimates[m], motion=motion)
+            out[(kind, m)] = _without(err, confident) if kind == "fit" and confident is not None else err
+    return out
+
+
+def _without(err: TrialErrors, confident: np.ndarray) -> TrialErrors:
+    """err with the ground-truth joint samples that are not `confident` (F, 12) bool set to NaN."""
+    return dataclasses.replace(err, q_gt=np.where(confident[..., None], err.q_gt, np.nan))
 
 
 def ground_truth(trial: layout.Trial, source: str = "auto") -> tuple[GroundTruth, list[str]]:
@@ -135,10 +143,13 @@ def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "a
     gt, notes = ground_truth(trial, gt_source)
     t_est, q_est = read_joint_angles_csv(trial.joint_angles_path)
     err = compare(gt, t_est, q_est, motion=str(trial.meta.get("motion", "")))
-    if notes[0].startswith(FIT_NOTE):
+    fitted = ground_truth_kind(trial, gt_source) == "fit"
+    truth = simulated_ground_truth(trial) if fitted and _has_truth(trial) else None
+    ok = None
+    if fitted:
         # joints the fit did not see well leave the error tables (the lag used every frame)
         ok = confident_joints(read_confidence_csv(trial.confidence_path))
-        err = dataclasses.replace(err, q_gt=np.where(ok[..., None], err.q_gt, np.nan))
+        err = _without(err, ok)
         notes.append(f"Excluded as low-confidence ground truth: {1 - ok.mean():.1%} of the joint samples "
                      f"({(~ok.all(axis=1)).mean():.1%} of the frames have at least one; a joint needs its frame "
                      f"fitted and ≥ {MIN_SEGMENT_POINTS} points on each of its two segments).")
@@ -148,14 +159,13 @@ def evaluate_trial(trial: layout.Trial, *, rrd: bool = True, gt_source: str = "a
             t_disp, q_seg_imu = displacement_series(gt, err.lag_s, z["t_s"], z["q_earth_imu"], z["q_seg_imu"], garment)
             disp = Displacement(t_disp, q_seg_imu, z["q_seg_imu"])
         summary = displacement_summary(disp.q_seg_imu, disp.q_seg_imu_calib, garment)
-    by_method = method_errors(trial, gt, ground_truth_kind(trial, gt_source))
+    truths = {"fit" if fitted else "truth": gt} | ({"truth": truth} if truth is not None else {})
+    by_method = method_errors(trial, truths, ok)
     report = write_trial_report(err, trial.eval_dir, title=f"Trial {trial.trial_id}: garment joint angles vs ground truth",
                                 notes=notes, displacement=summary, by_method=by_method)
     outputs = [trial.report_path, trial.eval_dir / "per_joint.csv"] + ([trial.eval_dir / "methods.csv"] if by_method else [])
     settings = {}
     if rrd:
-        fitted = notes[0].startswith(FIT_NOTE)
-        truth = simulated_ground_truth(trial) if fitted and _has_truth(trial) else None
         dims = _fitted_dimensions(trial) if fitted else None
         body = _fitted_body(gt, recording_frames(gt, err), dims) if dims is not None else None
         _, settings["motion_start_s"] = write_recording(
