@@ -121,7 +121,7 @@ def test_keys_follow_the_calibration_the_subject_and_the_outputs(dataset, tmp_pa
         intr = s.intrinsics(cam)
         stream.write_frame(0, np.full((intr.height, intr.width), 2000, np.uint16), 0.0, 0.0)
         stream.close()
-    options = {"no_rrd": True, "chunk_frames": 300, "overlap_frames": 30}
+    options = {"no_rrd": True, "model": "capsules-v2", "chunk_frames": 300, "overlap_frames": 30}
     cache = DigestCache(out)
 
     def plan():
@@ -147,6 +147,16 @@ def test_keys_follow_the_calibration_the_subject_and_the_outputs(dataset, tmp_pa
     assert plans["fit"].reason == "changed: inputs.calibration.json"
     assert plans["evaluate"].reason == ("changed: inputs.calibration.json, inputs.gt/confidence.csv, "
                                         "inputs.gt/skeleton.bvh")
+
+    # the subject's stored shape is an input of the capsules-v2 fit, not of the v1 baseline
+    from gtcapture.layout import write_subject_shape
+
+    write_subject_shape(s.subject_path(trial.meta["subject"]), 1.7, {}, 1.0, source={"trial": "x"})
+    stored = f"inputs.subjects/{trial.meta['subject']}.json"
+    assert plan()["fit"].reason == f"changed: inputs.calibration.json, {stored}"
+    v1 = {p.stage.name: p for p in plan_trial(trial, {**options, "model": "capsules-v1"}, cache)}
+    assert v1["fit"].reason == "changed: inputs.calibration.json, settings.model"
+    s.subject_path(trial.meta["subject"]).unlink()
 
     meta = json.loads((trial.path / "trial.json").read_text())
     (trial.path / "trial.json").write_text(json.dumps({**meta, "subject": "another"}))

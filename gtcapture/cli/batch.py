@@ -27,6 +27,7 @@ from eval.report import motion_table_from_reports, write_motion_table_over_trial
 from gtcapture import atomic
 from gtcapture.cli import batch_tasks, manifest
 from gtcapture.cli.chunked_fit import DEFAULT_CHUNK_FRAMES, DEFAULT_OVERLAP_FRAMES, plan_chunks
+from gtcapture.cli.fit import MODELS
 from gtcapture.cli.stage_keys import STAGE_NAMES, StagePlan, plan_trial
 from gtcapture.content_hash import DigestCache
 from gtcapture.errors import InputError
@@ -45,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="worker processes of the local cluster (default: one per core)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this existing Dask cluster instead")
     p.add_argument("--no-rrd", action="store_true", help="evaluate without writing trial.rrd")
+    p.add_argument("--model", choices=MODELS, default=MODELS[0],
+                   help="the fit's model, as `gtcapture fit --model` (default %(default)s; capsules-v1 is the baseline)")
     p.add_argument("--fit-chunk-frames", type=int, default=DEFAULT_CHUNK_FRAMES,
                    help=f"frames per fit task (default {DEFAULT_CHUNK_FRAMES})")
     p.add_argument("--fit-overlap-frames", type=int, default=DEFAULT_OVERLAP_FRAMES,
@@ -92,13 +95,12 @@ def _submit_trial(client, plans: list[StagePlan]) -> tuple[dict, dict]:
             settings = plan.parts["settings"]
             n_frames = len(_pairs(trial))
             chunks = plan_chunks(n_frames, settings["chunk_frames"], settings["overlap_frames"])
-            height = client.submit(batch_tasks.fit_height, path, settings["height"], key=f"fit-height-{tag}",
-                                   retries=1)
-            chunk_futs = [client.submit(batch_tasks.fit_chunk, path, c, height, key=f"fit-chunk{c.index}-{tag}",
-                                        retries=1) for c in chunks]
-            fut = client.submit(batch_tasks.fit_stitch, path, plan.key, plan.parts, height, chunk_futs, *prev,
+            body = client.submit(batch_tasks.fit_body, path, settings, key=f"fit-body-{tag}", retries=1)
+            chunk_futs = [client.submit(batch_tasks.fit_chunk, path, c, settings, body,
+                                        key=f"fit-chunk{c.index}-{tag}", retries=1) for c in chunks]
+            fut = client.submit(batch_tasks.fit_stitch, path, plan.key, plan.parts, body, chunk_futs, *prev,
                                 key=f"fit-{tag}", retries=1)
-            futures.update({height: "fit", **{f: "fit" for f in chunk_futs}})
+            futures.update({body: "fit", **{f: "fit" for f in chunk_futs}})
             chunk_frames.update({f: c.stop - c.start for f, c in zip(chunk_futs, chunks)})
         else:
             outputs = [str(p) for p in plan.stage.outputs(trial, plan.options)]
@@ -161,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     old_manifest = manifest.read_manifest(args.diff) if args.diff else None
     sessions = [Session.open(p) for p in args.sessions]
     caches = {s.path: digest_cache(s) for s in sessions}
-    options = {"no_rrd": args.no_rrd, "chunk_frames": args.fit_chunk_frames, "overlap_frames": args.fit_overlap_frames}
+    options = {"no_rrd": args.no_rrd, "model": args.model, "chunk_frames": args.fit_chunk_frames, "overlap_frames": args.fit_overlap_frames}
     plan_chunks(1, args.fit_chunk_frames, args.fit_overlap_frames)  # check the chunk settings before any work
     plans = {trial: plan_trial(trial, options, caches[s.path], selected, args.force)
              for s in sessions for trial in (s.trial(tid) for tid in s.trial_ids())}

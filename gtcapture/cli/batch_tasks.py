@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from gtcapture.cli import chunked_fit
-from gtcapture.cli.fit import write_ground_truth
+from gtcapture.cli.fit import fit_settings, write_ground_truth
 from gtcapture.cli.stage_keys import record_key
 from gtcapture.content_hash import file_digest, stat_fingerprint
 from gtcapture.layout import Trial
@@ -83,39 +83,41 @@ def run_command(trial_path: str, stage: str, argv: list[str], outputs: list[str]
     return StageResult(trial_path, stage, time.perf_counter() - t0, digests)
 
 
-def fit_height(trial_path: str, height_m: float | None) -> tuple[float, float]:
-    """The subject's height, m, and the seconds it took to find it."""
+def fit_body(trial_path: str, settings: dict) -> tuple[chunked_fit.ChunkBody, float]:
+    """The body the trial's chunks fit with (chunked_fit.fit_body) and the seconds it took."""
     trial = Trial.open(trial_path)
     t0 = time.perf_counter()
     with _stage_context(trial, "fit"):
-        return chunked_fit.fit_height(trial, height_m), time.perf_counter() - t0
+        return chunked_fit.fit_body(trial, settings), time.perf_counter() - t0
 
 
-def fit_chunk(trial_path: str, chunk: chunked_fit.Chunk, height: tuple[float, float]):
-    """One chunk's fit: (chunk, SequenceFit, t_host_s, damaged, seconds)."""
+def fit_chunk(trial_path: str, chunk: chunked_fit.Chunk, settings: dict, body: tuple[chunked_fit.ChunkBody, float]):
+    """One chunk's fit: (chunk, fit, t_s, damaged, seconds)."""
     trial = Trial.open(trial_path)
     t0 = time.perf_counter()
     with _stage_context(trial, "fit"):
-        fit, t_host_s, damaged = chunked_fit.fit_chunk(trial, chunk, height[0])
-    return chunk, fit, t_host_s, damaged, time.perf_counter() - t0
+        fit, t_s, damaged = chunked_fit.fit_chunk(trial, chunk, settings, body[0])
+    return chunk, fit, t_s, damaged, time.perf_counter() - t0
 
 
-def fit_stitch(trial_path: str, key: str, parts: dict, height: tuple[float, float], chunks: list,
+def fit_stitch(trial_path: str, key: str, parts: dict, body: tuple[chunked_fit.ChunkBody, float], chunks: list,
                *after) -> StageResult:
-    """Stitch the chunks' fits, write gt/skeleton.bvh and gt/confidence.csv, record them."""
+    """Stitch the chunks' fits, write gt/skeleton.bvh and gt/confidence.csv as `gtcapture fit`
+    does, record them with the fit's settings, the chunking and the seams."""
     trial = Trial.open(trial_path)
     t0 = time.perf_counter()
     with _stage_context(trial, "fit"):
-        fit, t_host_s, seam_mm = chunked_fit.stitch([c[0] for c in chunks], [c[1] for c in chunks],
-                                                    [c[2] for c in chunks])
+        fit, t_s, seam_mm = chunked_fit.stitch([c[0] for c in chunks], [c[1] for c in chunks],
+                                               [c[2] for c in chunks])
         damaged = np.concatenate([c[3][c[0].lead_in:] for c in chunks])
-        write_ground_truth(trial, fit, t_host_s, damaged, overwrite=True)
+        write_ground_truth(trial, fit, t_s, damaged, overwrite=True)
         outputs = [trial.skeleton_path, trial.confidence_path]
         settings = parts["settings"]
-        trial.record_outputs("fit", outputs, model=settings["model"], height_m=fit.dims.height_m,
-                             chunk_frames=settings["chunk_frames"],
-                             overlap_frames=settings["overlap_frames"],
+        trial.record_outputs("fit", outputs, damaged_frames=int(damaged.sum()),
+                             **fit_settings(fit, settings["model"], chunked_fit.latency_overrides(trial, settings),
+                                            body[0].source),
+                             chunk_frames=settings["chunk_frames"], overlap_frames=settings["overlap_frames"],
                              seam_mm=[None if not np.isfinite(s) else round(float(s), 2) for s in seam_mm])
         digests = _record(trial, [str(p) for p in outputs], key, parts)
-    seconds = height[1] + sum(c[4] for c in chunks) + time.perf_counter() - t0
+    seconds = body[1] + sum(c[4] for c in chunks) + time.perf_counter() - t0
     return StageResult(trial_path, "fit", seconds, digests)

@@ -1,17 +1,24 @@
 """The skeleton fit of a long trial as overlapping chunks that run as separate tasks, then stitched.
 
-A thin layer over `gtcapture.cli.fit.fit_trial` (fit a range of paired frames, the first from
-the T-pose at the cloud's centroid) so that it outlives changes to the fitter:
-1. `fit_height`: the held T-pose of frame 0 gives the body's height (fit_sequence's candidates);
-   every chunk then fits with that height.
-2. `fit_chunk`: chunk k keeps frames [start, stop) and is fitted from start − lead_in: its first
-   frame is a cold start and the lead-in lets the frame-to-frame tracking (its pull towards the
-   previous frame smooths the fit) settle before the frames it keeps.  Chunk 0 has no lead-in and
-   is the unchunked fit of its frames.
+A thin layer over `gtcapture fit`'s own functions (gtcapture.cli.fit: fit_trial_v2 for
+capsules-v2, the default, fit_trial for the capsules-v1 baseline) so that it outlives changes to
+the fitters:
+1. `fit_body`: the body every chunk fits with, so that all chunks fit one body.  capsules-v2: the
+   subject's stored shape (SESSION/subjects/<subject>.json, unless refit_shape), else the shape
+   track() fits to the held start (its first SHAPE_WINDOW_S); the batch never writes the
+   subject's file (it is an input of the fit's key).  capsules-v1: the height given, else from
+   the fit of frame 0 (the T-pose).
+2. `fit_chunk`: chunk k keeps frames [start, stop) and is fitted from start − lead_in with that
+   body: its first frame from the fitter's start poses at the cloud (track()'s start hypotheses;
+   v1: the T-pose at the centroid), and the lead-in lets the frame-to-frame tracking settle
+   before the frames it keeps.  capsules-v2 chunks are the forward pass only (no smoothing).
+   Chunk 0 has no lead-in.
 3. `stitch`: a frame before a chunk's start comes from the chunk before it; over the last half of
-   the lead-in the parameters blend linearly from the earlier chunk's to the later one's.
-   seam_mm is, per seam, the largest joint distance between the two chunks' fits at the last
-   lead-in frame (before blending): how well the later chunk had settled.
+   the lead-in the parameters blend linearly from the earlier chunk's to the later one's; then
+   capsules-v2's zero-phase smoothing pass runs over the stitched whole, as it runs over an
+   unchunked trial, so the seams are smoothed like any other frame.  seam_mm is, per seam, the
+   largest joint distance between the two chunks' fits at the last lead-in frame (before
+   blending): how well the later chunk had settled.
 """
 
 from __future__ import annotations
@@ -20,9 +27,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gtcapture.cli.fit import fit_trial
+from gtcapture.body import BodyDimensions
+from gtcapture.cli.fit import fit_trial, fit_trial_v2, parse_latencies, stored_shape
 from gtcapture.errors import InputError
+from gtcapture.fit.articulated import ArticulatedFitter
+from gtcapture.fit.person import pair_frames
 from gtcapture.fit.skeleton import SequenceFit
+from gtcapture.fit.tracking import SHAPE_WINDOW_S, SubjectShape, TrackResult, smooth_forward
 from gtcapture.layout import Trial
 
 DEFAULT_CHUNK_FRAMES = 300  # 10 s of Kinect frames at 30 Hz
@@ -58,26 +69,59 @@ def plan_chunks(n_frames: int, chunk_frames: int, overlap_frames: int) -> list[C
     return [Chunk(k, a, b, min(overlap_frames, a)) for k, (a, b) in enumerate(zip(starts, stops))]
 
 
-def fit_height(trial: Trial, height_m: float | None = None) -> float:
-    """The subject's height, m: `height_m` when given, else from the fit of frame 0 (the T-pose)."""
-    if height_m is not None:
-        return float(height_m)
-    fit, _, _ = fit_trial(trial, frames=range(1))
-    return float(fit.dims.height_m)
+@dataclass(frozen=True)
+class ChunkBody:
+    """The body every chunk of a trial fits with: shape (capsules-v1 uses only its height) and
+    where it came from: "stored" (SESSION/subjects/<subject>.json), "fitted" (to the trial's
+    held start) or "given" (capsules-v1's --height)."""
+
+    shape: SubjectShape
+    source: str
 
 
-def fit_chunk(trial: Trial, chunk: Chunk, height_m: float) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
-    """The fit of chunk.frames (lead-in included), their t_host_s (F,) s and damaged (F,) bool."""
-    return fit_trial(trial, height_m=height_m, frames=chunk.frames)
+def fit_body(trial: Trial, settings: dict) -> ChunkBody:
+    """The body for the trial's chunks; settings: the options of `gtcapture fit` (model, height,
+    latency, refit_shape; gtcapture.cli.stage_keys.command_settings)."""
+    if settings["model"] == "capsules-v1":
+        if settings["height"] is not None:
+            return ChunkBody(SubjectShape(BodyDimensions(float(settings["height"]))), "given")
+        fit, _, _ = fit_trial(trial, frames=range(1))
+        return ChunkBody(SubjectShape(BodyDimensions(float(fit.dims.height_m))), "fitted")
+    shape = None if settings["refit_shape"] else stored_shape(trial)
+    if shape is not None:
+        return ChunkBody(shape, "stored")
+    # track() fits the shape to the frames of its first SHAPE_WINDOW_S: fit just those
+    # (a camera's latency shifts all its times alike: host times give the window)
+    t_s = pair_frames({c: trial.kinect(c) for c in trial.session.camera_names}).t_host_s
+    n = int(np.searchsorted(t_s - t_s[0], SHAPE_WINDOW_S, side="right"))
+    fit, _, _ = fit_trial_v2(trial, latency_s=latency_overrides(trial, settings), frames=range(n), smooth=False)
+    return ChunkBody(fit.shape, "fitted")
 
 
-def stitch(chunks: list[Chunk], fits: list[SequenceFit], t_host_s: list[np.ndarray]
+def latency_overrides(trial: Trial, settings: dict) -> dict[str, float]:
+    """{camera: s} of the fit's --latency options."""
+    return parse_latencies(settings["latency"], trial.session.camera_names)
+
+
+def fit_chunk(trial: Trial, chunk: Chunk, settings: dict, body: ChunkBody
+              ) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
+    """The fit of chunk.frames (lead-in included; capsules-v2: a TrackResult of the forward pass),
+    their frame times t_s (F,) s and damaged (F,) bool."""
+    if settings["model"] == "capsules-v1":
+        return fit_trial(trial, height_m=body.shape.dims.height_m, frames=chunk.frames)
+    return fit_trial_v2(trial, latency_s=latency_overrides(trial, settings), shape=body.shape, frames=chunk.frames,
+                        smooth=False)
+
+
+def stitch(chunks: list[Chunk], fits: list[SequenceFit], t_s: list[np.ndarray]
            ) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
-    """One SequenceFit of frames [chunks[0].start, chunks[-1].stop), its t_host_s (F,) s, and
-    seam_mm (len(chunks) − 1,) the largest joint distance, mm, between neighbouring chunks at
-    the last frame of the later one's lead-in."""
-    if len(chunks) != len(fits) or len(fits) != len(t_host_s) or not chunks:
-        raise InputError(f"{len(chunks)} chunks, {len(fits)} fits and {len(t_host_s)} time arrays")
+    """One fit of frames [chunks[0].start, chunks[-1].stop), its t_s (F,) s, and seam_mm
+    (len(chunks) − 1,) the largest joint distance, mm, between neighbouring chunks at the last
+    frame of the later one's lead-in.  Fits of capsules-v2 (TrackResult, forward passes) give a
+    TrackResult smoothed over the whole; its per-frame figures come from the chunk that keeps
+    the frame."""
+    if len(chunks) != len(fits) or len(fits) != len(t_s) or not chunks:
+        raise InputError(f"{len(chunks)} chunks, {len(fits)} fits and {len(t_s)} time arrays")
     for c, f in zip(chunks, fits):
         if len(f.x) != len(c.frames):
             raise InputError(f"chunk {c.index} covers {len(c.frames)} frames but its fit has {len(f.x)}")
@@ -99,7 +143,18 @@ def stitch(chunks: list[Chunk], fits: list[SequenceFit], t_host_s: list[np.ndarr
         if blend:
             w = (np.arange(blend) + 1.0)[:, None] / (blend + 1)
             x[k - 1][-blend:] = (1 - w) * x_prev_overlap[-blend:] + w * x_new_overlap[-blend:]
-    join = [np.concatenate([getattr(f, name)[s] for f, s in zip(fits, kept)])
-            for name in ("n_points", "mean_residual_m", "inlier_fraction")]
-    times = np.concatenate([t[s] for t, s in zip(t_host_s, kept)])
-    return SequenceFit(dims, np.concatenate(x), *join), times, np.array(seam_mm)
+
+    def join(values):
+        return np.concatenate([v[s] for v, s in zip(values, kept)])
+
+    x = np.concatenate(x)
+    times = join(t_s)
+    columns = [join([getattr(f, name) for f in fits]) for name in ("n_points", "mean_residual_m", "inlier_fraction")]
+    if not all(isinstance(f, TrackResult) for f in fits):
+        return SequenceFit(dims, x, *columns), times, np.array(seam_mm)
+    first = fits[0]
+    fitter = ArticulatedFitter(first.shape.dims, girth=first.shape.girth)
+    return TrackResult(dims, smooth_forward(fitter, x, times), *columns, shape=first.shape,
+                       start_pose=first.start_pose, held=join([f.held for f in fits]),
+                       per_segment={k: join([f.per_segment[k] for f in fits]) for k in first.per_segment},
+                       x_forward=x), times, np.array(seam_mm)

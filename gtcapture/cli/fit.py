@@ -143,27 +143,43 @@ def stored_shape(trial: Trial) -> SubjectShape | None:
 
 
 def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, shape: SubjectShape | None = None,
-                 progress: bool = False) -> tuple[TrackResult, np.ndarray, np.ndarray]:
-    """capsules-v2 fit of every paired frame; returns the fit, t_s (F,) the frames' exposure
-    times on the host clock and damaged (F,) bool.  latency_s overrides the session's per-camera
-    latencies."""
+                 progress: bool = False, frames: range | None = None, smooth: bool = True
+                 ) -> tuple[TrackResult, np.ndarray, np.ndarray]:
+    """capsules-v2 fit of the paired frames of a trial (all, or the pair indices `frames`, the
+    first of them fitted from track()'s start poses); returns the fit, t_s (F,) the frames'
+    exposure times on the host clock and damaged (F,) bool.  latency_s overrides the session's
+    per-camera latencies; smooth=False leaves out the smoothing pass (x is the forward pass)."""
     seg = PersonSegmenter.for_trial(trial)
     latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
     latency.update(latency_s or {})
     pairs = pair_frames(seg.streams, latency)
+    frames = range(len(pairs)) if frames is None else frames
+    if len(frames) == 0 or frames.start < 0 or frames.stop > len(pairs):
+        raise InputError(f"frames {frames} are not within the trial's {len(pairs)} paired frames",
+                         source=str(trial.path))
+    pairs = pairs.take(np.asarray(frames))
     paths, damaged = _damaged_frames(seg, pairs)
-    frames = ForegroundFrames(seg, pairs, damaged=damaged)
+    clouds = ForegroundFrames(seg, pairs, damaged=damaged)
     bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
     try:
-        fit = track(frames, pairs.t_host_s, shape=shape, largest_cluster=seg.largest_cluster, cameras=pairs.cameras,
-                    progress=bar.update)
+        fit = track(clouds, pairs.t_host_s, shape=shape, largest_cluster=seg.largest_cluster, cameras=pairs.cameras,
+                    progress=bar.update, **({} if smooth else {"smooth_cutoff_hz": None}))
     except InputError as e:
         raise InputError(f"trial {trial.trial_id}: {e}") from None
     finally:
         bar.close()
-        frames.close()
+        clouds.close()
     _check_damaged(damaged, paths)
     return fit, pairs.t_host_s, damaged
+
+
+def fit_settings(fit: SequenceFit, model: str, latency_overrides_s: dict[str, float], shape_source: str) -> dict:
+    """What trial.json's provenance records of a fit: the model, the height and, for capsules-v2,
+    the start pose, the latency overrides and whether the shape was "stored" or "fitted"."""
+    if model == "capsules-v1":
+        return {"model": model, "height_m": fit.dims.height_m}
+    return {"model": model, "height_m": fit.dims.height_m, "start_pose": fit.start_pose,
+            "latency_overrides_s": latency_overrides_s, "shape": shape_source}
 
 
 def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, damaged: np.ndarray | None = None, *,
@@ -196,15 +212,14 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists (use --force to replace it)")
     outputs = [out, trial.confidence_path]
+    shape, latency = None, {}
     if args.model == "capsules-v1":
         fit, t_s, damaged = fit_trial(trial, height_m=args.height, progress=not args.quiet)
-        settings = {"model": args.model, "height_m": fit.dims.height_m}
     else:
         shape = None if args.refit_shape else stored_shape(trial)
         latency = parse_latencies(args.latency, trial.session.camera_names)
         fit, t_s, damaged = fit_trial_v2(trial, latency_s=latency, shape=shape, progress=not args.quiet)
-        settings = {"model": args.model, "height_m": fit.dims.height_m, "start_pose": fit.start_pose,
-                    "latency_overrides_s": latency, "shape": "stored" if shape is not None else "fitted"}
+    settings = fit_settings(fit, args.model, latency, "stored" if shape is not None else "fitted")
     write_ground_truth(trial, fit, t_s, damaged, overwrite=args.force)
     if args.model == "capsules-v2" and (args.refit_shape or shape is None) and trial.meta.get("subject"):
         path = write_subject_shape(trial.session.subject_path(trial.meta["subject"]), fit.dims.height_m,

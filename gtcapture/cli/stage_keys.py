@@ -99,15 +99,15 @@ def command_settings(argv: list[str]) -> dict:
 class Stage:
     """One stage of a trial's regeneration.
 
-    inputs(trial) -> {name: path} of files or directories it reads that no stage writes;
+    inputs(trial, options) -> {name: path} of files or directories it reads that no stage writes;
     made_inputs(trial) -> {name: (stage, path)} of files written by an earlier stage;
-    outputs(trial) -> the paths it records; argv(trial, options) -> its gtcapture command line
-    (None for the fit, which the batch runs in chunks); trial_fields: trial.json fields it reads;
+    outputs(trial, options) -> the paths it records; argv(trial, options) -> its gtcapture command
+    line (the fit's gives the settings its chunks run with); trial_fields: trial.json fields it reads;
     code: modules whose imports are its code; libraries: distributions it computes with.
     """
 
     name: str
-    inputs: Callable[[Trial], dict[str, Path]]
+    inputs: Callable[[Trial, dict], dict[str, Path]]
     made_inputs: Callable[[Trial], dict[str, tuple[str, Path]]]
     outputs: Callable[[Trial, dict], list[Path]]
     argv: Callable[[Trial, dict], list[str]]
@@ -122,9 +122,12 @@ def has_depth(trial: Trial) -> bool:
     return all(trial.kinect(cam).frames_path.is_file() for cam in trial.session.camera_names)
 
 
-def _fit_inputs(t: Trial) -> dict[str, Path]:
+def _fit_inputs(t: Trial, o: dict) -> dict[str, Path]:
     s = t.session
     out = {"calibration.json": s.calibration_path}
+    subject = t.meta.get("subject")
+    if o["model"] == "capsules-v2" and subject and s.subject_path(subject).is_file():  # the stored shape
+        out[f"subjects/{subject}.json"] = s.subject_path(subject)
     for cam in s.camera_names:
         out[f"kinect/{cam}"] = t.kinect(cam).path
         if s.background(cam).frames_path.is_file():
@@ -136,7 +139,7 @@ def _truth_bvh(t: Trial) -> Path:
     return t.session.truth_dir / t.trial_id / "motion.bvh"
 
 
-def _evaluate_inputs(t: Trial) -> dict[str, Path]:
+def _evaluate_inputs(t: Trial, o: dict) -> dict[str, Path]:
     s = t.session
     out = {}
     if not has_depth(t) and _truth_bvh(t).is_file():
@@ -160,15 +163,15 @@ def _evaluate_made(t: Trial) -> dict[str, tuple[str, Path]]:
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("ingest", lambda t: {"wearable/packets.bin": t.packets_path}, lambda t: {},
+    Stage("ingest", lambda t, o: {"wearable/packets.bin": t.packets_path}, lambda t: {},
           lambda t, o: [t.imu_path, t.ingest_report_path], lambda t, o: ["ingest", str(t.path)],
           code=("gtcapture.cli.wearable",), applies=lambda t: t.packets_path.is_file()),
-    Stage("fuse", lambda t: {}, lambda t: {"wearable/imu.npz": ("ingest", t.imu_path)},
+    Stage("fuse", lambda t, o: {}, lambda t: {"wearable/imu.npz": ("ingest", t.imu_path)},
           lambda t, o: [t.orientations_path, t.joint_angles_path], lambda t, o: ["fuse", str(t.path)],
           code=("gtcapture.cli.fuse",), libraries=("numpy", "scipy", "numba")),
     Stage("fit", _fit_inputs, lambda t: {}, lambda t, o: [t.skeleton_path, t.confidence_path],
-          # the batch fits in chunks with the frame-by-frame fitter (chunked_fit wraps capsules-v1)
-          lambda t, o: ["fit", str(t.path), "--model", "capsules-v1"],
+          # the batch fits in chunks (gtcapture.cli.chunked_fit) with the options of this command line
+          lambda t, o: ["fit", str(t.path), "--model", o["model"]],
           code=("gtcapture.cli.fit", "gtcapture.cli.chunked_fit"),
           libraries=("numpy", "scipy", "open3d", "opencv-python-headless"), trial_fields=("subject",),
           applies=has_depth, batch_settings=("chunk_frames", "overlap_frames")),
@@ -208,7 +211,7 @@ def plan_trial(trial: Trial, options: dict, cache: DigestCache, selected: tuple[
                force: bool = False) -> list[StagePlan]:
     """Keys of every stage that applies to the trial, in order, and which of the `selected`
     stages run: those whose key differs from the recorded one or whose outputs were lost or
-    changed (all selected ones with `force`).  options: the batch's settings (no_rrd,
+    changed (all selected ones with `force`).  options: the batch's settings (no_rrd, model,
     chunk_frames, overlap_frames)."""
     provenance = recorded(trial)
     meta = trial.meta
@@ -216,7 +219,7 @@ def plan_trial(trial: Trial, options: dict, cache: DigestCache, selected: tuple[
     for stage in STAGES:
         if not stage.applies(trial):
             continue
-        inputs = {name: cache.digest(p) for name, p in stage.inputs(trial).items()}
+        inputs = {name: cache.digest(p) for name, p in stage.inputs(trial, options).items()}
         for name, (producer, path) in stage.made_inputs(trial).items():
             if producer in plans and plans[producer].runs:
                 inputs[name] = f"key:{plans[producer].key}"

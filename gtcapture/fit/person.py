@@ -36,6 +36,11 @@ class FramePairs:
     def __len__(self) -> int:
         return len(self.t_host_s)
 
+    def take(self, index: np.ndarray) -> FramePairs:
+        """The pairs `index` (M,) int, in that order."""
+        return FramePairs(self.cameras, {c: f[index] for c, f in self.frames.items()}, self.t_host_s[index],
+                          self.gap_s[index], {c: g[index] for c, g in self.camera_gap_s.items()})
+
 
 def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | None = None) -> FramePairs:
     """Pair every frame of the first camera (sorted names) with the nearest-in-time frame of

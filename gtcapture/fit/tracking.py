@@ -33,6 +33,7 @@ MAX_POINTS = 1200  # points per frame given to the fit (a seeded random subset)
 SHAPE_WINDOW_S = 0.5
 SHAPE_FRAMES = 5
 STANDING_MAX_DEG = 30.0
+SMOOTH_CUTOFF_HZ = 6.0  # the smoothing pass (gtcapture.fit.smoothing)
 # (name, {joint: rotation vector}) of the standing poses tried at the start; arms as rotations
 # about the forward axis z (left arm: −, right arm: +, 80° arms down, 45° A-pose)
 START_POSES: tuple[tuple[str, dict[str, tuple[float, float, float]]], ...] = (
@@ -159,8 +160,21 @@ def fit_shape(frames: list[np.ndarray], x0: np.ndarray, shape: SubjectShape, joi
     return SubjectShape(f.dims, f.girth)
 
 
+def smooth_forward(fitter: ArticulatedFitter, x_rv_forward: np.ndarray, t_s: np.ndarray,
+                   smooth_cutoff_hz: float | None = SMOOTH_CUTOFF_HZ) -> np.ndarray:
+    """The smoothing pass over forward-pass parameters x_rv_forward (F, 3 + 3K) (v1 layout) at
+    times t_s (F,) s: zero-phase low-pass, hinges kept on their axes; unchanged when
+    smooth_cutoff_hz is None or F ≤ 12 (too short to filter)."""
+    if smooth_cutoff_hz is None or len(x_rv_forward) <= 12:
+        return x_rv_forward
+    rate_hz = 1.0 / float(np.median(np.diff(t_s)))
+    x_rv = smooth_rotvec_parameters(x_rv_forward, rate_hz, smooth_cutoff_hz)
+    # hinges stay hinges: keep the on-axis part of the smoothed rotation vectors
+    return np.stack([fitter.to_rotvec_layout(fitter.from_rotvec_layout(x)) for x in x_rv])
+
+
 def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
-          largest_cluster=None, smooth_cutoff_hz: float | None = 6.0, cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
+          largest_cluster=None, smooth_cutoff_hz: float | None = SMOOTH_CUTOFF_HZ, cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
           **fitter_kwargs) -> TrackResult:
     """Fit a trial's frames.
 
@@ -231,12 +245,7 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
         if progress is not None:
             progress()
     x_rv_forward = np.stack([fitter.to_rotvec_layout(x) for x in xs])
-    x_rv = x_rv_forward
-    if smooth_cutoff_hz is not None and F > 12:
-        rate_hz = 1.0 / float(np.median(np.diff(t_s)))
-        x_rv = smooth_rotvec_parameters(x_rv_forward, rate_hz, smooth_cutoff_hz)
-        # hinges stay hinges: keep the on-axis part of the smoothed rotation vectors
-        x_rv = np.stack([fitter.to_rotvec_layout(fitter.from_rotvec_layout(x)) for x in x_rv])
+    x_rv = smooth_forward(fitter, x_rv_forward, t_s, smooth_cutoff_hz)
     per_segment = {}
     for k, s in enumerate(SEGMENTS):
         per_segment[f"{s}_residual_mm"] = 1000 * seg_res[:, k]
