@@ -6,15 +6,22 @@ Prints JSON: wall time of the whole batch on a fresh copy of the dataset with ea
 (the 1-worker run is the reference measured in the same run; speed-up = its time over the other's),
 the load average around each run (the machine may be shared), each stage's seconds per Kinect
 frame (from the 1-worker run's manifest: task time over the trials' frames, or over their length
-× 30 Hz for trials without depth), and from their sum
-the projected wall time of 215 trials × 75 s at 30 Hz on 1, 8 and 64 workers (ideal division of
-the work: the fit's chunks make one trial 8 tasks at the default 300 frames, so 64 workers have
-work).  With --check-trial it also fits that trial unchunked (`gtcapture fit`) and reports the
-joint-position difference of the batch's stitched fit from it.
+× 30 Hz for trials without depth; the fit also per frame it fitted, lead-ins and the shape's
+frames included), and from them the projected wall time of 215 trials × 75 s at 30 Hz on 1, 8
+and 64 workers (ideal division of the work; the fit at the batch's default chunking, whose
+chunks make one trial 8 tasks, so 64 workers have work).  With --check-trial it also fits that
+trial unchunked (`gtcapture fit`, capsules-v2) and reports the joint-position difference of the
+batch's stitched fit from it.
+
+Without a session it simulates its own dataset, the representative case: 4 trials × 5 s of
+arm-swing with both Kinects' depth (the T-pose held 3 s, then the arms lower and swing), calibrated
+with the simulator's true extrinsics (calibration is not a batch stage), fitted in chunks of 100
+frames with a 20-frame lead-in — so each trial's seam falls in the middle of the arms' lowering —
+and checks its first trial.  A session of your own:
 
     .venv/bin/gtcapture simulate /tmp/b4 --motion arm-swing --seconds 5 --trials 4 --seed 1 --quiet
     .venv/bin/gtcapture calibrate /tmp/b4
-    .venv/bin/python bench/bench_batch.py /tmp/b4 --fit-chunk-frames 60 --fit-overlap-frames 20 \
+    .venv/bin/python bench/bench_batch.py /tmp/b4 --fit-chunk-frames 100 --fit-overlap-frames 20 \
         --check-trial arm-swing-01
 """
 
@@ -34,6 +41,8 @@ import numpy as np
 
 from eval.evaluate import GroundTruth
 from gtcapture.bvh_parse import read_bvh
+from gtcapture.cli.chunked_fit import DEFAULT_CHUNK_FRAMES, DEFAULT_OVERLAP_FRAMES, plan_chunks
+from gtcapture.fit.tracking import SHAPE_WINDOW_S
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_TRIALS, PAPER_TRIAL_S, KINECT_HZ = 215, 75.0, 30.0
@@ -52,21 +61,38 @@ def run_batch(session: Path, workers: int, extra: list[str]) -> dict:
 
 
 def stage_costs(session: Path) -> dict:
-    manifest = json.loads(sorted((session / "batch").glob("manifest-*.json"))[-1].read_text())
+    """Seconds of every stage's tasks (the 1-worker run's manifest) per Kinect frame of the trials,
+    and the fit's per frame it fitted (plan_chunks' chunks with their lead-ins, and the frames
+    the subject's shape was fitted to)."""
+    manifest = json.loads(max((session / "batch").glob("manifest-*.json")).read_text())
     seconds: dict[str, float] = {}
-    frames = 0
+    frames = fitted = 0
     for entry in manifest["trials"].values():
         trial = session / "trials" / entry["trial_id"]
         frames_csv = trial / "kinect" / "cam0" / "frames.csv"
         if frames_csv.is_file():
-            frames += sum(1 for _ in frames_csv.open()) - 1
+            n = sum(1 for _ in frames_csv.open()) - 1
+            frames += n
+            fit = entry["stages"]["fit"]["settings"]
+            fitted += fitted_frames(n, fit["chunk_frames"], fit["overlap_frames"])
         else:  # no depth: the Kinect frames the trial's length would have
             meta = json.loads((trial / "trial.json").read_text())
             frames += round(meta["seconds"] * meta.get("rates", {}).get("kinect", KINECT_HZ))
         for stage, e in entry["stages"].items():
             seconds[stage] = seconds.get(stage, 0.0) + (e["seconds"] or 0.0)
-    return {"frames": frames, "stage_s": {k: round(v, 2) for k, v in seconds.items()},
-            "stage_s_per_frame": {k: v / frames for k, v in seconds.items()}}
+    out = {"frames": frames, "stage_s": {k: round(v, 2) for k, v in seconds.items()},
+           "stage_s_per_frame": {k: v / frames for k, v in seconds.items()}}
+    if fitted:
+        out["fitted_frames"] = fitted
+        out["fit_s_per_fitted_frame"] = seconds["fit"] / fitted
+    return out
+
+
+def fitted_frames(n_frames: int, chunk_frames: int, overlap_frames: int) -> int:
+    """Frames the batch fits for a trial of n_frames: its chunks with their lead-ins, and the
+    first SHAPE_WINDOW_S of frames for the subject's shape (none stored)."""
+    chunks = plan_chunks(n_frames, chunk_frames, overlap_frames)
+    return sum(len(c.frames) for c in chunks) + min(n_frames, round(SHAPE_WINDOW_S * KINECT_HZ) + 1)
 
 
 def chunk_check(session: Path, trial_id: str) -> dict:
@@ -88,20 +114,35 @@ def chunk_check(session: Path, trial_id: str) -> dict:
             "p95_joint_difference_mm": float(np.percentile(d_mm, 95)), "max_joint_difference_mm": float(d_mm.max())}
 
 
+def simulate_dataset(out: Path) -> None:
+    """The representative dataset (module docstring): 4 trials × 5 s of arm-swing with depth."""
+    from gtcapture.sim.session import SimulationConfig, simulate_session
+
+    simulate_session(out, SimulationConfig(motion="arm-swing", seconds=5.0, trials=4, seed=1, board_poses=3),
+                     progress=False)
+    shutil.copy(out / "truth" / "extrinsics.json", out / "calibration.json")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("session", type=Path, nargs="?",
-                    help="a calibrated session (copied, never changed); default: 4 trials × 5 s simulated without depth")
+                    help="a calibrated session (copied, never changed); default: the representative dataset")
     ap.add_argument("--workers", default="1,2", help="worker counts to compare (default 1,2)")
     ap.add_argument("--fit-chunk-frames", type=int, default=None)
     ap.add_argument("--fit-overlap-frames", type=int, default=None)
     ap.add_argument("--check-trial", help="also compare this trial's chunked fit with an unchunked one")
     args = ap.parse_args()
-    if args.session is None:  # `make bench`: a small IMU-only dataset of its own
+    load_start = os.getloadavg()
+    simulated_s = None
+    if args.session is None:  # `make bench`: the representative dataset, simulated here
         args.session = Path(tempfile.mkdtemp(prefix="bench_batch_")) / "s"
-        subprocess.run([sys.executable, "-m", "gtcapture", "simulate", str(args.session), "--motion", "arm-swing",
-                        "--seconds", "5", "--trials", "4", "--seed", "1", "--no-depth", "--quiet"],
-                       check=True, stdout=sys.stderr)
+        print(f"simulating {args.session} …", file=sys.stderr)
+        t0 = time.perf_counter()
+        simulate_dataset(args.session)
+        simulated_s = round(time.perf_counter() - t0, 1)
+        args.fit_chunk_frames = args.fit_chunk_frames or 100
+        args.fit_overlap_frames = args.fit_overlap_frames or 20
+        args.check_trial = args.check_trial or min(p.name for p in (args.session / "trials").iterdir())
     extra = []
     if args.fit_chunk_frames is not None:
         extra += ["--fit-chunk-frames", str(args.fit_chunk_frames)]
@@ -120,18 +161,27 @@ def main() -> None:
                 costs = stage_costs(copy)
                 if args.check_trial:
                     check = chunk_check(copy, args.check_trial)
-    per_frame = sum(costs["stage_s_per_frame"].values())
     paper_frames = PAPER_TRIALS * PAPER_TRIAL_S * KINECT_HZ
+    per_frame = dict(costs["stage_s_per_frame"])
+    if "fit_s_per_fitted_frame" in costs:  # the fit at the default chunking of a 75 s trial
+        n = round(PAPER_TRIAL_S * KINECT_HZ)
+        per_frame["fit"] = costs["fit_s_per_fitted_frame"] * fitted_frames(n, DEFAULT_CHUNK_FRAMES,
+                                                                           DEFAULT_OVERLAP_FRAMES) / n
     out = {
         "dataset": str(args.session), "trials": len(list((args.session / "trials").iterdir())),
-        "cpu_count": os.cpu_count(), "runs": runs,
+        "simulated_s": simulated_s, "cpu_count": os.cpu_count(), "loadavg_1_5_15_at_start": load_start, "runs": runs,
         "speedup": {f"{r['workers']}_vs_{runs[0]['workers']}": round(runs[0]["wall_s"] / r["wall_s"], 3)
                     for r in runs[1:]},
         "reference": f"the {runs[0]['workers']}-worker run of the same dataset, measured in the same run",
         **costs,
-        "projected_paper_dataset_h": {str(n): round(per_frame * paper_frames / n / 3600, 2) for n in (1, 8, 64)},
-        "projection": f"{PAPER_TRIALS} trials × {PAPER_TRIAL_S:.0f} s × {KINECT_HZ:.0f} Hz = {paper_frames:.0f} frames "
-                      "at the summed per-frame cost of the stages, divided evenly over the workers",
+        "paper_trial_s_per_frame": per_frame,
+        "projected_paper_dataset_h": {str(n): round(sum(per_frame.values()) * paper_frames / n / 3600, 2)
+                                      for n in (1, 8, 64)},
+        "projection": f"{PAPER_TRIALS} trials × {PAPER_TRIAL_S:.0f} s × {KINECT_HZ:.0f} Hz = "
+                      f"{paper_frames:.0f} frames "
+                      "at the summed per-frame cost of the stages (the fit's per fitted frame, at the default "
+                      f"chunks of {DEFAULT_CHUNK_FRAMES} frames with {DEFAULT_OVERLAP_FRAMES}-frame lead-ins), "
+                      "divided evenly over the workers",
         "chunked_vs_unchunked_fit": check,
     }
     print(json.dumps(out, indent=2))

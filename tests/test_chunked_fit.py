@@ -1,10 +1,14 @@
-"""Chunks of a long trial's fit: their plan and the stitch (on synthetic fits with known seams)."""
+"""Chunks of a long trial's fit: their plan and the stitch (on synthetic fits with known seams),
+and the capsules-v2 fit in chunks against the unchunked one on a simulated trial with depth."""
+
+import json
+import shutil
 
 import numpy as np
 import pytest
 
 from gtcapture.body import BodyDimensions
-from gtcapture.cli.chunked_fit import plan_chunks, stitch
+from gtcapture.cli.chunked_fit import Chunk, fit_body, fit_chunk, plan_chunks, stitch
 from gtcapture.errors import InputError
 from gtcapture.fit.skeleton import FREE_JOINTS, SequenceFit
 
@@ -64,3 +68,72 @@ def test_stitch_checks_the_chunk_lengths():
     with pytest.raises(InputError, match="covers"):
         stitch(chunks, [_fit(dims, np.zeros((20, 42))), _fit(dims, np.zeros((20, 42)))],
                [np.zeros(20), np.zeros(20)])
+
+
+# -- capsules-v2 in chunks on a simulated trial with depth -------------------------------------
+
+SEAM = 110  # 3.7 s: the arms are lowering from the T-pose (held to 3 s), at their fastest
+LEAD_IN = 10
+
+
+@pytest.fixture(scope="module")
+def depth_trial(tmp_path_factory):
+    """A simulated 5 s arm-swing trial with both Kinects' depth, calibrated with the simulator's
+    true extrinsics (the fit is what is tested, not the calibration)."""
+    from gtcapture.layout import Session
+    from gtcapture.sim.session import SimulationConfig, simulate_session
+
+    out = tmp_path_factory.mktemp("chunked") / "s"
+    simulate_session(out, SimulationConfig(motion="arm-swing", seconds=5.0, trials=1, seed=1, board_poses=3),
+                     progress=False)
+    shutil.copy(out / "truth" / "extrinsics.json", out / "calibration.json")
+    session = Session.open(out)
+    return session.trial(session.trial_ids()[0])
+
+
+def test_chunked_v2_fit_agrees_with_the_unchunked_one_across_a_seam_in_motion(depth_trial):
+    """Chunks [0, SEAM) and [SEAM, end) (the second fitted from SEAM − LEAD_IN, mid-motion, from
+    track()'s start hypotheses) stitched, against `gtcapture fit`'s unchunked fit.  The fit
+    subsamples each frame's points at random, so the yardstick is the unchunked fit again with
+    another seed: the chunked fit may differ from the unchunked one by no more than that does."""
+    from gtcapture.cli.batch_tasks import fit_stitch
+    from gtcapture.cli.fit import fit_trial_v2
+    from gtcapture.cli.stage_keys import command_settings
+    from gtcapture.stage_files import read_confidence_csv
+
+    trial = depth_trial
+    settings = command_settings(["fit", str(trial.path)])  # gtcapture fit's defaults: capsules-v2
+    body = fit_body(trial, settings)
+    unchunked, t_s, _ = fit_trial_v2(trial)
+    reseeded, _, _ = fit_trial_v2(trial, seed=1)
+    assert body.source == "fitted" and body.shape == unchunked.shape  # one body: the unchunked fit's
+    n = len(t_s)
+    chunks = [Chunk(0, 0, SEAM, 0), Chunk(1, SEAM, n, LEAD_IN)]
+    fits = [fit_chunk(trial, c, settings, body) for c in chunks]
+    stitched, t_out, seam_mm = stitch(chunks, [f[0] for f in fits], [f[1] for f in fits])
+    np.testing.assert_array_equal(t_out, t_s)
+
+    p = unchunked.joint_positions_m()
+    around = slice(SEAM - 3, SEAM + 3)
+    speed_mps = np.linalg.norm(np.diff(p[around], axis=0), axis=-1).max(axis=1) / np.diff(t_s[around])
+    assert speed_mps.min() > 0.5  # the seam is in the middle of motion
+    d_mm = 1000 * np.linalg.norm(stitched.joint_positions_m() - p, axis=-1)
+    noise_mm = 1000 * np.linalg.norm(reseeded.joint_positions_m() - p, axis=-1)
+    near = slice(SEAM - LEAD_IN, SEAM + LEAD_IN)
+    print(f"chunked vs unchunked: {d_mm.mean():.2f} mm mean, {d_mm.max():.1f} mm max, {d_mm[near].max():.1f} mm "
+          f"max within {LEAD_IN} frames of the seam; another seed: {noise_mm.mean():.2f} mm mean, "
+          f"{noise_mm.max():.1f} mm max; seam {seam_mm[0]:.1f} mm")
+    assert d_mm.mean() <= 1.5 * noise_mm.mean() and d_mm.max() <= 1.5 * noise_mm.max()
+    assert d_mm[near].max() <= 1.5 * noise_mm.max() and seam_mm[0] <= 1.5 * noise_mm.max()
+    # smoothed over the whole, not per chunk: no jump at the seam larger than the motion's own steps
+    steps_mm = 1000 * np.linalg.norm(np.diff(stitched.joint_positions_m(), axis=0), axis=-1).max(axis=1)
+    assert steps_mm[SEAM - 1] <= steps_mm[SEAM - LEAD_IN:SEAM + LEAD_IN].max()
+
+    # the batch's last task writes it as `gtcapture fit` does, with the chunking in the provenance
+    parts = {"settings": {**settings, "chunk_frames": SEAM, "overlap_frames": LEAD_IN}}
+    fit_stitch(str(trial.path), "test-key", parts, (body, 0.0), [(c, *f, 0.0) for c, f in zip(chunks, fits)])
+    confidence = read_confidence_csv(trial.confidence_path)
+    assert len(confidence["t_host_s"]) == n and "predicted" in confidence
+    entry = json.loads((trial.path / "trial.json").read_text())["provenance"]["gt/skeleton.bvh"]
+    assert entry["settings"]["model"] == "capsules-v2" and entry["settings"]["shape"] == "fitted"
+    assert entry["settings"]["seam_mm"] == [round(float(seam_mm[0]), 2)] and entry["key"] == "test-key"

@@ -47,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this existing Dask cluster instead")
     p.add_argument("--no-rrd", action="store_true", help="evaluate without writing trial.rrd")
     p.add_argument("--model", choices=MODELS, default=MODELS[0],
-                   help="the fit's model, as `gtcapture fit --model` (default %(default)s; capsules-v1 is the baseline)")
+                   help="the fit's model, as `gtcapture fit --model` (default %(default)s; capsules-v1: the "
+                        "baseline)")
     p.add_argument("--fit-chunk-frames", type=int, default=DEFAULT_CHUNK_FRAMES,
                    help=f"frames per fit task (default {DEFAULT_CHUNK_FRAMES})")
     p.add_argument("--fit-overlap-frames", type=int, default=DEFAULT_OVERLAP_FRAMES,
@@ -67,11 +68,15 @@ def digest_cache(session: Session) -> DigestCache:
 @contextlib.contextmanager
 def dask_client(scheduler: str | None, workers: int | None):
     """A distributed.Client on the cluster at `scheduler`, or on a new local cluster of
-    `workers` single-threaded worker processes (default os.cpu_count())."""
+    `workers` single-threaded worker processes (default os.cpu_count()); its workers warmed up
+    (gtcapture.cli.batch_worker)."""
     from distributed import Client, LocalCluster
+
+    from gtcapture.cli.batch_worker import WarmUp
 
     if scheduler:
         with Client(scheduler) as client:
+            client.register_plugin(WarmUp())
             yield client
         return
     n = workers or os.cpu_count() or 1
@@ -79,6 +84,7 @@ def dask_client(scheduler: str | None, workers: int | None):
         raise InputError(f"--workers must be ≥ 1, got {n}")
     with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        client.register_plugin(WarmUp())
         yield client
 
 

@@ -143,12 +143,13 @@ def stored_shape(trial: Trial) -> SubjectShape | None:
 
 
 def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, shape: SubjectShape | None = None,
-                 progress: bool = False, frames: range | None = None, smooth: bool = True
+                 progress: bool = False, frames: range | None = None, smooth: bool = True, seed: int = 0
                  ) -> tuple[TrackResult, np.ndarray, np.ndarray]:
     """capsules-v2 fit of the paired frames of a trial (all, or the pair indices `frames`, the
     first of them fitted from track()'s start poses); returns the fit, t_s (F,) the frames'
     exposure times on the host clock and damaged (F,) bool.  latency_s overrides the session's
-    per-camera latencies; smooth=False leaves out the smoothing pass (x is the forward pass)."""
+    per-camera latencies; smooth=False leaves out the smoothing pass (x is the forward pass);
+    seed: of track()'s random point subsets."""
     seg = PersonSegmenter.for_trial(trial)
     latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
     latency.update(latency_s or {})
@@ -163,7 +164,7 @@ def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, sha
     bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
     try:
         fit = track(clouds, pairs.t_host_s, shape=shape, largest_cluster=seg.largest_cluster, cameras=pairs.cameras,
-                    progress=bar.update, **({} if smooth else {"smooth_cutoff_hz": None}))
+                    progress=bar.update, seed=seed, **({} if smooth else {"smooth_cutoff_hz": None}))
     except InputError as e:
         raise InputError(f"trial {trial.trial_id}: {e}") from None
     finally:
