@@ -15,9 +15,10 @@ batch's stitched fit from it.
 
 Without a session it simulates its own dataset, the representative case: 4 trials × 5 s of
 arm-swing with both Kinects' depth (the T-pose held 3 s, then the arms lower and swing), calibrated
-with the simulator's true extrinsics (calibration is not a batch stage), fitted in chunks of 100
-frames with a 20-frame lead-in — so each trial's seam falls in the middle of the arms' lowering —
-and checks its first trial.  A session of your own:
+with the simulator's true extrinsics (calibration is not a batch stage), the subject's shape
+stored by `gtcapture fit` of the first trial (as a dataset's subjects are fitted once), fitted in
+chunks of 100 frames with a 20-frame lead-in — so each trial's seam falls in the middle of the
+arms' lowering — and checks its first trial.  A session of your own:
 
     .venv/bin/gtcapture simulate /tmp/b4 --motion arm-swing --seconds 5 --trials 4 --seed 1 --quiet
     .venv/bin/gtcapture calibrate /tmp/b4
@@ -56,7 +57,12 @@ def run_batch(session: Path, workers: int, extra: list[str]) -> dict:
     wall = time.perf_counter() - t0
     if proc.returncode:
         sys.exit(f"batch failed:\n{proc.stderr}")
-    return {"workers": workers, "wall_s": round(wall, 2), "loadavg_1_5_15_before": load_before,
+    manifest = json.loads(max((session / "batch").glob("manifest-*.json")).read_text())
+    task_s = sum(e["seconds"] or 0.0 for t in manifest["trials"].values() for e in t["stages"].values())
+    return {"workers": workers, "wall_s": round(wall, 2), "task_s": round(task_s, 2),
+            # what the wall time holds beyond the tasks' work divided over the workers: start-up of
+            # the batch and its cluster, planning, idle workers, the tables and the manifest
+            "wall_beyond_tasks_s": round(wall - task_s / workers, 2), "loadavg_1_5_15_before": load_before,
             "loadavg_1_5_15_after": os.getloadavg(), "summary": proc.stderr.strip().splitlines()[-1]}
 
 
@@ -74,7 +80,8 @@ def stage_costs(session: Path) -> dict:
             n = sum(1 for _ in frames_csv.open()) - 1
             frames += n
             fit = entry["stages"]["fit"]["settings"]
-            fitted += fitted_frames(n, fit["chunk_frames"], fit["overlap_frames"])
+            made = json.loads((trial / "trial.json").read_text())["provenance"]["gt/skeleton.bvh"]["settings"]
+            fitted += fitted_frames(n, fit["chunk_frames"], fit["overlap_frames"], made["shape"] == "fitted")
         else:  # no depth: the Kinect frames the trial's length would have
             meta = json.loads((trial / "trial.json").read_text())
             frames += round(meta["seconds"] * meta.get("rates", {}).get("kinect", KINECT_HZ))
@@ -88,11 +95,12 @@ def stage_costs(session: Path) -> dict:
     return out
 
 
-def fitted_frames(n_frames: int, chunk_frames: int, overlap_frames: int) -> int:
-    """Frames the batch fits for a trial of n_frames: its chunks with their lead-ins, and the
-    first SHAPE_WINDOW_S of frames for the subject's shape (none stored)."""
+def fitted_frames(n_frames: int, chunk_frames: int, overlap_frames: int, shape_fitted: bool) -> int:
+    """Frames the batch fits for a trial of n_frames: its chunks with their lead-ins, and, when
+    the subject's shape was not stored, the first SHAPE_WINDOW_S of frames for the shape."""
     chunks = plan_chunks(n_frames, chunk_frames, overlap_frames)
-    return sum(len(c.frames) for c in chunks) + min(n_frames, round(SHAPE_WINDOW_S * KINECT_HZ) + 1)
+    shape = min(n_frames, round(SHAPE_WINDOW_S * KINECT_HZ) + 1) if shape_fitted else 0
+    return sum(len(c.frames) for c in chunks) + shape
 
 
 def chunk_check(session: Path, trial_id: str) -> dict:
@@ -115,12 +123,18 @@ def chunk_check(session: Path, trial_id: str) -> dict:
 
 
 def simulate_dataset(out: Path) -> None:
-    """The representative dataset (module docstring): 4 trials × 5 s of arm-swing with depth."""
+    """The representative dataset (module docstring): 4 trials × 5 s of arm-swing with depth, the
+    subject's shape stored from the first trial's held start."""
     from gtcapture.sim.session import SimulationConfig, simulate_session
 
-    simulate_session(out, SimulationConfig(motion="arm-swing", seconds=5.0, trials=4, seed=1, board_poses=3),
-                     progress=False)
+    session = simulate_session(out, SimulationConfig(motion="arm-swing", seconds=5.0, trials=4, seed=1,
+                                                     board_poses=3), progress=False)
     shutil.copy(out / "truth" / "extrinsics.json", out / "calibration.json")
+    first = session.trial(min(session.trial_ids()))
+    subprocess.run([sys.executable, "-m", "gtcapture", "fit", str(first.path), "--quiet"], cwd=ROOT, check=True,
+                   stdout=sys.stderr)
+    for output in (first.skeleton_path, first.confidence_path):  # the batch makes the ground truth
+        output.unlink()
 
 
 def main() -> None:
@@ -166,7 +180,7 @@ def main() -> None:
     if "fit_s_per_fitted_frame" in costs:  # the fit at the default chunking of a 75 s trial
         n = round(PAPER_TRIAL_S * KINECT_HZ)
         per_frame["fit"] = costs["fit_s_per_fitted_frame"] * fitted_frames(n, DEFAULT_CHUNK_FRAMES,
-                                                                           DEFAULT_OVERLAP_FRAMES) / n
+                                                                           DEFAULT_OVERLAP_FRAMES, False) / n
     out = {
         "dataset": str(args.session), "trials": len(list((args.session / "trials").iterdir())),
         "simulated_s": simulated_s, "cpu_count": os.cpu_count(), "loadavg_1_5_15_at_start": load_start, "runs": runs,
