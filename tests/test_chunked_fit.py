@@ -137,3 +137,22 @@ def test_chunked_v2_fit_agrees_with_the_unchunked_one_across_a_seam_in_motion(de
     entry = json.loads((trial.path / "trial.json").read_text())["provenance"]["gt/skeleton.bvh"]
     assert entry["settings"]["model"] == "capsules-v2" and entry["settings"]["shape"] == "fitted"
     assert entry["settings"]["seam_mm"] == [round(float(seam_mm[0]), 2)] and entry["key"] == "test-key"
+
+
+def test_the_v1_baseline_goes_through_the_same_chunks(depth_trial):
+    """`--model capsules-v1`: the body is the height from the T-pose of frame 0, chunks are v1
+    fits (no smoothing pass: a plain SequenceFit)."""
+    from gtcapture.cli.stage_keys import command_settings
+    from gtcapture.fit.tracking import TrackResult
+
+    settings = command_settings(["fit", str(depth_trial.path), "--model", "capsules-v1"])
+    body = fit_body(depth_trial, settings)
+    truth = json.loads((depth_trial.session.truth_dir / "session.json").read_text())["subject"]
+    assert body.source == "fitted" and abs(body.shape.dims.height_m - truth["height_m"]) < 0.05
+    chunks = [Chunk(0, 0, 4, 0), Chunk(1, 4, 8, 2)]
+    fits = [fit_chunk(depth_trial, c, settings, body) for c in chunks]
+    out, t_s, seam_mm = stitch(chunks, [f[0] for f in fits], [f[1] for f in fits])
+    assert not isinstance(out, TrackResult) and len(out.x) == len(t_s) == 8
+    assert out.dims.height_m == body.shape.dims.height_m and seam_mm[0] < 30.0  # still the held T-pose
+    given = fit_body(depth_trial, {**settings, "height": 1.7})
+    assert given.source == "given" and given.shape.dims.height_m == 1.7
