@@ -70,7 +70,8 @@ def evaluate_methods(trial: layout.Trial, garment, model) -> dict:
     out = {}
     for method in METHODS:
         t0 = time.perf_counter()
-        q_pc = estimate_joint_angles(method, samples.t_s, samples.gyr_radps, q, calib.q_seg_imu, garment, model=model)
+        q_pc = estimate_joint_angles(method, samples.t_s, samples.gyr_radps, q, calib.q_seg_imu, garment, model=model,
+                                     acc_mps2=samples.acc_mps2)
         runtime_s = shared_s + time.perf_counter() - t0
         err = compare(gt, samples.t_s, q_pc)
         out[method] = {"joint_mean_deg": np.nanmean(err.euler_norm_deg, axis=0), "runtime_s": runtime_s}

@@ -8,7 +8,9 @@ the filtered sensor orientations, the T-pose mountings and the gyroscopes (docs/
   turning both adjacent segments (fusion/hinge.py);
 - "redundancy": all IMUs of each segment, drifted ones down-weighted (fusion/redundancy.py);
 - "learned": all IMUs (redundancy) with the knees made hinges (`correction_inputs`), corrected
-  by a trained ridge model (fusion/learned.py).
+  by a trained ridge model (fusion/learned.py);
+- "heading": the paper's, with the heading of every segment tied to its parent's through the
+  joint centre's acceleration instead of the magnetometers (fusion/heading.py).
 None reads the simulator's truth or its displacement parameters.
 """
 
@@ -18,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusion.garment import Garment
+from fusion.heading import joint_heading_offsets, joint_heading_segments
 from fusion.hinge import HINGES, axis_correction, constrain_joints, track_hinge_axes
 from fusion.kinematics import joint_angles, joint_rotations, segment_imus, segment_orientations
 from fusion.learned import CorrectionModel
@@ -26,7 +29,7 @@ from gtcapture.body import SEGMENTS
 from gtcapture.errors import InputError
 from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
 
-METHODS = ("paper", "constraints", "redundancy", "learned")
+METHODS = ("paper", "constraints", "redundancy", "learned", "heading")
 
 
 def hinge_mountings(t_s: np.ndarray, gyr_radps: np.ndarray, q_seg_imu: np.ndarray, garment: Garment) -> np.ndarray:
@@ -70,12 +73,13 @@ def correction_inputs(t_s: np.ndarray, q_earth_imu: np.ndarray, q_seg_imu: np.nd
 
 def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q_earth_imu: np.ndarray,
                           q_seg_imu: np.ndarray, garment: Garment, *, imu_choice: str = "first",
-                          model: CorrectionModel | None = None) -> np.ndarray:
+                          model: CorrectionModel | None = None, acc_mps2: np.ndarray | None = None) -> np.ndarray:
     """Joint rotations q_parent_child (N, 12, 4) x,y,z,w, PAPER_JOINTS order, by `method`.
 
     t_s (N,) s uniform; gyr_radps (N, I, 3) rad/s; q_earth_imu (N, I, 4) filter output;
     q_seg_imu (I, 4) T-pose mountings.  imu_choice: the paper method's (kinematics.segment_imus).
     model: the trained correction, required by "learned".
+    acc_mps2: (N, I, 3) m/s² accelerometers, frame imu<k>, required by "heading".
     """
     if method not in METHODS:
         raise InputError(f"method must be one of {METHODS}, got {method!r}")
@@ -87,6 +91,12 @@ def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q
     if method == "constraints":
         q_seg = _constrained_segments(q_earth_imu, hinge_mountings(t_s, gyr_radps, q_seg_imu, garment), garment)
         return joint_rotations(constrain_joints(q_seg, SEGMENTS))
+    if method == "heading":
+        if acc_mps2 is None:
+            raise InputError('method "heading" needs the accelerometers (acc_mps2)')
+        delta = joint_heading_offsets(t_s, acc_mps2, gyr_radps, q_earth_imu, q_seg_imu, garment)
+        q_seg = segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first")
+        return joint_rotations(joint_heading_segments(q_seg, delta))
     if method == "redundancy":
         rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
         return joint_rotations(redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0])

@@ -21,7 +21,7 @@ def test_every_method_is_written_named_and_evaluated(imu_session_copy, tmp_path,
     for trial in trials:
         assert main(["ingest", str(trial)]) == 0
     trial = trials[0]
-    assert main(["fuse", str(trial), "--method", "paper", "constraints", "redundancy"]) == 0
+    assert main(["fuse", str(trial), "--method", "paper", "constraints", "redundancy", "heading"]) == 0
     wearable = trial / "wearable"
     assert joint_angles_path(wearable, "paper").name == "joint_angles.csv"
     t_paper, q_paper = read_joint_angles_csv(joint_angles_path(wearable, "paper"))
@@ -49,7 +49,8 @@ def test_every_method_is_written_named_and_evaluated(imu_session_copy, tmp_path,
 
     assert main(["evaluate", str(session), "--no-rrd"]) == 0
     rows = [r.split(",") for r in (trial / "eval" / "methods.csv").read_text().splitlines()[1:]]
-    assert {(r[0], r[1]) for r in rows} == {("truth", m) for m in ("paper", "constraints", "redundancy", "learned")}
+    assert {(r[0], r[1]) for r in rows} == {("truth", m) for m in ("paper", "constraints", "redundancy", "learned",
+                                                                          "heading")}
     per_joint = {r.split(",")[0]: float(r.split(",")[1])
                  for r in (trial / "eval" / "per_joint.csv").read_text().splitlines()[1:]}
     paper = {r[2]: float(r[3]) for r in rows if r[1] == "paper"}
@@ -58,7 +59,8 @@ def test_every_method_is_written_named_and_evaluated(imu_session_copy, tmp_path,
     table = (session / "eval" / "table_iii_methods.csv").read_text().splitlines()
     assert table[0].startswith("ground_truth,method,motion,Middle spine")
     assert {tuple(r.split(",")[:3]) for r in table[1:]} == {("truth", m, "lower-arms") for m in
-                                                            ("constraints", "learned", "paper", "redundancy")}
+                                                            ("constraints", "heading", "learned", "paper",
+                                                             "redundancy")}
 
 
 def test_joint_angles_file_per_method(tmp_path):
