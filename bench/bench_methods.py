@@ -8,7 +8,10 @@ Sessions are made with `gtcapture simulate --no-depth` and `gtcapture ingest` in
 unless already there.  Prints JSON: per method, the mean Euler-norm error per joint and per
 group (upper limbs = both shoulders and forearms; torso+head; legs), the change against the
 paper's baseline, and the runtime per trial (the shared filter + T-pose steps plus the method)
-with its ratio to the baseline's, all measured in the same run.
+with its ratio to the baseline's, all measured in the same run.  "magnetic_disturbance": the
+paper's and the heading method's error on the same procedural motions (test seed) simulated
+with and without a steel object beside the left elbow (a magnetic dipole, DIPOLE_AM2), the
+reference being each method's undisturbed error.
 
     PYTHONPATH=. .venv/bin/python bench/bench_methods.py WORKDIR [--seconds 12] [--train-seeds 101 102 103 104]
         [--test-seeds 201]
@@ -28,14 +31,18 @@ from pathlib import Path
 import numpy as np
 
 from eval.evaluate import compare
+from eval.metrics import joint_errors
 from eval.report import JOINT_LABELS
 from fusion.estimators import METHODS, estimate_joint_angles
 from fusion.garment import load_garment
 from fusion.learned import load_model
 from fusion.samples import GarmentSamples
 from gtcapture import layout
+from gtcapture.body import JOINT_NAMES, BodyDimensions, tpose_positions
 from gtcapture.cli.evaluate import simulated_ground_truth
 from gtcapture.cli.fuse import orientations_and_calibration
+from gtcapture.sim.garment import MagneticDipole, simulate_garment
+from gtcapture.sim.programs import procedural_motion
 
 MOTIONS = ("upper-arms", "lower-arms", "arm-swing", "boxing", "walking")
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "bvh"
@@ -43,6 +50,8 @@ BVH_CLIPS = ("cmu/131_01.bvh", "bandai_namco/dataset-1_punch_normal_001.bvh")  #
 TRAIN_CLIPS = ("bandai_namco/dataset-1_kick_normal_001.bvh", "bandai_namco/dataset-1_run_normal_001.bvh",
                "cmu/01_01.bvh")  # other real clips, other subjects (seeds 301…), for training
 GROUPS = {"upper_limbs": [2, 3, 4, 5], "torso_head": [0, 1], "legs": [6, 7, 8, 9, 10, 11]}
+DIPOLE_AM2 = 8.0  # moment of the disturbing dipole, 0.3 m below and 0.25 m in front of the left elbow (T-pose)
+DISTURBED_METHODS = ("paper", "heading")
 
 
 def make_session(path: Path, motion: str, seed: int, seconds: float) -> Path:
@@ -75,6 +84,29 @@ def evaluate_methods(trial: layout.Trial, garment, model) -> dict:
         runtime_s = shared_s + time.perf_counter() - t0
         err = compare(gt, samples.t_s, q_pc)
         out[method] = {"joint_mean_deg": np.nanmean(err.euler_norm_deg, axis=0), "runtime_s": runtime_s}
+    return out
+
+
+def magnetic_disturbance(seed: int, seconds: float, garment) -> dict:
+    """Per motion and method: mean Euler-norm error (deg) by joint group against the truth, with
+    and without the dipole, after the T-pose (t > 3 s); same motion, subject draw and sensor noise."""
+    elbow = tpose_positions(BodyDimensions())[JOINT_NAMES.index("LForearm")]
+    dipole = MagneticDipole(tuple(elbow + [0.0, -0.3, 0.25]), (0.0, 0.0, DIPOLE_AM2))
+    out = {}
+    for motion_kind in MOTIONS:
+        motion = procedural_motion(motion_kind, seconds=seconds, rng=np.random.default_rng(seed))
+        for condition, d in (("clean", None), ("disturbed", dipole)):
+            truth = simulate_garment(motion, garment, np.random.default_rng(seed + 1), dipole=d)
+            s = truth.samples
+            q, calib, _ = orientations_and_calibration(s, garment, source=f"{motion_kind} {condition}")
+            after = truth.t_s > 3.0
+            k = np.minimum(np.round(truth.t_s[after] * garment.rates_hz["gyr"]).astype(int), len(s.t_s) - 1)
+            for method in DISTURBED_METHODS:
+                q_pc = estimate_joint_angles(method, s.t_s, s.gyr_radps, q, calib.q_seg_imu, garment,
+                                             acc_mps2=s.acc_mps2)
+                err = np.nanmean(joint_errors(truth.q_parent_child[after], q_pc[k])["euler_norm_deg"], axis=0)
+                out.setdefault(motion_kind, {}).setdefault(condition, {})[method] = {
+                    g: round(float(np.mean(err[i])), 2) for g, i in GROUPS.items()}
     return out
 
 
@@ -130,6 +162,7 @@ def main() -> None:
             "runtime_per_trial_s": round(float(runtime_s), 3),
             "runtime_ratio_to_paper": round(float(runtime_s / base_s), 3),
         }
+    result["magnetic_disturbance"] = magnetic_disturbance(args.test_seeds[0], args.seconds, garment)
     print(json.dumps(result, indent=1))
 
 

@@ -130,7 +130,7 @@ def joint_heading_offsets(t_s: np.ndarray, acc_mps2: np.ndarray, gyr_radps: np.n
         raise InputError(f"q_earth_imu must be (N={n}, {n_imus}, 4) and q_seg_imu ({n_imus}, 4), "
                          f"got {np.shape(q_earth_imu)} and {np.shape(q_seg_imu)}")
     rate_hz = (n - 1) / (t_s[-1] - t_s[0])
-    stride = max(1, int(round(rate_hz / HEADING_RATE_HZ)))
+    stride = max(1, round(rate_hz / HEADING_RATE_HZ))
     rate_d = rate_hz / stride
     ids = {seg: chosen[0] for seg, chosen in segment_imus(garment, "first").items()}
     levers = _joint_lever_arms_seg(garment, ids)

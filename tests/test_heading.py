@@ -44,7 +44,6 @@ def test_relative_heading_recovers_a_turned_frame_and_falls_back_to_zero():
 def test_chain_undoes_a_heading_error_of_one_sensor_earth_frame():
     # truth: random segment motions starting in the T-pose; the left forearm's sensor sees an
     # earth frame turned by ε about the vertical (a disturbed field), from the T-pose on
-    rng = np.random.default_rng(1)
     n = 40
     S_tpose = Rotation.from_euler("z", 0.4) * Rotation.from_matrix(R_EARTH_BODY_TPOSE)
     S = Rotation.random(n * len(SEGMENTS), random_state=2).as_quat().reshape(n, len(SEGMENTS), 4)
