@@ -8,10 +8,13 @@ Sessions are made with `gtcapture simulate --no-depth` and `gtcapture ingest` in
 unless already there.  Prints JSON: per method, the mean Euler-norm error per joint and per
 group (upper limbs = both shoulders and forearms; torso+head; legs), the change against the
 paper's baseline, and the runtime per trial (the shared filter + T-pose steps plus the method)
-with its ratio to the baseline's, all measured in the same run.  "magnetic_disturbance": the
+with its ratio to the baseline's, all measured in the same run; also "heading, imu-only", the
+heading method on the 6-axis filter (`fuse --imu-only --method heading`, its own filter pass
+timed).  "magnetic_disturbance": the
 paper's and the heading method's error on the same procedural motions (test seed) simulated
 with and without a steel object beside the left elbow (a magnetic dipole, DIPOLE_AM2), the
-reference being each method's undisturbed error.
+reference being each method's undisturbed error; each also with the 6-axis filter (`fuse
+--imu-only`, no magnetometer at all), where only the joints tie the headings.
 
     PYTHONPATH=. .venv/bin/python bench/bench_methods.py WORKDIR [--seconds 12] [--train-seeds 101 102 103 104]
         [--test-seeds 201]
@@ -52,6 +55,7 @@ TRAIN_CLIPS = ("bandai_namco/dataset-1_kick_normal_001.bvh", "bandai_namco/datas
 GROUPS = {"upper_limbs": [2, 3, 4, 5], "torso_head": [0, 1], "legs": [6, 7, 8, 9, 10, 11]}
 DIPOLE_AM2 = 8.0  # moment of the disturbing dipole, 0.3 m below and 0.25 m in front of the left elbow (T-pose)
 DISTURBED_METHODS = ("paper", "heading")
+IMU_ONLY_HEADING = "heading, imu-only"  # `fuse --imu-only --method heading`: no magnetometer at all
 
 
 def make_session(path: Path, motion: str, seed: int, seconds: float) -> Path:
@@ -70,7 +74,8 @@ def make_session(path: Path, motion: str, seed: int, seconds: float) -> Path:
 
 
 def evaluate_methods(trial: layout.Trial, garment, model) -> dict:
-    """Per method: mean Euler-norm error per joint (deg) against the truth, runtime (s)."""
+    """Per method (and the heading method on the 6-axis filter, IMU_ONLY_HEADING): mean Euler-norm
+    error per joint (deg) against the truth, runtime (s)."""
     samples = GarmentSamples.load(trial.imu_path)
     t0 = time.perf_counter()
     q, calib, _ = orientations_and_calibration(samples, garment, source=str(trial.imu_path))
@@ -84,12 +89,20 @@ def evaluate_methods(trial: layout.Trial, garment, model) -> dict:
         runtime_s = shared_s + time.perf_counter() - t0
         err = compare(gt, samples.t_s, q_pc)
         out[method] = {"joint_mean_deg": np.nanmean(err.euler_norm_deg, axis=0), "runtime_s": runtime_s}
+    t0 = time.perf_counter()  # magnetometer-free: the 6-axis filter, headings tied only by the joints
+    q6, calib6, _ = orientations_and_calibration(samples, garment, source=str(trial.imu_path), imu_only=True)
+    q_pc = estimate_joint_angles("heading", samples.t_s, samples.gyr_radps, q6, calib6.q_seg_imu, garment,
+                                 acc_mps2=samples.acc_mps2)
+    runtime_s = time.perf_counter() - t0
+    err = compare(gt, samples.t_s, q_pc)
+    out[IMU_ONLY_HEADING] = {"joint_mean_deg": np.nanmean(err.euler_norm_deg, axis=0), "runtime_s": runtime_s}
     return out
 
 
 def magnetic_disturbance(seed: int, seconds: float, garment) -> dict:
-    """Per motion and method: mean Euler-norm error (deg) by joint group against the truth, with
-    and without the dipole, after the T-pose (t > 3 s); same motion, subject draw and sensor noise."""
+    """Per motion and method (and method with the 6-axis filter, "…, imu-only"): mean Euler-norm
+    error (deg) by joint group against the truth, with and without the dipole, after the T-pose
+    (t > 3 s); same motion, subject draw and sensor noise."""
     elbow = tpose_positions(BodyDimensions())[JOINT_NAMES.index("LForearm")]
     dipole = MagneticDipole(tuple(elbow + [0.0, -0.3, 0.25]), (0.0, 0.0, DIPOLE_AM2))
     out = {}
@@ -98,15 +111,18 @@ def magnetic_disturbance(seed: int, seconds: float, garment) -> dict:
         for condition, d in (("clean", None), ("disturbed", dipole)):
             truth = simulate_garment(motion, garment, np.random.default_rng(seed + 1), dipole=d)
             s = truth.samples
-            q, calib, _ = orientations_and_calibration(s, garment, source=f"{motion_kind} {condition}")
             after = truth.t_s > 3.0
             k = np.minimum(np.round(truth.t_s[after] * garment.rates_hz["gyr"]).astype(int), len(s.t_s) - 1)
-            for method in DISTURBED_METHODS:
-                q_pc = estimate_joint_angles(method, s.t_s, s.gyr_radps, q, calib.q_seg_imu, garment,
-                                             acc_mps2=s.acc_mps2)
-                err = np.nanmean(joint_errors(truth.q_parent_child[after], q_pc[k])["euler_norm_deg"], axis=0)
-                out.setdefault(motion_kind, {}).setdefault(condition, {})[method] = {
-                    g: round(float(np.mean(err[i])), 2) for g, i in GROUPS.items()}
+            for imu_only in (False, True):
+                q, calib, _ = orientations_and_calibration(s, garment, source=f"{motion_kind} {condition}",
+                                                           imu_only=imu_only)
+                for method in DISTURBED_METHODS:
+                    q_pc = estimate_joint_angles(method, s.t_s, s.gyr_radps, q, calib.q_seg_imu, garment,
+                                                 acc_mps2=s.acc_mps2)
+                    err = np.nanmean(joint_errors(truth.q_parent_child[after], q_pc[k])["euler_norm_deg"], axis=0)
+                    out.setdefault(motion_kind, {}).setdefault(condition, {})[
+                        f"{method}{', imu-only' if imu_only else ''}"] = {
+                        g: round(float(np.mean(err[i])), 2) for g, i in GROUPS.items()}
     return out
 
 
@@ -146,7 +162,7 @@ def main() -> None:
               "methods": {}}
     base = np.mean([r["paper"]["joint_mean_deg"] for _, r in per_trial.values()], axis=0)
     base_s = np.mean([r["paper"]["runtime_s"] for _, r in per_trial.values()])
-    for method in METHODS:
+    for method in (*METHODS, IMU_ONLY_HEADING):
         joint = np.mean([r[method]["joint_mean_deg"] for _, r in per_trial.values()], axis=0)
         runtime_s = np.mean([r[method]["runtime_s"] for _, r in per_trial.values()])
         groups = {g: float(np.mean(joint[i])) for g, i in GROUPS.items()}
