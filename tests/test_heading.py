@@ -68,6 +68,7 @@ def test_chain_undoes_a_heading_error_of_one_sensor_earth_frame():
         joint_heading_segments(paper, delta[:, :3])
 
 
+@pytest.mark.slow
 def test_magnetic_disturbance_does_not_enter_the_joint_angles():
     """A steel object beside the left elbow (a dipole of 8 A·m², simulator): the paper's left arm
     follows the disturbed magnetometers, "heading" stays near the undisturbed error."""
