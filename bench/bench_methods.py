@@ -85,7 +85,7 @@ def evaluate_methods(trial: layout.Trial, garment, model) -> dict:
     for method in METHODS:
         t0 = time.perf_counter()
         q_pc = estimate_joint_angles(method, samples.t_s, samples.gyr_radps, q, calib.q_seg_imu, garment, model=model,
-                                     acc_mps2=samples.acc_mps2)
+                                     acc_mps2=samples.acc_mps2, mag_uT=samples.mag_uT)
         runtime_s = shared_s + time.perf_counter() - t0
         err = compare(gt, samples.t_s, q_pc)
         out[method] = {"joint_mean_deg": np.nanmean(err.euler_norm_deg, axis=0), "runtime_s": runtime_s}
@@ -118,7 +118,7 @@ def magnetic_disturbance(seed: int, seconds: float, garment) -> dict:
                                                            imu_only=imu_only)
                 for method in DISTURBED_METHODS:
                     q_pc = estimate_joint_angles(method, s.t_s, s.gyr_radps, q, calib.q_seg_imu, garment,
-                                                 acc_mps2=s.acc_mps2)
+                                                 acc_mps2=s.acc_mps2, mag_uT=None if imu_only else s.mag_uT)
                     err = np.nanmean(joint_errors(truth.q_parent_child[after], q_pc[k])["euler_norm_deg"], axis=0)
                     out.setdefault(motion_kind, {}).setdefault(condition, {})[
                         f"{method}{', imu-only' if imu_only else ''}"] = {

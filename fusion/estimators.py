@@ -73,13 +73,16 @@ def correction_inputs(t_s: np.ndarray, q_earth_imu: np.ndarray, q_seg_imu: np.nd
 
 def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q_earth_imu: np.ndarray,
                           q_seg_imu: np.ndarray, garment: Garment, *, imu_choice: str = "first",
-                          model: CorrectionModel | None = None, acc_mps2: np.ndarray | None = None) -> np.ndarray:
+                          model: CorrectionModel | None = None, acc_mps2: np.ndarray | None = None,
+                          mag_uT: np.ndarray | None = None) -> np.ndarray:
     """Joint rotations q_parent_child (N, 12, 4) x,y,z,w, PAPER_JOINTS order, by `method`.
 
     t_s (N,) s uniform; gyr_radps (N, I, 3) rad/s; q_earth_imu (N, I, 4) filter output;
     q_seg_imu (I, 4) T-pose mountings.  imu_choice: the paper method's (kinematics.segment_imus).
     model: the trained correction, required by "learned".
-    acc_mps2: (N, I, 3) m/s² accelerometers, frame imu<k>, required by "heading".
+    acc_mps2: (N, I, 3) m/s² accelerometers, frame imu<k>, required by "heading"; mag_uT: (N, I, 3) µT
+    the magnetometers the filter used (None: the 6-axis filter), for "heading" to tell where the
+    field is disturbed (fusion.heading.field_disturbed).
     """
     if method not in METHODS:
         raise InputError(f"method must be one of {METHODS}, got {method!r}")
@@ -94,7 +97,7 @@ def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q
     if method == "heading":
         if acc_mps2 is None:
             raise InputError('method "heading" needs the accelerometers (acc_mps2)')
-        delta = joint_heading_offsets(t_s, acc_mps2, gyr_radps, q_earth_imu, q_seg_imu, garment)
+        delta = joint_heading_offsets(t_s, acc_mps2, gyr_radps, q_earth_imu, q_seg_imu, garment, mag_uT=mag_uT)
         q_seg = segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first")
         return joint_rotations(joint_heading_segments(q_seg, delta))
     if method == "redundancy":

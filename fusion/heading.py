@@ -23,10 +23,16 @@ window the least-squares δ is
 
     δ = atan2(Σ (u_c,h × u_p,h)_z, Σ u_c,h · u_p,h + λ),
 
-λ ((m/s²)² per sample) a prior pull towards δ = 0, i.e. towards the magnetometers, where the
-joint centre does not accelerate horizontally (standing still: δ is unobservable there and the
-estimate holds what the surrounding motion says).  The sums are smoothed forward and backward
-(zero phase, time constant tau_s): `gtcapture fuse` works on a whole recording.
+λ ((m/s²)² per sample) a prior pull towards δ = 0, i.e. towards the magnetometers' heading.  How
+far the magnetometers are trusted is read from the field itself (`field_disturbed`): where both
+sensors see the studio's field — its magnitude as most sensors see it most of the time —
+λ = trust_prior, large, and the joint changes little; where either sees
+another field (steel, a motor), and for FIELD_HOLD_S after it (the filter's heading takes that
+long to recover), λ = prior, small, and the joint ties the headings.  Without magnetometers
+(the 6-axis filter, `mag_uT=None`) the joints alone tie them.  Where the joint centre does not
+accelerate horizontally (standing still) δ is unobservable and the estimate holds what the
+surrounding motion says.  The sums are smoothed forward and backward (zero phase, time constant
+tau_s): `gtcapture fuse` works on a whole recording.
 
 Each child segment is turned about the vertical by the sum of the δ along its chain from the
 hip (`joint_heading_segments`), and its mounting is re-calibrated for the heading it had at the
@@ -47,7 +53,7 @@ sensors' earth frames, not the sensors to the bones.
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
+from scipy.ndimage import maximum_filter1d, uniform_filter1d
 from scipy.signal import filtfilt
 from scipy.spatial.transform import Rotation
 
@@ -59,7 +65,10 @@ from gtcapture.frames import R_EARTH_BODY_TPOSE, quat_multiply_xyzw
 
 HEADING_RATE_HZ = 50.0  # accelerations are low-passed and decimated to this rate
 HEADING_TAU_S = 5.0
-HEADING_PRIOR_MPS2_SQ = 0.25
+HEADING_PRIOR_MPS2_SQ = 0.25  # λ where the field is disturbed (or not measured)
+TRUST_PRIOR_MPS2_SQ = 100.0  # λ where both sensors see the studio's field
+FIELD_NORM_TOL_UT = 3.0  # magnitude departing from the studio's by more than this: disturbed (bias σ 1 µT/axis)
+FIELD_HOLD_S = 6.0
 
 
 def joint_centre_acceleration(acc_mps2: np.ndarray, gyr_radps: np.ndarray, r_imu_m: np.ndarray,
@@ -76,23 +85,42 @@ def joint_centre_acceleration(acc_mps2: np.ndarray, gyr_radps: np.ndarray, r_imu
     return np.asarray(acc_mps2, dtype=np.float64) + np.cross(w, np.cross(w, r)) + np.cross(w_dot, r)
 
 
+def field_disturbed(mag_uT: np.ndarray, rate_hz: float, *, norm_tol_uT: float = FIELD_NORM_TOL_UT,
+                    hold_s: float = FIELD_HOLD_S) -> np.ndarray:
+    """Where each magnetometer does not see the studio's field: (N, I) bool.
+
+    mag_uT : (N, I, 3) µT, frame imu<k>, on a uniform grid of rate_hz.  The studio's field
+    magnitude is the median over all sensors and samples; a sample departing from it by more
+    than norm_tol_uT, or NaN, is disturbed, and so are the hold_s (s) after it.  (The field's
+    dip would tell more, but in the filter's earth frame it carries the filter's inclination
+    error during motion, ≈ 10° at the 90th percentile on the simulated arms; a sensor's own median
+    would hide a disturbance that lasts the whole recording.)
+    """
+    norm = np.linalg.norm(np.asarray(mag_uT, dtype=np.float64), axis=-1)
+    if not np.isfinite(norm).any():
+        return np.ones(norm.shape, dtype=bool)
+    off = ~(np.abs(norm - np.nanmedian(norm)) <= norm_tol_uT)  # NaN → disturbed
+    hold = max(1, round(hold_s * rate_hz))
+    return maximum_filter1d(off.astype(np.uint8), hold, axis=0, origin=(hold - 1) // 2).astype(bool)
+
+
 def relative_heading_rad(u_parent: np.ndarray, u_child: np.ndarray, rate_hz: float, *, tau_s: float = HEADING_TAU_S,
-                         prior: float = HEADING_PRIOR_MPS2_SQ) -> np.ndarray:
+                         prior: float | np.ndarray = HEADING_PRIOR_MPS2_SQ) -> np.ndarray:
     """δ (N,) rad, counter-clockwise about the earth's up: R_z(δ) u_child ≈ u_parent on the horizontal.
 
     u_parent, u_child : (N, 3) the joint centre's specific force in each side's earth frame
     (ENU, m/s²), on a uniform grid of rate_hz; NaN rows count as no information.  The products
     are smoothed with a zero-phase first-order low-pass (time constant tau_s, s); `prior` is λ of
-    the module docstring.
+    the module docstring, a constant or (N,) per sample.
     """
     hp, hc = np.asarray(u_parent)[:, :2], np.asarray(u_child)[:, :2]
     cross = np.nan_to_num(hc[:, 0] * hp[:, 1] - hc[:, 1] * hp[:, 0])
-    dot = np.nan_to_num((hc * hp).sum(axis=1))
+    dot = np.nan_to_num((hc * hp).sum(axis=1)) + np.broadcast_to(prior, cross.shape)
     alpha = 1.0 - np.exp(-1.0 / (tau_s * rate_hz))
     b, a = [alpha], [1.0, alpha - 1.0]
     pad = min(len(cross) - 1, int(3 * tau_s * rate_hz))
     smooth = filtfilt(b, a, np.stack([cross, dot]), axis=1, padtype="even", padlen=pad)
-    return np.arctan2(smooth[0], smooth[1] + prior)
+    return np.arctan2(smooth[0], smooth[1])
 
 
 def _joint_lever_arms_seg(garment: Garment, ids: dict[str, int]) -> dict[tuple[str, str], np.ndarray]:
@@ -111,21 +139,26 @@ def _joint_lever_arms_seg(garment: Garment, ids: dict[str, int]) -> dict[tuple[s
 
 
 def joint_heading_offsets(t_s: np.ndarray, acc_mps2: np.ndarray, gyr_radps: np.ndarray, q_earth_imu: np.ndarray,
-                          q_seg_imu: np.ndarray, garment: Garment, *, tau_s: float = HEADING_TAU_S,
-                          prior: float = HEADING_PRIOR_MPS2_SQ) -> np.ndarray:
+                          q_seg_imu: np.ndarray, garment: Garment, *, mag_uT: np.ndarray | None = None,
+                          tau_s: float = HEADING_TAU_S, prior: float = HEADING_PRIOR_MPS2_SQ,
+                          trust_prior: float = TRUST_PRIOR_MPS2_SQ) -> np.ndarray:
     """Relative heading δ (N, 12) rad of each PAPER_JOINTS child's sensor against its parent's
     (the paper's sensor of each segment, `segment_imus(garment, "first")`), from the joint centre's
     acceleration (module docstring).
 
     t_s (N,) s uniform; acc_mps2, gyr_radps (N, I, 3) m/s², rad/s; q_earth_imu (N, I, 4) x,y,z,w
-    filter output (ENU); q_seg_imu (I, 4) x,y,z,w T-pose mountings.  Computed at HEADING_RATE_HZ
-    and held between; a joint without both sensors calibrated gets δ = 0.
+    filter output (ENU); q_seg_imu (I, 4) x,y,z,w T-pose mountings; mag_uT (N, I, 3) µT the
+    magnetometers the filter used, None for the 6-axis filter (then λ = prior throughout; with
+    them, λ = trust_prior where both sensors see the studio's field, `field_disturbed`).
+    Computed at HEADING_RATE_HZ and held between; a joint without both sensors calibrated gets δ = 0.
     """
     t_s = np.asarray(t_s, dtype=np.float64)
     n, n_imus = len(t_s), len(garment.imus)
     for name, x in (("acc_mps2", acc_mps2), ("gyr_radps", gyr_radps)):
         if np.shape(x) != (n, n_imus, 3):
             raise InputError(f"{name} must be (N={n}, {n_imus}, 3), got {np.shape(x)}")
+    if mag_uT is not None and np.shape(mag_uT) != (n, n_imus, 3):
+        raise InputError(f"mag_uT must be (N={n}, {n_imus}, 3) or None, got {np.shape(mag_uT)}")
     if np.shape(q_earth_imu) != (n, n_imus, 4) or np.shape(q_seg_imu) != (n_imus, 4):
         raise InputError(f"q_earth_imu must be (N={n}, {n_imus}, 4) and q_seg_imu ({n_imus}, 4), "
                          f"got {np.shape(q_earth_imu)} and {np.shape(q_seg_imu)}")
@@ -153,12 +186,16 @@ def joint_heading_offsets(t_s: np.ndarray, acc_mps2: np.ndarray, gyr_radps: np.n
             cache[(i, joint_child)] = u
         return cache[(i, joint_child)]
 
-    delta_d = np.zeros((len(t_s[::stride]), len(PAPER_JOINTS)))
+    n_d = len(t_s[::stride])
+    disturbed = np.ones((n_d, n_imus), dtype=bool) if mag_uT is None else \
+        field_disturbed(np.asarray(mag_uT)[::stride], rate_d)
+    delta_d = np.zeros((n_d, len(PAPER_JOINTS)))
     for k, j in enumerate(PAPER_JOINTS):
         if not (np.isfinite(q_seg_imu[ids[j.parent]]).all() and np.isfinite(q_seg_imu[ids[j.child]]).all()):
             continue
+        lam = np.where(disturbed[:, ids[j.parent]] | disturbed[:, ids[j.child]], prior, trust_prior)
         delta_d[:, k] = relative_heading_rad(centre_acc_earth(j.parent, j.child), centre_acc_earth(j.child, j.child),
-                                             rate_d, tau_s=tau_s, prior=prior)
+                                             rate_d, tau_s=tau_s, prior=lam)
     return delta_d[np.minimum(np.arange(n) // stride, len(delta_d) - 1)]
 
 

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from fusion.estimators import estimate_joint_angles
 from fusion.garment import load_garment
-from fusion.heading import joint_centre_acceleration, joint_heading_segments, relative_heading_rad
+from fusion.heading import field_disturbed, joint_centre_acceleration, joint_heading_segments, relative_heading_rad
 from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, SEGMENTS, BodyDimensions, tpose_positions
 from gtcapture.errors import InputError
 from gtcapture.frames import R_EARTH_BODY_TPOSE
@@ -88,7 +88,8 @@ def test_magnetic_disturbance_does_not_enter_the_joint_angles():
         k = np.round(truth.t_s * garment.rates_hz["gyr"]).astype(int)
         k = k[(truth.t_s > 3.0) & (k < len(s.t_s))]  # after the T-pose
         for method in ("paper", "heading"):
-            q_pc = estimate_joint_angles(method, s.t_s, s.gyr_radps, q, calib.q_seg_imu, garment, acc_mps2=s.acc_mps2)
+            q_pc = estimate_joint_angles(method, s.t_s, s.gyr_radps, q, calib.q_seg_imu, garment, acc_mps2=s.acc_mps2,
+                                         mag_uT=s.mag_uT)
             e = Rotation.from_quat(truth.q_parent_child[(truth.t_s > 3.0)][:len(k), 2:4].reshape(-1, 4)).inv() \
                 * Rotation.from_quat(q_pc[k, 2:4].reshape(-1, 4))
             left_arm[(name, method)] = float(np.degrees(e.magnitude()).mean())
@@ -97,3 +98,16 @@ def test_magnetic_disturbance_does_not_enter_the_joint_angles():
     assert left_arm[("disturbed", "heading")] < left_arm[("disturbed", "paper")] - 10.0
     assert left_arm[("disturbed", "heading")] < left_arm[("clean", "paper")] + 2.0
     assert left_arm[("clean", "heading")] < left_arm[("clean", "paper")] + 2.0
+
+
+def test_field_disturbance_is_found_from_the_magnitude_and_held():
+    rate = 50.0
+    rng = np.random.default_rng(0)
+    field = np.array([5.0, 19.0, -48.6])  # |B| ≈ 52.4 µT
+    m = np.tile(field, (500, 4, 1)) + rng.normal(0, 0.5, (500, 4, 3))
+    m[100:150, 2] += [0.0, 0.0, -6.0]  # steel near sensor 2 for 1 s, along the field (+6 µT)
+    m[300, 3] = np.nan  # a lost reading
+    off = field_disturbed(m, rate, hold_s=2.0)
+    assert not off[:, :2].any()
+    assert off[100:249, 2].all() and not off[249:, 2].any() and not off[:100, 2].any()  # + 2 s held
+    assert off[300:400, 3].all() and not off[400:, 3].any() and not off[:300, 3].any()

@@ -123,9 +123,11 @@ def run_fuse(args: argparse.Namespace) -> int:
                     imu_choice=args.imu_choice, facing=args.facing)
     trial.record_outputs("fuse", [trial.orientations_path], **settings, methods=methods)
     outputs = [trial.orientations_path]
+    used_mag_uT = np.where(samples.mag_valid[..., None], samples.mag_uT, np.nan)  # what the filter saw
     for method in methods:
         q_pc = estimate_joint_angles(method, samples.t_s, samples.gyr_radps, q, calib.q_seg_imu, garment,
-                                     imu_choice=args.imu_choice, model=model, acc_mps2=samples.acc_mps2)
+                                     imu_choice=args.imu_choice, model=model, acc_mps2=samples.acc_mps2,
+                                     mag_uT=None if args.imu_only else used_mag_uT)
         outputs.append(write_joint_angles_csv(joint_angles_path(trial.wearable_dir, method), samples.t_s, q_pc))
         about_model = {"model": str(args.model), "model_trained_on": model.trained_on.get("summary", "")} \
             if method == "learned" else {}
