@@ -93,7 +93,7 @@ def test_magnetic_disturbance_does_not_enter_the_joint_angles():
             e = Rotation.from_quat(truth.q_parent_child[(truth.t_s > 3.0)][:len(k), 2:4].reshape(-1, 4)).inv() \
                 * Rotation.from_quat(q_pc[k, 2:4].reshape(-1, 4))
             left_arm[(name, method)] = float(np.degrees(e.magnitude()).mean())
-    # measured: paper 19.1° clean, 36.1° disturbed; heading 16.9° and 17.6°
+    # measured: paper 19.1° clean, 36.1° disturbed; heading 18.7° and 17.6°
     assert left_arm[("disturbed", "paper")] > left_arm[("clean", "paper")] + 10.0  # the disturbance is felt
     assert left_arm[("disturbed", "heading")] < left_arm[("disturbed", "paper")] - 10.0
     assert left_arm[("disturbed", "heading")] < left_arm[("clean", "paper")] + 2.0
