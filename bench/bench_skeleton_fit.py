@@ -10,7 +10,7 @@ jitter (mean joint acceleration, m/s²) beside the truth's at the same times, an
 Reference measured in the same run: the same errors of the first frame's pose held for the
 whole trial (the fit that does nothing), and v1 beside v2.
 
-    .venv/bin/python bench/bench_skeleton_fit.py [TRIAL …] [--motion M --seconds S --seed N]
+    .venv/bin/python bench/bench_skeleton_fit.py [TRIAL …] [--motion M --seconds S --seed N] [--model M]
 
 Without trials it simulates and calibrates a session per --motion (procedural name or a BVH
 file; repeatable) in a temporary directory.
@@ -90,14 +90,14 @@ def _errors(truth, t0, t_s, p_fit, R_fit) -> dict:
             "angles": _swing_twist_deg(R_true, R_fit)}
 
 
-def bench_trial(trial: Trial) -> dict:
+def bench_trial(trial: Trial, models: tuple[str, ...] = ("capsules-v2", "capsules-v1")) -> dict:
     truth = read_bvh(trial.session.truth_dir / trial.trial_id / "motion.bvh")
     t0 = float(trial.meta["t_start_host_s"])
     subject = trial.session.meta["simulated"]["subject"]
     true_dims = BodyDimensions(float(subject["height_m"]), subject["scale"])
     out = {"trial": trial.trial_id, "height_true_m": round(true_dims.height_m, 3)}
     held = None
-    for model in ("capsules-v2", "capsules-v1"):
+    for model in models:
         t = time.perf_counter()
         fit, t_s, _ = fit_trial_v2(trial) if model == "capsules-v2" else fit_trial(trial)
         runtime_s = time.perf_counter() - t
@@ -117,6 +117,7 @@ def bench_trial(trial: Trial) -> dict:
             p_fwd = forward.joint_positions_m()
             out[model]["forward_pass_only"] = {"jitter_m_s2": round(_jitter(p_fwd, t_s), 2),
                                                "best_lag_ms": _errors(truth, t0, t_s, p_fwd, R_fit)["best_lag_ms"]}
+        if held is None:  # the first model's first frame
             held = (t_s, np.broadcast_to(p_fit[:1], p_fit.shape), np.broadcast_to(R_fit[:1], R_fit.shape))
     t_s, p_hold, R_hold = held
     ref = _errors(truth, t0, t_s, p_hold, R_hold)
@@ -131,6 +132,8 @@ def main() -> None:
     ap.add_argument("--motion", action="append", default=None, help="motion to simulate (default: upper-arms)")
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--model", action="append", choices=("capsules-v2", "capsules-v1"), default=None,
+                    help="fitter to run (repeatable; default both)")
     args = ap.parse_args()
     results = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -145,7 +148,7 @@ def main() -> None:
                     raise SystemExit(f"bench: gtcapture {argv[0]} failed")
             trials.append(str(next((session / "trials").iterdir())))
         for path in trials:
-            results.append(bench_trial(Trial.open(path)))
+            results.append(bench_trial(Trial.open(path), tuple(args.model or ("capsules-v2", "capsules-v1"))))
     print(json.dumps(results, indent=1))
 
 
