@@ -121,3 +121,28 @@ def person_segmenter(cameras, empty):
     streams = {c: DepthStream(f"/nonexistent/{c}", cam.intrinsics) for c, cam in cameras.items()}
     backgrounds = {c: background_from_frames(empty[c], cam.intrinsics, "empty-room") for c, cam in cameras.items()}
     return PersonSegmenter(streams, backgrounds, {c: cam.T_world_cam for c, cam in cameras.items()})
+
+
+def depth_trial(tmp_path, rendered, repeat: int = 4, frames_of: dict[str, int] | None = None):
+    """A session on disk: calibration, empty-room background and one trial "t1" of the rendered
+    poses (`render_person`, each held for `repeat` frames at 30 Hz); frames_of {cam: n} writes
+    only the first n frames of that camera (a stream cut short).  Returns the Trial."""
+    from gtcapture import atomic
+    from gtcapture.layout import Session, extrinsics_to_json
+
+    cameras, empty, depth, _ = rendered
+    session = Session.create(tmp_path / "s", {c: cam.intrinsics for c, cam in cameras.items()})
+    atomic.write_json(session.calibration_path, {"cameras": extrinsics_to_json({c: cam.T_world_cam
+                                                                               for c, cam in cameras.items()})})
+    for c in cameras:
+        bg = session.background(c)
+        for i, img in enumerate(empty[c]):
+            bg.write_frame(i, img, i / 30, 100 + i / 30)
+        bg.close()
+    trial = session.create_trial("t1")
+    for c in cameras:
+        stream = trial.kinect(c)
+        for i in range((frames_of or {}).get(c, len(depth) * repeat)):
+            stream.write_frame(i, depth[i // repeat][c], i / 30, 200 + i / 30)
+        stream.close()
+    return trial

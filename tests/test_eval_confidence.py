@@ -7,8 +7,9 @@ from gtcapture.body import PAPER_JOINTS, SEGMENTS
 
 
 def test_joints_need_a_fitted_frame_and_points_on_both_segments():
-    F = 4
-    cols = {"frame": np.arange(F), "t_host_s": np.arange(F) / 30.0, "predicted": np.array([0, 0, 1, 0])}
+    F = 6
+    cols = {"frame": np.arange(F), "t_host_s": np.arange(F) / 30.0, "predicted": np.array([0, 0, 1, 0, 0, 0]),
+            "lost": np.array([0, 0, 0, 0, 1, 0]), "recovered": np.array([0, 0, 0, 0, 0, 1])}
     for s in SEGMENTS:
         cols[f"{s}_points_cam0"] = np.full(F, 15)
         cols[f"{s}_points_cam1"] = np.full(F, 15)
@@ -18,6 +19,8 @@ def test_joints_need_a_fitted_frame_and_points_on_both_segments():
     names = [j.name for j in PAPER_JOINTS]
     assert ok[[0, 1]].all()
     assert not ok[2].any()  # the frame kept its prediction
+    assert not ok[4].any()  # the detector judged the track lost
+    assert ok[5].all()  # a re-initialised pose that passed the detector is trusted
     assert not ok[3, names.index("Left forearm")]
     assert ok[3, [k for k, n in enumerate(names) if n != "Left forearm"]].all()  # the upper arm is its parent only
 

@@ -11,6 +11,7 @@ from gtcapture.sim.kinect import kinect_intrinsics
 from tests.synthetic import BODY_DIMS as DIMS
 from tests.synthetic import BODY_ROOT_M as ROOT_M
 from tests.synthetic import JOINT_INDEX as IDX
+from tests.synthetic import depth_trial
 from tests.synthetic import person_segmenter as segmenter
 
 
@@ -82,30 +83,6 @@ def test_ground_truth_files_round_trip(tmp_path, rendered):
         write_ground_truth(trial, fit, t_host_s)
 
 
-def _trial_with_depth(tmp_path, rendered, repeat=4):
-    """A session on disk: calibration, empty-room background and one trial of the rendered poses
-    (each held for `repeat` frames)."""
-    from gtcapture import atomic
-    from gtcapture.layout import Session, extrinsics_to_json
-
-    cameras, empty, depth, _ = rendered
-    session = Session.create(tmp_path / "s", {c: cam.intrinsics for c, cam in cameras.items()})
-    atomic.write_json(session.calibration_path, {"cameras": extrinsics_to_json({c: cam.T_world_cam
-                                                                               for c, cam in cameras.items()})})
-    for c in cameras:
-        bg = session.background(c)
-        for i, img in enumerate(empty[c]):
-            bg.write_frame(i, img, i / 30, 100 + i / 30)
-        bg.close()
-    trial = session.create_trial("t1")
-    for c in cameras:
-        stream = trial.kinect(c)
-        for i in range(len(depth) * repeat):
-            stream.write_frame(i, depth[i // repeat][c], i / 30, 200 + i / 30)
-        stream.close()
-    return trial
-
-
 def _held_fit(clouds, *, height_m=None, progress=None):
     """A stand-in for fit_sequence (the fit itself is tested above, and costs seconds a frame):
     the T-pose at the cloud's centre, held like fit_sequence holds it where a frame has no person."""
@@ -129,7 +106,7 @@ def test_a_damaged_depth_frame_is_skipped_and_flagged_not_fatal(tmp_path, render
     from gtcapture.stage_files import read_confidence_csv
 
     monkeypatch.setattr(fit_cli, "fit_sequence", _held_fit)  # the v1 fitter, held poses
-    trial = _trial_with_depth(tmp_path, rendered)
+    trial = depth_trial(tmp_path, rendered)
     n = len(trial.kinect("cam0").frames())
     victim = trial.kinect("cam1").frame_path(7)
     victim.write_bytes(victim.read_bytes()[:2000])  # truncated mid-file
@@ -154,7 +131,7 @@ def test_a_damaged_depth_frame_is_skipped_and_flagged_not_fatal(tmp_path, render
 def test_too_many_damaged_frames_are_refused_before_the_fit(tmp_path, rendered, capsys):
     from gtcapture.cli import main
 
-    trial = _trial_with_depth(tmp_path, rendered)
+    trial = depth_trial(tmp_path, rendered)
     for i in (2, 9, 13):
         trial.kinect("cam0").frame_path(i).write_bytes(b"\x89PNG\r\n\x1a\n")
     assert main(["fit", str(trial.path), "--quiet"]) == 2

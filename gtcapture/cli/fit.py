@@ -146,23 +146,28 @@ def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, sha
                  progress: bool = False) -> tuple[TrackResult, np.ndarray, np.ndarray]:
     """capsules-v2 fit of every paired frame; returns the fit, t_s (F,) the frames' exposure
     times on the host clock and damaged (F,) bool.  latency_s overrides the session's per-camera
-    latencies."""
-    seg = PersonSegmenter.for_trial(trial)
-    latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
-    latency.update(latency_s or {})
-    pairs = pair_frames(seg.streams, latency)
-    paths, damaged = _damaged_frames(seg, pairs)
-    frames = ForegroundFrames(seg, pairs, damaged=damaged)
-    bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
+    latencies.  Bad input (no calibration, a stream cut short, no person or two people in the
+    first frame, too many damaged frames) is an InputError naming the trial."""
     try:
-        fit = track(frames, pairs.t_host_s, shape=shape, largest_cluster=seg.largest_cluster, cameras=pairs.cameras,
-                    progress=bar.update)
+        if not trial.session.calibration_path.is_file():
+            raise InputError("the session has no calibration (run `gtcapture calibrate SESSION` first)",
+                             source=str(trial.session.calibration_path))
+        seg = PersonSegmenter.for_trial(trial)
+        latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
+        latency.update(latency_s or {})
+        pairs = pair_frames(seg.streams, latency)
+        paths, damaged = _damaged_frames(seg, pairs)
+        frames = ForegroundFrames(seg, pairs, damaged=damaged)
+        bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
+        try:
+            fit = track(frames, pairs.t_host_s, shape=shape, largest_cluster=seg.only_person, cameras=pairs.cameras,
+                        progress=bar.update)
+        finally:
+            bar.close()
+            frames.close()
+        _check_damaged(damaged, paths)
     except InputError as e:
         raise InputError(f"trial {trial.trial_id}: {e}") from None
-    finally:
-        bar.close()
-        frames.close()
-    _check_damaged(damaged, paths)
     return fit, pairs.t_host_s, damaged
 
 
@@ -171,7 +176,8 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, dam
     """Write gt/skeleton.bvh and gt/confidence.csv atomically; returns the BVH path.
     damaged : (F,) bool frames skipped as damaged (default none).  A v2 fit
     (TrackResult) adds the columns predicted (1: too few points, the frame kept the
-    constant-velocity prediction) and, per segment, <Segment>_residual_mm and
+    constant-velocity prediction), lost (1: the lost-track detector fired and no
+    re-initialisation cleared it), recovered (1: the pose is a re-initialisation's) and, per segment, <Segment>_residual_mm and
     <Segment>_points_<cam> (points within 3 cm of that segment's surface, per camera)."""
     if len(t_host_s) != len(fit.x):
         raise InputError(f"{len(fit.x)} fitted frames but {len(t_host_s)} frame times")
@@ -183,6 +189,8 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, dam
                "damaged": damaged.astype(np.int64)}
     if isinstance(fit, TrackResult):
         columns["predicted"] = fit.held.astype(int)
+        columns["lost"] = fit.lost.astype(int)
+        columns["recovered"] = fit.recovered.astype(int)
         columns.update(fit.per_segment)
     write_confidence_csv(trial.confidence_path, t_host_s, columns, overwrite=overwrite)
     return atomic.write_text(trial.skeleton_path, format_bvh(bvh), overwrite=overwrite)
@@ -204,7 +212,8 @@ def run(args: argparse.Namespace) -> int:
         latency = parse_latencies(args.latency, trial.session.camera_names)
         fit, t_s, damaged = fit_trial_v2(trial, latency_s=latency, shape=shape, progress=not args.quiet)
         settings = {"model": args.model, "height_m": fit.dims.height_m, "start_pose": fit.start_pose,
-                    "latency_overrides_s": latency, "shape": "stored" if shape is not None else "fitted"}
+                    "latency_overrides_s": latency, "shape": "stored" if shape is not None else "fitted",
+                    "recovered_frames": int(fit.recovered.sum()), "lost_frames": int(fit.lost.sum())}
     write_ground_truth(trial, fit, t_s, damaged, overwrite=args.force)
     if args.model == "capsules-v2" and (args.refit_shape or shape is None) and trial.meta.get("subject"):
         path = write_subject_shape(trial.session.subject_path(trial.meta["subject"]), fit.dims.height_m,
@@ -213,6 +222,9 @@ def run(args: argparse.Namespace) -> int:
         outputs_note = f", subject shape → {path}"
     else:
         outputs_note = ""
+    if args.model == "capsules-v2":
+        outputs_note += (f", start: {fit.start_pose}, {int(fit.recovered.sum())} frames re-initialised, "
+                         f"{int(fit.lost.sum())} judged lost")
     trial.record_outputs("fit", outputs, damaged_frames=int(damaged.sum()), **settings)
     print(f"wrote {out}: {len(t_s)} frames ({int(damaged.sum())} damaged, skipped), height {fit.dims.height_m:.3f} m, "
           f"mean residual {np.nanmean(fit.mean_residual_m) * 1000:.1f} mm, "

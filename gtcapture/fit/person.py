@@ -19,6 +19,9 @@ from gtcapture.errors import FormatError, InputError
 from gtcapture.layout import DepthStream, Trial
 
 FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its depth noise)
+PERSON_MIN_HEIGHT_M = 1.0  # a cluster reaching this high above the floor is a standing person …
+PERSON_MIN_SHARE = 0.25  # … when it has at least this share of the largest cluster's points
+CUT_SHORT_S = 1.0  # a stream ending (or starting) this much before (after) another's is cut short
 
 
 @dataclass(frozen=True)
@@ -40,7 +43,9 @@ class FramePairs:
 def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | None = None) -> FramePairs:
     """Pair every frame of the first camera (sorted names) with the nearest-in-time frame of
     each other camera.  latency_s {cam: s}: each camera's exposure-to-host latency, subtracted
-    from its host times before pairing (exposure times on the host clock); None: host times."""
+    from its host times before pairing (exposure times on the host clock); None: host times.
+    A stream that ends or begins more than CUT_SHORT_S before or after another is refused
+    (InputError naming the camera and its frame)."""
     cams = tuple(sorted(streams))
     if not cams:
         raise InputError("no depth streams to pair")
@@ -50,8 +55,20 @@ def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | N
         tables[cam] = streams[cam].frames()
         if len(tables[cam]) == 0:
             raise InputError(f"{cam}: the stream has no frames", source=str(streams[cam].path))
+    exposure = {cam: tables[cam].t_host_s - latency_s.get(cam, 0.0) for cam in cams}
+    end = max(exposure, key=lambda c: exposure[c][-1])
+    begin = min(exposure, key=lambda c: exposure[c][0])
+    for cam in cams:
+        if exposure[cam][-1] < exposure[end][-1] - CUT_SHORT_S:
+            raise InputError(f"{cam}'s stream is cut short: its last frame, {int(tables[cam].frame[-1])}, is "
+                             f"{exposure[end][-1] - exposure[cam][-1]:.2f} s before {end}'s last, "
+                             f"{int(tables[end].frame[-1])}", source=str(streams[cam].path))
+        if exposure[cam][0] > exposure[begin][0] + CUT_SHORT_S:
+            raise InputError(f"{cam}'s stream is cut short: its first frame, {int(tables[cam].frame[0])}, is "
+                             f"{exposure[cam][0] - exposure[begin][0]:.2f} s after {begin}'s first, "
+                             f"{int(tables[begin].frame[0])}", source=str(streams[cam].path))
     first = tables[cams[0]]
-    t_s = first.t_host_s - latency_s.get(cams[0], 0.0)
+    t_s = exposure[cams[0]]
     frames = {cams[0]: first.frame}
     gaps = {cams[0]: np.zeros(len(first))}
     for cam in cams[1:]:
@@ -119,17 +136,37 @@ class PersonSegmenter:
         parts = [self.camera_points(cam, depth_raw[cam]) for cam in self.streams]
         return np.concatenate(parts), np.repeat(np.arange(len(parts), dtype=np.int8), [len(p) for p in parts])
 
-    def largest_cluster(self, points_world: np.ndarray) -> np.ndarray:
-        """(M, 3) the largest connected cluster (DBSCAN on the voxel-downsampled cloud) of
-        points (N, 3); empty (0, 3) if none."""
+    def clusters(self, points_world: np.ndarray) -> list[np.ndarray]:
+        """The connected clusters (DBSCAN on the voxel-downsampled cloud) of points (N, 3), each
+        (M, 3), largest first; [] if none."""
         if len(points_world) == 0:
-            return np.zeros((0, 3))
+            return []
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_world)).voxel_down_sample(self.voxel_m)
         labels = np.asarray(cloud.cluster_dbscan(eps=self.cluster_eps_m, min_points=4))
         pts = np.asarray(cloud.points)
         if np.all(labels < 0):
-            return np.zeros((0, 3))
-        return pts[labels == np.bincount(labels[labels >= 0]).argmax()]
+            return []
+        sizes = np.bincount(labels[labels >= 0])
+        return [pts[labels == k] for k in np.argsort(-sizes, kind="stable")]
+
+    def largest_cluster(self, points_world: np.ndarray) -> np.ndarray:
+        """(M, 3) the largest connected cluster (`clusters`) of points (N, 3); empty (0, 3) if none."""
+        found = self.clusters(points_world)
+        return found[0] if found else np.zeros((0, 3))
+
+    def only_person(self, points_world: np.ndarray) -> np.ndarray:
+        """The largest cluster of points (N, 3), the subject alone in view; InputError when
+        another cluster is a standing person too (reaching PERSON_MIN_HEIGHT_M, with at least
+        PERSON_MIN_SHARE of the largest one's points): the fit could not tell which is the
+        subject."""
+        found = self.clusters(points_world)
+        people = [c for c in found if c[:, 1].max() >= PERSON_MIN_HEIGHT_M and len(c) >= PERSON_MIN_SHARE * len(found[0])]
+        if len(people) > 1:
+            where = ", ".join(f"{len(c)} points reaching {c[:, 1].max():.2f} m at x, z = "
+                              f"({c[:, 0].mean():.2f}, {c[:, 2].mean():.2f}) m" for c in people)
+            raise InputError(f"{len(people)} people in view ({where}); the fit needs the subject alone in view "
+                             f"in the first frame")
+        return found[0] if found else np.zeros((0, 3))
 
     def segment(self, depth_raw: dict[str, np.ndarray]) -> np.ndarray:
         """(N, 3) world-frame person points, metres: foreground of every camera, above the

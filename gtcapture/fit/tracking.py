@@ -2,21 +2,30 @@
 smoothing pass.
 
 - **Start**: the first frame's largest cluster is fitted from several standing poses (held
-  T-pose, arms down, A-pose; START_POSES) at candidate heights over the cloud's top; the lowest
-  cost wins.  A start whose thighs or knees are bent more than STANDING_MAX_DEG is refused
-  (InputError) unless the subject's shape is given: a seated subject's cloud gives no height.
+  T-pose, arms down, A-pose, guard stance; gtcapture.fit.poses.START_POSES) at candidate
+  heights over the cloud's top; the lowest cost wins.  A start whose thighs or knees are bent
+  more than STANDING_MAX_DEG is refused (InputError) unless the subject's shape is given: a
+  seated subject's cloud gives no height.
 - **Shape**: unless given, the subject's height, segment-length scales (BodyDimensions.scale)
   and girth are fitted to SHAPE_FRAMES frames of the first SHAPE_WINDOW_S seconds, alternating
   the frames' poses and a Gauss–Newton step of the shape (finite differences).
-- **Tracking**: every frame's foreground points (both cameras) within GATE_M of the surface
-  predicted at constant velocity are the subject's — a second person or the board holder
-  farther away is ignored (continuity, not "the largest cluster"); a frame with fewer than
-  MIN_POINTS of them keeps the prediction and is flagged.
-- **Smoothing** (gtcapture.fit.smoothing): zero-phase, so without lag.
+- **Tracking** (`Tracker`): every frame's foreground points (all cameras; a camera that
+  dropped the frame simply adds none) within GATE_M of the surface predicted at constant
+  velocity are the subject's — a second person or the board holder farther away is ignored
+  (continuity, not "the largest cluster"); a frame with fewer than MIN_POINTS of them keeps the
+  prediction, flagged, and the motion stops there until points return.
+- **Lost track** (gtcapture.fit.recovery): every fitted frame is checked (unexplained points,
+  a limb segment off its points, a limb inside the torso, crossed knees, a person in view but
+  none near the prediction); when the check fails the frame is re-fitted from several
+  hypotheses on the subject's cluster and the lowest cost kept.  Frames still failing are
+  flagged `lost`, re-initialised ones `recovered`.
+- **Smoothing** (gtcapture.fit.smoothing): zero-phase, so without lag; each stretch between
+  re-initialisations is smoothed alone.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +34,9 @@ from gtcapture.body import JOINT_NAMES, SEGMENTS, BodyDimensions
 from gtcapture.errors import InputError
 from gtcapture.fit.articulated import ArticulatedFitter, FrameResult
 from gtcapture.fit.joints import FITTED_JOINTS, FittedJoint
-from gtcapture.fit.skeleton import CAPSULES, HEIGHT_STEPS, INLIER_M, MIN_POINTS, SequenceFit, estimate_height_m
+from gtcapture.fit.poses import START_POSES, placed_rotvec_layout
+from gtcapture.fit.recovery import BAND_M, SegmentFigures, lost_reasons, reinitialise, segment_figures, subject_cluster
+from gtcapture.fit.skeleton import HEIGHT_STEPS, INLIER_M, MIN_POINTS, SequenceFit, estimate_height_m
 from gtcapture.fit.smoothing import smooth_rotvec_parameters
 
 GATE_M = 0.25  # points farther than this from the predicted surface are not the subject's
@@ -33,15 +44,10 @@ MAX_POINTS = 1200  # points per frame given to the fit (a seeded random subset)
 SHAPE_WINDOW_S = 0.5
 SHAPE_FRAMES = 5
 STANDING_MAX_DEG = 30.0
-# (name, {joint: rotation vector}) of the standing poses tried at the start; arms as rotations
-# about the forward axis z (left arm: −, right arm: +, 80° arms down, 45° A-pose)
-START_POSES: tuple[tuple[str, dict[str, tuple[float, float, float]]], ...] = (
-    ("T-pose", {}),
-    ("arms down", {"LShoulder": (0.0, 0.0, -np.radians(80.0)), "RShoulder": (0.0, 0.0, np.radians(80.0))}),
-    ("A-pose", {"LShoulder": (0.0, 0.0, -np.radians(45.0)), "RShoulder": (0.0, 0.0, np.radians(45.0))}),
-)
+RETRY_FRAMES = 3  # frames between re-initialisation attempts while the detector keeps firing …
+MAX_RETRY_FRAMES = 12  # … doubling up to this (0.4 s at 30 Hz: a lost track is retried within 1 s)
+SMOOTH_MIN_FRAMES = 12  # stretches between re-initialisations this short are not smoothed
 _SCALE_KEYS = ("arm", "forearm", "thigh", "shin", "shoulder_width", "hip_width", "torso", "foot")
-_SEG_OF_CAPSULE = np.array([SEGMENTS.index(c.bone) if c.bone in SEGMENTS else -1 for c in CAPSULES])
 
 
 @dataclass(frozen=True)
@@ -54,25 +60,25 @@ class SubjectShape:
 
 @dataclass(frozen=True)
 class TrackResult(SequenceFit):
-    """SequenceFit (v1 parameter layout) plus the v2 extras: shape, start pose name, recovered
-    (F,) bool (frame kept the prediction), per-segment figures {column: (F,)} and the
-    forward-pass parameters before smoothing x_forward (F, 3 + 3K)."""
+    """SequenceFit (v1 parameter layout) plus the v2 extras: shape, start pose name, held (F,)
+    bool (the frame kept the prediction), lost (F,) bool (the detector judged the frame's
+    pose lost, after any re-initialisation), recovered (F,) bool (the frame's pose is a
+    re-initialisation's), per-segment figures {column: (F,)} and the forward-pass parameters
+    before smoothing x_forward (F, 3 + 3K)."""
 
     shape: SubjectShape = None
     start_pose: str = ""
     held: np.ndarray = None
+    lost: np.ndarray = None
+    recovered: np.ndarray = None
     per_segment: dict[str, np.ndarray] = field(default_factory=dict)
     x_forward: np.ndarray = None
 
 
 def _start_parameters(fitter: ArticulatedFitter, cloud: np.ndarray, pose: dict) -> np.ndarray:
-    rv = np.zeros((len(FITTED_JOINTS), 3))
-    for k, j in enumerate(FITTED_JOINTS):
-        if j.name in pose:
-            rv[k] = pose[j.name]
     centre = cloud.mean(axis=0)
     hip_y = fitter.body.rest[0, 1]  # the T-pose's hip height
-    return fitter.from_rotvec_layout(np.concatenate([[centre[0], hip_y, centre[2]], rv.reshape(-1)]))
+    return fitter.from_rotvec_layout(placed_rotvec_layout(pose, [centre[0], hip_y, centre[2]], 0.0))
 
 
 def _standing_angles_deg(fitter: ArticulatedFitter, x: np.ndarray) -> float:
@@ -159,23 +165,139 @@ def fit_shape(frames: list[np.ndarray], x0: np.ndarray, shape: SubjectShape, joi
     return SubjectShape(f.dims, f.girth)
 
 
+@dataclass(frozen=True)
+class FrameOutcome:
+    """One tracked frame: x its parameters; n_points the points near the prediction; mean
+    residual (m, NaN if not fitted) and inlier fraction of the fitted points; held (too few
+    points: the prediction kept); lost (the detector's verdict after any re-initialisation);
+    recovered (the pose is a re-initialisation's, not the tracked fit's); reasons (why the
+    detector fired, empty if it did not); segments the per-segment figures (None if held)."""
+
+    x: np.ndarray
+    n_points: int
+    mean_residual_m: float
+    inlier_fraction: float
+    held: bool
+    lost: bool
+    recovered: bool
+    reasons: tuple[str, ...]
+    segments: SegmentFigures | None
+
+
+class Tracker:
+    """Forward tracking of the subject, one frame at a time, with lost-track detection and
+    re-initialisation (gtcapture.fit.recovery).
+
+    fitter : the subject's ArticulatedFitter; x_start : the first frame's parameters;
+    n_cameras : cameras the points' camera indices refer to; rng : draws the point subsets;
+    recover : False to track without re-initialisation (detection still flags frames).
+
+    State (the constant-velocity prediction's two previous poses x_prev, x_prev2 and the last
+    pose that passed the detector, x_good) is public: a test may perturb it to lose the track.
+    After a re-initialisation in which the tracked fit won, the next attempt waits `wait`
+    frames (doubling from RETRY_FRAMES up to MAX_RETRY_FRAMES while the detector keeps firing).
+    """
+
+    def __init__(self, fitter: ArticulatedFitter, x_start: np.ndarray, n_cameras: int, *,
+                 rng: np.random.Generator, recover: bool = True):
+        self.fitter, self.n_cameras, self.rng, self.recover = fitter, n_cameras, rng, recover
+        self.x_prev = self.x_prev2 = self.x_good = np.array(x_start, dtype=np.float64)
+        self.first = True
+        self.wait = 0
+        self.backoff = RETRY_FRAMES
+
+    def prediction(self) -> np.ndarray:
+        """The constant-velocity prediction from the two previous frames' parameters."""
+        return self.x_prev if self.first else self.x_prev + (self.x_prev - self.x_prev2)
+
+    def step(self, points: np.ndarray, camera: np.ndarray) -> FrameOutcome:
+        """Track one frame's foreground points (N, 3) world m with their camera (N,) indices."""
+        fitter = self.fitter
+        x_pred = self.prediction()
+        d = fitter.signed_distance(x_pred, points)[0] if len(points) else np.zeros(0)
+        near = np.flatnonzero(np.abs(d) < GATE_M)
+        if len(near) < MIN_POINTS:
+            in_view = len(points) >= MIN_POINTS  # a person in view, but not where predicted
+            if in_view:
+                outcome = self._reinitialise(points, camera, x_pred, x_pred, len(near), held=True)
+                if outcome is not None:
+                    return outcome
+            # hold the prediction; the motion stops there until points return
+            self.x_prev = self.x_prev2 = x_pred
+            self.first = False
+            return FrameOutcome(x_pred, len(near), np.nan, 0.0, True, in_view, False,
+                                ("no points near the prediction",) if in_view else (), None)
+        keep = _subset_index(near, MAX_POINTS, self.rng)
+        fit = fitter.fit_frame(points[keep], x_pred, x_pred)
+        segments = segment_figures(fit, camera[keep], self.n_cameras)
+        beyond = points[(np.abs(d) >= GATE_M) & (np.abs(d) < BAND_M)]
+        reasons = lost_reasons(fitter, fit, segments, len(near), beyond)
+        if reasons:
+            outcome = self._reinitialise(points, camera, fit.x, x_pred, len(near), held=False)
+            if outcome is not None:
+                return outcome
+        return self._accept(fit, segments, len(near), reasons, recovered=False)
+
+    def _accept(self, fit: FrameResult, segments: SegmentFigures, n_points: int, reasons: tuple[str, ...], *,
+                recovered: bool) -> FrameOutcome:
+        # after a re-initialisation no velocity from the poses before it
+        self.x_prev2 = fit.x if recovered else self.x_prev
+        self.x_prev = fit.x
+        self.first = False
+        if not reasons:
+            self.x_good = fit.x
+            self.wait, self.backoff = 0, RETRY_FRAMES
+        r = np.abs(fit.residual_m)
+        ok = r < INLIER_M
+        return FrameOutcome(fit.x, n_points, float(r[ok].mean()) if ok.any() else np.nan, float(ok.mean()),
+                            False, bool(reasons), recovered, reasons, segments)
+
+    def _reinitialise(self, points: np.ndarray, camera: np.ndarray, x_tracked: np.ndarray, x_pred: np.ndarray,
+                      n_points: int, *, held: bool) -> FrameOutcome | None:
+        """The best hypothesis fitted to the subject's cluster; None when not tried (recovery
+        off, waiting after a failed attempt, or no cluster).  held: the frame had too few
+        points near the prediction (then any winner is a recovery)."""
+        if not self.recover or self.wait > 0:
+            self.wait -= 1
+            return None
+        fitter = self.fitter
+        cluster = subject_cluster(fitter, points, x_tracked, self.x_good[:3])
+        if len(cluster) < MIN_POINTS:
+            return None
+        keep = _subset_index(cluster, MAX_POINTS, self.rng)
+        name, fit = reinitialise(fitter, points[keep], x_tracked, x_pred, self.x_good)
+        segments = segment_figures(fit, camera[keep], self.n_cameras)
+        after = lost_reasons(fitter, fit, segments)
+        if after:  # still lost: try again later, less often while it lasts
+            self.wait, self.backoff = self.backoff, min(2 * self.backoff, MAX_RETRY_FRAMES)
+        return self._accept(fit, segments, max(n_points, len(cluster)), after, recovered=held or name != "tracked")
+
+
+def _subset_index(index: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    return index if len(index) <= n else rng.choice(index, n, replace=False)
+
+
 def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
           largest_cluster=None, smooth_cutoff_hz: float | None = 6.0, cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
-          **fitter_kwargs) -> TrackResult:
+          recover: bool = True, **fitter_kwargs) -> TrackResult:
     """Fit a trial's frames.
 
-    frames : sequence (len F, indexable) of (points (N, 3) world m, camera (N,) int) foreground
-    points; t_s (F,) their times, s; shape : the subject's stored shape (None: fit it);
-    largest_cluster : callable (N, 3) → (M, 3) selecting the person in the first frame;
-    smooth_cutoff_hz : the smoothing pass's cutoff (None: none); cameras : the names of the
-    camera indices; progress : called per frame.
+    frames : sequence (len F, indexable) whose items start with (points (N, 3) world m,
+    camera (N,) int) foreground points (further items are ignored); t_s (F,) their times, s;
+    shape : the subject's stored shape (None: fit it); largest_cluster : callable (N, 3) →
+    (M, 3) selecting the person in the first frame (it may raise InputError, e.g. for two
+    people); smooth_cutoff_hz : the smoothing pass's cutoff (None: none); cameras : the names
+    of the camera indices; progress : called per frame; recover : re-initialise lost tracks.
     """
     rng = np.random.default_rng(seed)
     F = len(frames)
     if F == 0:
         raise InputError("no frames to fit")
     first_pts = frames[0][0]
-    first = largest_cluster(first_pts) if largest_cluster is not None else first_pts
+    try:
+        first = largest_cluster(first_pts) if largest_cluster is not None else first_pts
+    except InputError as e:
+        raise InputError(f"frame 0: {e}") from None
     if len(first) < MIN_POINTS:
         raise InputError(f"frame 0: no person in view ({len(first)} person points, need {MIN_POINTS})")
     first = _subset(first, MAX_POINTS, rng)
@@ -195,46 +317,35 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
         fitter = ArticulatedFitter(shape.dims, girth=shape.girth, joints=joints, **fitter_kwargs)
         start = fitter.fit_frame(first, start.x, iterations=20)
 
+    tracker = Tracker(fitter, start.x, len(cameras), rng=rng, recover=recover)
     n_seg = len(SEGMENTS)
     xs = np.empty((F, fitter.n_params))
     n_points = np.zeros(F, int)
     mean_res = np.full(F, np.nan)
     inlier = np.zeros(F)
-    held = np.zeros(F, bool)
+    held, lost, recovered = np.zeros(F, bool), np.zeros(F, bool), np.zeros(F, bool)
     seg_points = np.zeros((F, n_seg, len(cameras)), int)
     seg_res = np.full((F, n_seg), np.nan)
-    x_prev = x_prev2 = start.x
     for i in range(F):
-        pts, cam = frames[i]
-        x_pred = x_prev if i < 2 else x_prev + (x_prev - x_prev2)
-        d = fitter.signed_distance(x_pred, pts)[0] if len(pts) else np.zeros(0)
-        near = np.flatnonzero(np.abs(d) < GATE_M)
-        n_points[i] = len(near)
-        if len(near) < MIN_POINTS:
-            xs[i] = x_pred
-            held[i] = True
-        else:
-            keep = near if len(near) <= MAX_POINTS else rng.choice(near, MAX_POINTS, replace=False)
-            fit = fitter.fit_frame(pts[keep], x_pred, x_pred)
-            xs[i] = fit.x
-            r = np.abs(fit.residual_m)
-            ok = r < INLIER_M
-            mean_res[i] = float(r[ok].mean()) if ok.any() else np.nan
-            inlier[i] = float(ok.mean())
-            seg = _SEG_OF_CAPSULE[fit.nearest]
-            valid = ok & (seg >= 0)
-            np.add.at(seg_points[i], (seg[valid], cam[keep][valid].astype(int)), 1)
-            sums = np.bincount(seg[seg >= 0], weights=r[seg >= 0], minlength=n_seg)
-            counts = np.bincount(seg[seg >= 0], minlength=n_seg)
-            seg_res[i] = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
-        x_prev2, x_prev = x_prev, xs[i]
+        pts, cam = frames[i][:2]
+        out = tracker.step(pts, cam)
+        xs[i], n_points[i], mean_res[i], inlier[i] = out.x, out.n_points, out.mean_residual_m, out.inlier_fraction
+        held[i], lost[i], recovered[i] = out.held, out.lost, out.recovered
+        if out.segments is not None:
+            seg_points[i], seg_res[i] = out.segments.points, out.segments.residual_m
         if progress is not None:
             progress()
     x_rv_forward = np.stack([fitter.to_rotvec_layout(x) for x in xs])
     x_rv = x_rv_forward
-    if smooth_cutoff_hz is not None and F > 12:
-        rate_hz = 1.0 / float(np.median(np.diff(t_s)))
-        x_rv = smooth_rotvec_parameters(x_rv_forward, rate_hz, smooth_cutoff_hz)
+    if smooth_cutoff_hz is not None:
+        rate_hz = 1.0 / float(np.median(np.diff(t_s))) if F > 1 else 30.0
+        x_rv = x_rv_forward.copy()
+        # each stretch between re-initialisations alone: the smoothing does not blend a lost
+        # track into the recovered one
+        bounds = np.r_[0, np.flatnonzero(recovered[1:]) + 1, F]
+        for a, b in itertools.pairwise(bounds):
+            if b - a > SMOOTH_MIN_FRAMES:
+                x_rv[a:b] = smooth_rotvec_parameters(x_rv_forward[a:b], rate_hz, smooth_cutoff_hz)
         # hinges stay hinges: keep the on-axis part of the smoothed rotation vectors
         x_rv = np.stack([fitter.to_rotvec_layout(fitter.from_rotvec_layout(x)) for x in x_rv])
     per_segment = {}
@@ -243,4 +354,4 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
         for c, cam in enumerate(cameras):
             per_segment[f"{s}_points_{cam}"] = seg_points[:, k, c]
     return TrackResult(shape.dims, x_rv, n_points, mean_res, inlier, shape=shape, start_pose=start_name, held=held,
-                       per_segment=per_segment, x_forward=x_rv_forward)
+                       lost=lost, recovered=recovered, per_segment=per_segment, x_forward=x_rv_forward)
