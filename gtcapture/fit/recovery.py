@@ -22,7 +22,10 @@ person stays out), each without the pull towards the prediction: the tracked fit
 prediction, the previous good pose, the tracked pose with the arms, the legs or both swapped
 left for right (gtcapture.fit.poses.swapped_limbs), and every standing start pose placed at
 the cloud with the previous good pose's heading.  The lowest cost (the Huber point distances
-plus the body priors, on the same points for all) wins.
+plus the body priors, on the same points for all) wins.  The tracker takes the winner when it
+passes the check; when it fails the check too, only if its cost is below RECOVERY_MARGIN of the
+tracked pose's: where the body model cannot follow the subject (a pose outside its joints)
+every hypothesis is wrong, and a small gain in cost is no reason to jump.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ MIN_SEGMENT_POINTS = 20
 MERGED_DEPTH_M = 0.02
 CROSSED_M = 0.05
 RECOVERY_ITERATIONS = 20
+RECOVERY_MARGIN = 0.8
 CLUSTER_EPS_M = 0.06
 NEAR_M = 0.05  # a cluster's points this close to the tracked surface vote for it being the subject
 REACQUIRE_M = 0.6  # with no cluster near the tracked surface, one whose centre is this close to the last good root
@@ -157,8 +161,7 @@ def hypotheses(fitter: ArticulatedFitter, cloud: np.ndarray, x_tracked: np.ndarr
 
 
 def reinitialise(fitter: ArticulatedFitter, cloud: np.ndarray, x_tracked: np.ndarray, x_pred: np.ndarray,
-                 x_good: np.ndarray, *, iterations: int = RECOVERY_ITERATIONS) -> tuple[str, FrameResult]:
-    """The best hypothesis fitted to the subject's points cloud (N, 3) world m: its name and fit."""
-    fits = [(name, fitter.fit_frame(cloud, x0, None, iterations=iterations))
-            for name, x0 in hypotheses(fitter, cloud, x_tracked, x_pred, x_good)]
-    return min(fits, key=lambda f: f[1].cost)
+                 x_good: np.ndarray, *, iterations: int = RECOVERY_ITERATIONS) -> dict[str, FrameResult]:
+    """Every hypothesis fitted to the subject's points cloud (N, 3) world m: {name: fit}."""
+    return {name: fitter.fit_frame(cloud, x0, None, iterations=iterations)
+            for name, x0 in hypotheses(fitter, cloud, x_tracked, x_pred, x_good)}

@@ -1,9 +1,11 @@
 """Skeleton fit v2 over a trial: start, subject shape, forward tracking and the lag-free
 smoothing pass.
 
-- **Start**: the first frame's largest cluster is fitted from several standing poses (held
-  T-pose, arms down, A-pose, guard stance; gtcapture.fit.poses.START_POSES) at candidate
-  heights over the cloud's top; the lowest cost wins.  A start whose thighs or knees are bent
+- **Start**: the start frame — the first of the first SHAPE_WINDOW_S seconds seen by the most
+  cameras (a camera starting a frame late would leave a one-sided cloud) — has its largest
+  cluster fitted from several standing poses (held T-pose, arms down, A-pose, guard stance;
+  gtcapture.fit.poses.START_POSES) at candidate heights over the cloud's top; the lowest cost
+  wins.  Frames before it are tracked backwards from it.  A start whose thighs or knees are bent
   more than STANDING_MAX_DEG is refused (InputError) unless the subject's shape is given: a
   seated subject's cloud gives no height.
 - **Shape**: unless given, the subject's height, segment-length scales (BodyDimensions.scale)
@@ -35,7 +37,15 @@ from gtcapture.errors import InputError
 from gtcapture.fit.articulated import ArticulatedFitter, FrameResult
 from gtcapture.fit.joints import FITTED_JOINTS, FittedJoint
 from gtcapture.fit.poses import START_POSES, placed_rotvec_layout
-from gtcapture.fit.recovery import BAND_M, SegmentFigures, lost_reasons, reinitialise, segment_figures, subject_cluster
+from gtcapture.fit.recovery import (
+    BAND_M,
+    RECOVERY_MARGIN,
+    SegmentFigures,
+    lost_reasons,
+    reinitialise,
+    segment_figures,
+    subject_cluster,
+)
 from gtcapture.fit.skeleton import HEIGHT_STEPS, INLIER_M, MIN_POINTS, SequenceFit, estimate_height_m
 from gtcapture.fit.smoothing import smooth_rotvec_parameters
 
@@ -255,7 +265,8 @@ class Tracker:
     def _reinitialise(self, points: np.ndarray, camera: np.ndarray, x_tracked: np.ndarray, x_pred: np.ndarray,
                       n_points: int, *, held: bool) -> FrameOutcome | None:
         """The best hypothesis fitted to the subject's cluster; None when not tried (recovery
-        off, waiting after a failed attempt, or no cluster).  held: the frame had too few
+        off, waiting after a failed attempt, or no cluster) or when the winner fails the check
+        too and does not beat the tracked pose by RECOVERY_MARGIN.  held: the frame had too few
         points near the prediction (then any winner is a recovery)."""
         if not self.recover or self.wait > 0:
             self.wait -= 1
@@ -265,12 +276,19 @@ class Tracker:
         if len(cluster) < MIN_POINTS:
             return None
         keep = _subset_index(cluster, MAX_POINTS, self.rng)
-        name, fit = reinitialise(fitter, points[keep], x_tracked, x_pred, self.x_good)
+        fits = reinitialise(fitter, points[keep], x_tracked, x_pred, self.x_good)
+        name = min(fits, key=lambda n: fits[n].cost)
+        fit = fits[name]
         segments = segment_figures(fit, camera[keep], self.n_cameras)
         after = lost_reasons(fitter, fit, segments)
-        if after:  # still lost: try again later, less often while it lasts
+        # a winner that passes the check replaces the frame's fit; one that does not only when
+        # clearly better than the tracked pose re-fitted (else every hypothesis may be wrong)
+        stay = not held and bool(after) and fit.cost > RECOVERY_MARGIN * fits["tracked"].cost
+        if stay or after:  # try again later, less often while it lasts
             self.wait, self.backoff = self.backoff, min(2 * self.backoff, MAX_RETRY_FRAMES)
-        return self._accept(fit, segments, max(n_points, len(cluster)), after, recovered=held or name != "tracked")
+        if stay:
+            return None
+        return self._accept(fit, segments, max(n_points, len(cluster)), after, recovered=True)
 
 
 def _subset_index(index: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -293,20 +311,24 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
     F = len(frames)
     if F == 0:
         raise InputError("no frames to fit")
-    first_pts = frames[0][0]
+    window = np.flatnonzero(t_s - t_s[0] <= SHAPE_WINDOW_S)
+    # the start: the first frame of the window seen by the most cameras (a camera that starts a
+    # frame late leaves the first frames to the others, and one side of the body is no start)
+    n_seen = [len(np.unique(frames[int(i)][1])) for i in window]
+    s0 = int(window[int(np.argmax(n_seen))])
+    first_pts = frames[s0][0]
     try:
         first = largest_cluster(first_pts) if largest_cluster is not None else first_pts
     except InputError as e:
-        raise InputError(f"frame 0: {e}") from None
+        raise InputError(f"frame {s0}: {e}") from None
     if len(first) < MIN_POINTS:
-        raise InputError(f"frame 0: no person in view ({len(first)} person points, need {MIN_POINTS})")
+        raise InputError(f"frame {s0}: no person in view ({len(first)} person points, need {MIN_POINTS})")
     first = _subset(first, MAX_POINTS, rng)
     fitter, start, start_name = fit_start(first, shape, joints, **fitter_kwargs)
     if shape is None:
         if _standing_angles_deg(fitter, start.x) > STANDING_MAX_DEG:
-            raise InputError(f"frame 0: the subject is not standing (legs bent {_standing_angles_deg(fitter, start.x):.0f}°"
+            raise InputError(f"frame {s0}: the subject is not standing (legs bent {_standing_angles_deg(fitter, start.x):.0f}°"
                              f" > {STANDING_MAX_DEG:.0f}°); the fit needs a standing start or the subject's stored shape")
-        window = np.flatnonzero(t_s - t_s[0] <= SHAPE_WINDOW_S)
         picks = np.unique(np.linspace(0, window[-1], SHAPE_FRAMES).round().astype(int))
         clouds = []
         for i in picks:
@@ -326,7 +348,10 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
     held, lost, recovered = np.zeros(F, bool), np.zeros(F, bool), np.zeros(F, bool)
     seg_points = np.zeros((F, n_seg, len(cameras)), int)
     seg_res = np.full((F, n_seg), np.nan)
-    for i in range(F):
+    # forward from the start, then the frames before it backward from the start's fit
+    for i in [*range(s0, F), *range(s0 - 1, -1, -1)]:
+        if i == s0 - 1:
+            tracker = Tracker(fitter, xs[s0], len(cameras), rng=rng, recover=recover)
         pts, cam = frames[i][:2]
         out = tracker.step(pts, cam)
         xs[i], n_points[i], mean_res[i], inlier[i] = out.x, out.n_points, out.mean_residual_m, out.inlier_fraction
