@@ -94,10 +94,27 @@ def arm_lowering_poses(n: int) -> tuple[np.ndarray, np.ndarray]:
     return root, R_local
 
 
-def render_person(n: int = 6, seed: int = 3):
-    """`arm_lowering_poses(n)` rendered by two Kinect v2 in the studio: cameras {cam:
-    DepthCamera}, empty {cam: (3, H, W)} empty-room frames, depth [{cam: (H, W)}] × n, and the
-    true joint positions p (n, J, 3) m."""
+def guard_poses(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n poses of BODY_DIMS standing in a guard stance (upper arms down and forward, elbows
+    flexed 95° / 110°, the fists before the chest), the fists drifting by a few cm.  Returns
+    root_m (n, 3) and R_local (n, J, 3, 3)."""
+    from gtcapture.sim.motion import arm_rotvec, mirror_rotvec
+
+    R_local = np.broadcast_to(np.eye(3), (n, len(JOINT_NAMES), 3, 3)).copy()
+    root = np.tile(BODY_ROOT_M + [0.0, BODY_DIMS.length_m("hip_height"), 0.0], (n, 1))
+    for k in range(n):
+        left = arm_rotvec(-60.0 + 2.0 * k, -25.0)
+        R_local[k, JOINT_INDEX["LShoulder"]] = Rotation.from_rotvec(left).as_matrix()
+        R_local[k, JOINT_INDEX["RShoulder"]] = Rotation.from_rotvec(mirror_rotvec(arm_rotvec(-65.0, -20.0))).as_matrix()
+        R_local[k, JOINT_INDEX["LForearm"]] = Rotation.from_euler("y", -95.0, degrees=True).as_matrix()
+        R_local[k, JOINT_INDEX["RForearm"]] = Rotation.from_euler("y", 110.0 - 2.0 * k, degrees=True).as_matrix()
+    return root, R_local
+
+
+def render_person(n: int = 6, seed: int = 3, poses=arm_lowering_poses):
+    """`poses(n)` (default arm_lowering_poses) rendered by two Kinect v2 in the studio: cameras
+    {cam: DepthCamera}, empty {cam: (3, H, W)} empty-room frames, depth [{cam: (H, W)}] × n, and
+    the true joint positions p (n, J, 3) m."""
     from gtcapture.sim.body_surface import BodySurface
     from gtcapture.sim.kinect import DepthCamera, kinect_intrinsics, place_cameras
 
@@ -106,7 +123,7 @@ def render_person(n: int = 6, seed: int = 3):
     rng = np.random.default_rng(seed)
     empty = {c: np.stack([cam.render([], rng) for _ in range(3)]) for c, cam in cameras.items()}
     surface = BodySurface.build(BODY_DIMS)
-    root, R_local = arm_lowering_poses(n)
+    root, R_local = poses(n)
     p, R = body_pose_world(BODY_DIMS, root, R_local)
     depth = [{c: cam.render([surface.posed(p[k], R[k])], rng) for c, cam in cameras.items()} for k in range(n)]
     return cameras, empty, depth, p

@@ -1,6 +1,6 @@
 """Skeleton fit v2 under faults, on the rendered frames of tests.synthetic (two Kinect v2, the
 simulator's body surface): a lost track recovers within 1 s, one camera missing for 0.5 s, a
-single camera, and bad input (two people from the first frame, a stream cut short, a missing
+single camera, a start in a guard stance, and bad input (two people from the first frame, a stream cut short, a missing
 calibration) refused with errors naming trial, camera and frame, no BVH written."""
 
 import numpy as np
@@ -178,3 +178,16 @@ def test_fit_records_lost_and_recovered_frames(tmp_path, rendered, capsys):
     assert table["lost"].tolist() == [0] * 12 and table["recovered"].tolist() == [0] * 12
     settings = trial.meta["provenance"]["gt/skeleton.bvh"]["settings"]
     assert settings["recovered_frames"] == 0 and settings["lost_frames"] == 0
+
+
+def test_a_start_in_a_guard_stance():
+    from tests.synthetic import guard_poses, render_person
+
+    cameras, empty, depth, p_true = render_person(4, seed=5, poses=guard_poses)
+    seg = segmenter(cameras, empty)
+    fit = track([seg.foreground(d) for d in depth], np.arange(4) / RATE_HZ, largest_cluster=seg.only_person,
+                smooth_cutoff_hz=None)
+    err_cm = 100 * np.linalg.norm(fit.joint_positions_m() - p_true, axis=-1)
+    assert not fit.lost.any()
+    assert abs(fit.dims.height_m - DIMS.height_m) < 0.03
+    assert err_cm.mean() < 3.5 and err_cm.max() < 10.0, err_cm.max(axis=0).round()
