@@ -204,8 +204,9 @@ class Tracker:
 
     State (the constant-velocity prediction's two previous poses x_prev, x_prev2 and the last
     pose that passed the detector, x_good) is public: a test may perturb it to lose the track.
-    After a re-initialisation in which the tracked fit won, the next attempt waits `wait`
-    frames (doubling from RETRY_FRAMES up to MAX_RETRY_FRAMES while the detector keeps firing).
+    After a re-initialisation that kept the tracked fit or still failed the check, the next
+    attempt waits `wait` frames (doubling from RETRY_FRAMES up to MAX_RETRY_FRAMES while the
+    detector keeps firing; back to none after a frame that passes).
     """
 
     def __init__(self, fitter: ArticulatedFitter, x_start: np.ndarray, n_cameras: int, *,
@@ -268,7 +269,9 @@ class Tracker:
         off, waiting after a failed attempt, or no cluster) or when the winner fails the check
         too and does not beat the tracked pose by RECOVERY_MARGIN.  held: the frame had too few
         points near the prediction (then any winner is a recovery)."""
-        if not self.recover or self.wait > 0:
+        if not self.recover:
+            return None
+        if self.wait > 0:
             self.wait -= 1
             return None
         fitter = self.fitter
