@@ -15,14 +15,16 @@ the fitters:
    Chunk 0 has no lead-in.
 3. `stitch`: a frame before a chunk's start comes from the chunk before it; over the last half of
    the lead-in the parameters blend linearly from the earlier chunk's to the later one's; then
-   capsules-v2's zero-phase smoothing pass runs over the stitched whole, as it runs over an
-   unchunked trial, so the seams are smoothed like any other frame.  seam_mm is, per seam, the
+   capsules-v2's zero-phase smoothing pass (tracking.smooth_forward: each stretch between
+   re-initialisations) runs over the stitched whole, as it runs over an unchunked trial, so the
+   seams are smoothed like any other frame.  seam_mm is, per seam, the
    largest joint distance between the two chunks' fits at the last lead-in frame (before
    blending): how well the later chunk had settled.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +40,7 @@ from gtcapture.layout import Trial
 
 DEFAULT_CHUNK_FRAMES = 300  # 10 s of Kinect frames at 30 Hz
 DEFAULT_OVERLAP_FRAMES = 30
+SEQUENCE_FIELDS = tuple(f.name for f in dataclasses.fields(SequenceFit))
 
 
 @dataclass(frozen=True)
@@ -152,9 +155,19 @@ def stitch(chunks: list[Chunk], fits: list[SequenceFit], t_s: list[np.ndarray]
     columns = [join([getattr(f, name) for f in fits]) for name in ("n_points", "mean_residual_m", "inlier_fraction")]
     if not all(isinstance(f, TrackResult) for f in fits):
         return SequenceFit(dims, x, *columns), times, np.array(seam_mm)
+    # every per-frame figure of the v2 fit (held, lost, recovered, the per-segment columns …)
+    # from the chunk that keeps the frame; the rest (shape, start pose) from the first chunk
     first = fits[0]
+    extras = {}
+    for name in (f.name for f in dataclasses.fields(TrackResult) if f.name not in SEQUENCE_FIELDS):
+        value = getattr(first, name)
+        if isinstance(value, dict):
+            extras[name] = {k: join([getattr(f, name)[k] for f in fits]) for k in value}
+        elif isinstance(value, np.ndarray) and len(value) == len(first.x):
+            extras[name] = join([getattr(f, name) for f in fits])
+        else:
+            extras[name] = value
+    extras["x_forward"] = x
     fitter = ArticulatedFitter(first.shape.dims, girth=first.shape.girth)
-    return TrackResult(dims, smooth_forward(fitter, x, times), *columns, shape=first.shape,
-                       start_pose=first.start_pose, held=join([f.held for f in fits]),
-                       per_segment={k: join([f.per_segment[k] for f in fits]) for k in first.per_segment},
-                       x_forward=x), times, np.array(seam_mm)
+    x_smooth = smooth_forward(fitter, x, times, extras["recovered"])
+    return TrackResult(dims, x_smooth, *columns, **extras), times, np.array(seam_mm)

@@ -146,41 +146,48 @@ def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, sha
                  progress: bool = False, frames: range | None = None, smooth: bool = True, seed: int = 0
                  ) -> tuple[TrackResult, np.ndarray, np.ndarray]:
     """capsules-v2 fit of the paired frames of a trial (all, or the pair indices `frames`, the
-    first of them fitted from track()'s start poses); returns the fit, t_s (F,) the frames'
-    exposure times on the host clock and damaged (F,) bool.  latency_s overrides the session's
-    per-camera latencies; smooth=False leaves out the smoothing pass (x is the forward pass);
-    seed: of track()'s random point subsets."""
-    seg = PersonSegmenter.for_trial(trial)
-    latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
-    latency.update(latency_s or {})
-    pairs = pair_frames(seg.streams, latency)
-    frames = range(len(pairs)) if frames is None else frames
-    if len(frames) == 0 or frames.start < 0 or frames.stop > len(pairs):
-        raise InputError(f"frames {frames} are not within the trial's {len(pairs)} paired frames",
-                         source=str(trial.path))
-    pairs = pairs.take(np.asarray(frames))
-    paths, damaged = _damaged_frames(seg, pairs)
-    clouds = ForegroundFrames(seg, pairs, damaged=damaged)
-    bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
+    start among their first frames, see track()); returns the fit, t_s (F,) the frames' exposure
+    times on the host clock and damaged (F,) bool.  latency_s overrides the session's per-camera
+    latencies; smooth=False leaves out the smoothing pass (x is the forward pass); seed: of
+    track()'s random point subsets.  Bad input (no calibration, a stream cut short, no person or
+    two people in the first frame, too many damaged frames) is an InputError naming the trial."""
     try:
-        fit = track(clouds, pairs.t_host_s, shape=shape, largest_cluster=seg.largest_cluster, cameras=pairs.cameras,
-                    progress=bar.update, seed=seed, **({} if smooth else {"smooth_cutoff_hz": None}))
+        if not trial.session.calibration_path.is_file():
+            raise InputError("the session has no calibration (run `gtcapture calibrate SESSION` first)",
+                             source=str(trial.session.calibration_path))
+        seg = PersonSegmenter.for_trial(trial)
+        latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
+        latency.update(latency_s or {})
+        pairs = pair_frames(seg.streams, latency)
+        frames = range(len(pairs)) if frames is None else frames
+        if len(frames) == 0 or frames.start < 0 or frames.stop > len(pairs):
+            raise InputError(f"frames {frames} are not within the trial's {len(pairs)} paired frames",
+                             source=str(trial.path))
+        pairs = pairs.take(np.asarray(frames))
+        paths, damaged = _damaged_frames(seg, pairs)
+        clouds = ForegroundFrames(seg, pairs, damaged=damaged)
+        bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
+        try:
+            fit = track(clouds, pairs.t_host_s, shape=shape, largest_cluster=seg.only_person, cameras=pairs.cameras,
+                        progress=bar.update, seed=seed, **({} if smooth else {"smooth_cutoff_hz": None}))
+        finally:
+            bar.close()
+            clouds.close()
+        _check_damaged(damaged, paths)
     except InputError as e:
         raise InputError(f"trial {trial.trial_id}: {e}") from None
-    finally:
-        bar.close()
-        clouds.close()
-    _check_damaged(damaged, paths)
     return fit, pairs.t_host_s, damaged
 
 
 def fit_settings(fit: SequenceFit, model: str, latency_overrides_s: dict[str, float], shape_source: str) -> dict:
     """What trial.json's provenance records of a fit: the model, the height and, for capsules-v2,
-    the start pose, the latency overrides and whether the shape was "stored" or "fitted"."""
+    the start pose, the latency overrides, whether the shape was "stored" or "fitted" and the
+    frames re-initialised and judged lost."""
     if model == "capsules-v1":
         return {"model": model, "height_m": fit.dims.height_m}
     return {"model": model, "height_m": fit.dims.height_m, "start_pose": fit.start_pose,
-            "latency_overrides_s": latency_overrides_s, "shape": shape_source}
+            "latency_overrides_s": latency_overrides_s, "shape": shape_source,
+            "recovered_frames": int(fit.recovered.sum()), "lost_frames": int(fit.lost.sum())}
 
 
 def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, damaged: np.ndarray | None = None, *,
@@ -188,7 +195,8 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, dam
     """Write gt/skeleton.bvh and gt/confidence.csv atomically; returns the BVH path.
     damaged : (F,) bool frames skipped as damaged (default none).  A v2 fit
     (TrackResult) adds the columns predicted (1: too few points, the frame kept the
-    constant-velocity prediction) and, per segment, <Segment>_residual_mm and
+    constant-velocity prediction), lost (1: the lost-track detector fired and no
+    re-initialisation cleared it), recovered (1: the pose is a re-initialisation's) and, per segment, <Segment>_residual_mm and
     <Segment>_points_<cam> (points within 3 cm of that segment's surface, per camera)."""
     if len(t_host_s) != len(fit.x):
         raise InputError(f"{len(fit.x)} fitted frames but {len(t_host_s)} frame times")
@@ -200,6 +208,8 @@ def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, dam
                "damaged": damaged.astype(np.int64)}
     if isinstance(fit, TrackResult):
         columns["predicted"] = fit.held.astype(int)
+        columns["lost"] = fit.lost.astype(int)
+        columns["recovered"] = fit.recovered.astype(int)
         columns.update(fit.per_segment)
     write_confidence_csv(trial.confidence_path, t_host_s, columns, overwrite=overwrite)
     return atomic.write_text(trial.skeleton_path, format_bvh(bvh), overwrite=overwrite)
@@ -229,6 +239,9 @@ def run(args: argparse.Namespace) -> int:
         outputs_note = f", subject shape → {path}"
     else:
         outputs_note = ""
+    if args.model == "capsules-v2":
+        outputs_note += (f", start: {fit.start_pose}, {int(fit.recovered.sum())} frames re-initialised, "
+                         f"{int(fit.lost.sum())} judged lost")
     trial.record_outputs("fit", outputs, damaged_frames=int(damaged.sum()), **settings)
     print(f"wrote {out}: {len(t_s)} frames ({int(damaged.sum())} damaged, skipped), height {fit.dims.height_m:.3f} m, "
           f"mean residual {np.nanmean(fit.mean_residual_m) * 1000:.1f} mm, "
