@@ -13,16 +13,16 @@ chunks make one trial 8 tasks, so 64 workers have work).  With --check-trial it 
 trial unchunked (`gtcapture fit`, capsules-v2) and reports the joint-position difference of the
 batch's stitched fit from it.
 
-Without a session it simulates its own dataset, the representative case: 4 trials × 10 s of
+Without a session it simulates its own dataset, the representative case: 4 trials × 20 s of
 arm-swing with both Kinects' depth (the T-pose held 3 s, then the arms lower and swing), calibrated
 with the simulator's true extrinsics (calibration is not a batch stage), the subject's shape
 stored by `gtcapture fit` of the first trial (as a dataset's subjects are fitted once), fitted in
 chunks of 110 frames with a 20-frame lead-in — so each trial has a seam in the middle of the
-arms' lowering and one in the middle of the swing — and checks its first trial.  Long enough
+arms' lowering and others in the swings — and checks its first trial.  Long enough
 that the batch's start-up (its imports, the cluster's, the planning) is a small part of the
 1-worker run.  A session of your own:
 
-    .venv/bin/gtcapture simulate /tmp/b4 --motion arm-swing --seconds 10 --trials 4 --seed 1 --quiet
+    .venv/bin/gtcapture simulate /tmp/b4 --motion arm-swing --seconds 20 --trials 4 --seed 1 --quiet
     .venv/bin/gtcapture calibrate /tmp/b4
     .venv/bin/python bench/bench_batch.py /tmp/b4 --fit-chunk-frames 110 --fit-overlap-frames 20 \
         --check-trial arm-swing-01
@@ -125,11 +125,11 @@ def chunk_check(session: Path, trial_id: str) -> dict:
 
 
 def simulate_dataset(out: Path) -> None:
-    """The representative dataset (module docstring): 4 trials × 10 s of arm-swing with depth, the
+    """The representative dataset (module docstring): 4 trials × 20 s of arm-swing with depth, the
     subject's shape stored from the first trial's held start."""
     from gtcapture.sim.session import SimulationConfig, simulate_session
 
-    session = simulate_session(out, SimulationConfig(motion="arm-swing", seconds=10.0, trials=4, seed=1,
+    session = simulate_session(out, SimulationConfig(motion="arm-swing", seconds=20.0, trials=4, seed=1,
                                                      board_poses=3), progress=False)
     shutil.copy(out / "truth" / "extrinsics.json", out / "calibration.json")
     first = session.trial(min(session.trial_ids()))

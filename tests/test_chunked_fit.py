@@ -133,7 +133,7 @@ def test_chunked_v2_fit_agrees_with_the_unchunked_one_across_a_seam_in_motion(de
     parts = {"settings": {**settings, "chunk_frames": SEAM, "overlap_frames": LEAD_IN}}
     fit_stitch(str(trial.path), "test-key", parts, (body, 0.0), [(c, *f, 0.0) for c, f in zip(chunks, fits)])
     confidence = read_confidence_csv(trial.confidence_path)
-    assert len(confidence["t_host_s"]) == n and "predicted" in confidence
+    assert len(confidence["t_host_s"]) == n and {"predicted", "lost", "recovered"} <= set(confidence)
     entry = json.loads((trial.path / "trial.json").read_text())["provenance"]["gt/skeleton.bvh"]
     assert entry["settings"]["model"] == "capsules-v2" and entry["settings"]["shape"] == "fitted"
     assert entry["settings"]["seam_mm"] == [round(float(seam_mm[0]), 2)] and entry["key"] == "test-key"
