@@ -11,6 +11,7 @@ frame from the floor, and computes the quality report.  It writes nothing.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
@@ -25,6 +26,7 @@ import numpy as np
 from calibration.background import BackgroundModel, stream_background
 from calibration.board import BoardNotFound, detect_board
 from calibration.extrinsics import PoseSetGates, check_pose_set
+from calibration.multipath import MultipathCompensation, applies_to, compensated_pose, multipath_bias_from_depth
 from calibration.poses import StreamDetections, pair_poses
 from calibration.quality import (
     QualityThresholds,
@@ -119,11 +121,14 @@ def _reason_kind(reason: str) -> str:
 
 def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, frame_step: int = 2,
                       thresholds: QualityThresholds = QualityThresholds(), pose_gates: PoseSetGates = PoseSetGates(),
+                      multipath: MultipathCompensation | None = MultipathCompensation(),
                       progress: Callable[[int], object] | None = None) -> CalibrationResult:
     """Calibrate every camera of the session from its board recording (see module docstring).
 
     board_size_m : (width, height) m; default session.json "board_size_m" or 1.2 × 0.9.
     stride : pixel step of the detector; frame_step : use every frame_step-th frame.
+    multipath : how the multipath of time-of-flight cameras is compensated
+        (calibration.multipath) in the board poses and the floor; None = not at all.
     Raises CalibrationFailed (or DegenerateCalibration) with advice when it cannot be done;
     returns a result whose qa says pass or fail otherwise.
     """
@@ -150,7 +155,8 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
             raise CalibrationFailed(f"{cam} never saw the whole board in {det.n_frames} frames ({reasons}): check that "
                                     "the camera is on and that the board is fully in its view", source=str(stream.path))
         try:
-            floors[cam] = detect_floor(backgrounds[cam], stream.intrinsics)
+            floors[cam] = detect_floor(_compensated_background(backgrounds[cam], stream.intrinsics, multipath),
+                                       stream.intrinsics)
         except InputError as e:
             floors[cam] = None
             cam_qa.setdefault(cam, {})["floor_error"] = str(e)
@@ -161,6 +167,8 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
     T_ref_cam, pairs, all_poses = {ref: np.eye(4)}, {}, []
     for cam in cams[1:]:
         poses = pair_poses(detections[ref], detections[cam])
+        if multipath is not None:
+            poses = _compensated_poses(poses, session.board(ref), session.board(cam), multipath)
         check_pose_set(np.stack([p.plane_a.normal for p in poses]) if poses else np.zeros((0, 3)), pose_gates, ref)
         T_ref_cam[cam], rms = estimate(poses)
         errors = [pose_error(T_ref_cam[cam], p) for p in poses]
@@ -188,6 +196,7 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
     qa = {"passed": not failures, "failures": failures, "warnings": coverage_warnings(cov, thresholds),
           "reference": ref, "board_size_m": list(board_size_m),
           "stride": stride, "frame_step": frame_step, "cameras": cam_qa, "pairs": pairs,
+          "multipath_compensation": None if multipath is None else dataclasses.asdict(multipath),
           "floor_plane_ref": [*floor_joint.normal.tolist(), floor_joint.offset_m],
           "coverage": cov,
           "thresholds": thresholds_dict(thresholds),
@@ -195,6 +204,35 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
           "world_frame": "origin on the floor below the point the cameras look at, +y up, +z the horizontal "
                          "bisector of the directions to the cameras"}
     return CalibrationResult(T_world_cam, qa, backgrounds)
+
+
+def _compensated_poses(poses: list, stream_a: DepthStream, stream_b: DepthStream, multipath: MultipathCompensation,
+                       workers: int = 2) -> list:
+    """The poses with their board points corrected for multipath (calibration.multipath), the
+    error predicted per camera and pose from the pose's middle frame (on `workers` threads)."""
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        bias_a = list(pool.map(lambda p: _pose_bias(stream_a, p.frames_a, multipath), poses))
+        bias_b = list(pool.map(lambda p: _pose_bias(stream_b, p.frames_b, multipath), poses))
+    return [compensated_pose(p, a, b, stream_a.intrinsics, stream_b.intrinsics) for p, a, b in zip(poses, bias_a, bias_b)]
+
+
+def _pose_bias(stream: DepthStream, frames: np.ndarray, multipath: MultipathCompensation) -> np.ndarray | None:
+    """The predicted multipath error (H, W) m of a still pose, from its middle frame; None for a
+    camera without multipath."""
+    if not applies_to(stream.intrinsics):
+        return None
+    depth_m = stream.read_frame(int(frames[len(frames) // 2])).astype(np.float32) * np.float32(stream.intrinsics.depth_scale_m)
+    return multipath_bias_from_depth(depth_m, stream.intrinsics, multipath)
+
+
+def _compensated_background(background: BackgroundModel, intrinsics, multipath: MultipathCompensation | None
+                            ) -> BackgroundModel:
+    """The background with its median depth corrected for multipath (for finding the floor)."""
+    if multipath is None or not applies_to(intrinsics):
+        return background
+    bias = multipath_bias_from_depth(background.median_m, intrinsics, multipath)
+    return dataclasses.replace(background, median_m=np.where(background.median_m > 0, background.median_m - bias,
+                                                             0.0).astype(np.float32))
 
 
 def write_calibration(session: Session, result: CalibrationResult, *, force: bool = False) -> Path:

@@ -7,6 +7,7 @@ import trimesh
 from calibration.planes import oriented
 from gtcapture.errors import InputError
 from gtcapture.frames import make_transform
+from gtcapture.multipath import multipath_bias_m
 from gtcapture.sim.kinect import DepthCamera, kinect_intrinsics, look_at, plane_mesh
 from gtcapture.sim.sensor_effects import (
     EDGE_NOISE_CORNER,
@@ -17,7 +18,6 @@ from gtcapture.sim.sensor_effects import (
     edge_noise_gain,
     fit_edge_noise_gain,
     motion_smear,
-    multipath_bias_m,
     normalised_radius,
 )
 
@@ -47,15 +47,13 @@ def _floor_and_wall(n_u=16, n_floor=12, n_wall=14):
 
 def test_multipath_reads_concave_corners_too_far_and_leaves_a_plane_alone():
     P, N = _floor_and_wall()
-    bias = multipath_bias_m(P, N, P, N, SensorEffects(multipath=True), 24, V2.fx)
+    bias = multipath_bias_m(P, N, P, N, 24, V2.fx)
     floor = P[:, 1] == 1.2
     near_wall, far = floor & (P[:, 2] > 2.6), floor & (P[:, 2] < 1.8)
     assert bias[near_wall].mean() > 0.01 and bias[near_wall].mean() > 3 * abs(bias[far].mean())
     wall = ~floor
-    assert np.abs(multipath_bias_m(P[wall], N[wall], P[wall], N[wall], SensorEffects(multipath=True), 24,
-                                   V2.fx)).max() < 1e-9
-    half = SensorEffects(multipath=True, multipath_albedo=0.3)
-    assert multipath_bias_m(P, N, P, N, half, 24, V2.fx)[near_wall].mean() < bias[near_wall].mean()
+    assert np.abs(multipath_bias_m(P[wall], N[wall], P[wall], N[wall], 24, V2.fx)).max() < 1e-9
+    assert multipath_bias_m(P, N, P, N, 24, V2.fx, albedo=0.3)[near_wall].mean() < bias[near_wall].mean()
 
 
 def _corner_camera(effects, **kw):

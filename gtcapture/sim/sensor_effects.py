@@ -13,7 +13,7 @@ switch in `SensorEffects`; `default_effects(model)` turns on those that belong t
 - **multipath** (v2, time of flight): light reaching a pixel's surface point P by way of another
   surface point Q travels |Q| + |QP| instead of |P| from the illuminator; its phasor at the
   modulation frequency adds to the direct one, so concave corners read too far
-  (`multipath_bias_m`; one-bounce Lambertian model as in Fuchs, "Multipath interference
+  (`gtcapture.multipath`; one-bounce Lambertian model as in Fuchs, "Multipath interference
   compensation in time-of-flight camera images", ICPR 2010, and Jiménez et al., "Modeling and
   correction of multipath interference in time of flight cameras", Image Vis. Comput. 32, 2014).
 - **interference** (v2): where another Kinect v2's illuminator also lights the surface (same
@@ -42,13 +42,13 @@ import functools
 import math
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 
+from gtcapture import multipath as one_bounce
+from gtcapture.multipath import DEFAULT_ALBEDO, KINECT_V2_MODULATION_HZ
 from gtcapture.camera import CameraIntrinsics
 from gtcapture.errors import InputError
 
-SPEED_OF_LIGHT_MPS = 299_792_458.0
 # Edge-noise ratios measured on real Kinect v2 frames (issue 10): σ / σ_centre-model.
 EDGE_NOISE_RING = (0.8, 1.0, 2.3)  # ρ from, ρ to, ratio
 EDGE_NOISE_CORNER = (1.25, 4.8)  # ρ from, ratio
@@ -82,9 +82,9 @@ class SensorEffects:
     edge_gain_a: float = 0.0
     edge_gain_p: float = 2.0
     multipath: bool = False
-    multipath_albedo: float = 0.6
+    multipath_albedo: float = DEFAULT_ALBEDO
     multipath_grid_px: int = 24
-    modulation_hz: tuple[float, ...] = (16e6, 80e6, 120e6)
+    modulation_hz: tuple[float, ...] = KINECT_V2_MODULATION_HZ
     interference: bool = False
     interference_stripe_m: float = 0.002
     interference_period_px: float = 24.0
@@ -202,83 +202,13 @@ def depth_bias_m(z_m: np.ndarray, device: DeviceErrors) -> np.ndarray:
     return device.depth_bias_m + device.depth_bias_per_m * (z_m - 2.0)
 
 
-def multipath_bias_m(points_cam: np.ndarray, normals_cam: np.ndarray, senders_cam: np.ndarray,
-                     sender_normals_cam: np.ndarray, effects: SensorEffects, sender_footprint_px: float,
-                     fx: float) -> np.ndarray:
-    """Depth error (N,) m of each receiving surface point from one-bounce multipath.
-
-    points_cam, normals_cam : (N, 3) receivers: visible surface points (m, camera frame,
-        illuminator at the origin) and unit normals towards the camera.
-    senders_cam, sender_normals_cam : (M, 3) the same for the senders, each standing for a
-        cell of sender_footprint_px × sender_footprint_px pixels; fx : focal length, px.
-    For every receiver P and sender Q: Q's irradiance from the illuminator, re-emitted
-    (Lambertian, albedo ρ) towards P; relative to P's direct irradiance the indirect return has
-    amplitude a = ρ/π · A_Q cos θ_Q cos θ_P / |QP|² · (cos θ_Qe/|Q|²) / (cos θ_Pe/|P|²) and a
-    round trip longer by Δ = |Q| + |QP| − |P|.  The phasor 1 + Σ a e^{i 2π f Δ / c} turns by
-    φ; the radial distance reads φ c / (4π f) too far (f²-weighted over the frequencies);
-    returned along the optical axis.  |QP| is kept ≥ the sender cell's size (a cell is no
-    point source) and a receiver's view factors are capped at 1 in sum.  Visibility between P
-    and Q is not tested.
-    """
-    P = np.asarray(points_cam, dtype=np.float32)
-    n = np.asarray(normals_cam, dtype=np.float32)
-    Q = np.asarray(senders_cam, dtype=np.float32)
-    nq = np.asarray(sender_normals_cam, dtype=np.float32)
-    dist = np.sqrt((P * P).sum(axis=1))
-    dist_q = np.sqrt((Q * Q).sum(axis=1))
-    cos_e = np.clip(-(n * P).sum(axis=1) / dist, 0.05, 1.0)  # illuminator → receiver
-    # A sender cell's area is (footprint · z / f)² / cos θ_Qe; its irradiance cos θ_Qe / |Q|².
-    cell_m = sender_footprint_px * Q[:, 2] / fx
-    d = Q[None, :, :] - P[:, None, :]  # d[i, j] = Q_j − P_i
-    r = np.maximum(np.sqrt((d * d).sum(axis=2)), cell_m[None, :])
-    cos_p = np.clip((d * n[:, None, :]).sum(axis=2) / r, 0.0, None)  # at the receiver, towards the sender
-    cos_q = np.clip(-(d * nq[None, :, :]).sum(axis=2) / r, 0.0, None)  # at the sender, towards the receiver
-    # View factors F = A_Q cos θ_Q cos θ_P / (π r²) of the sender cells seen from each receiver;
-    # they cannot add up to more than the whole hemisphere (1): cells crowding a concave
-    # junction would otherwise count the same solid angle several times.
-    view = cos_p * cos_q / (math.pi * r ** 2) * (cell_m ** 2)[None, :]
-    view /= np.maximum(view.sum(axis=1, keepdims=True), 1.0)
-    # Amplitude relative to the direct return: ρ F (E_Q / E_P), E = cos θ_e / |·|².
-    a = view * (1.0 / dist_q ** 2)[None, :] * (effects.multipath_albedo * dist ** 2 / cos_e)[:, None]
-    extra = dist_q[None, :] + r - dist[:, None]
-    radial = np.zeros(len(P), dtype=np.float64)
-    weights = np.asarray(effects.modulation_hz) ** 2 / np.sum(np.asarray(effects.modulation_hz) ** 2)
-    for f_hz, weight in zip(effects.modulation_hz, weights):
-        k = np.float32(2.0 * math.pi * f_hz / SPEED_OF_LIGHT_MPS)
-        phi = np.arctan2((a * np.sin(k * extra)).sum(axis=1), 1.0 + (a * np.cos(k * extra)).sum(axis=1))
-        radial += weight * phi / (2.0 * k)
-    return radial * (P[:, 2] / dist)
-
-
-def _grid_points(z_m: np.ndarray, normals_cam: np.ndarray, dirs_cam: np.ndarray, step: int):
-    """Valid mask (h, w) of every step-th pixel and its points (K, 3) and normals (K, 3) towards the camera."""
-    zs = z_m[step // 2::step, step // 2::step]
-    valid = np.isfinite(zs)
-    P = dirs_cam[step // 2::step, step // 2::step][valid] * zs[valid, None]
-    n = normals_cam[step // 2::step, step // 2::step][valid].astype(np.float64)
-    return valid, P, np.where(((n * P).sum(axis=1) > 0)[:, None], -n, n)
-
-
 def multipath_bias_image(z_m: np.ndarray, normals_cam: np.ndarray, dirs_cam: np.ndarray, effects: SensorEffects,
                          fx: float) -> np.ndarray:
-    """Multipath depth error (H, W) float32 m of a clean depth image, 0 where nothing is hit.
-
-    z_m : (H, W) clean depth (NaN = no hit); normals_cam : (H, W, 3) surface normals, camera
-    frame (either sign); dirs_cam : (H, W, 3) pixel rays with z = 1.
-    Received on every `multipath_grid_px`-th pixel, sent from a grid twice as fine (a small
-    object near a surface must not stand for a whole coarse cell), and interpolated bilinearly
-    (indirect light varies slowly over the image)."""
-    h, w = z_m.shape
-    g = effects.multipath_grid_px
-    valid, P, n = _grid_points(z_m, normals_cam, dirs_cam, g)
-    _, Q, nq = _grid_points(z_m, normals_cam, dirs_cam, max(g // 2, 1))
-    bias = np.zeros(valid.shape, dtype=np.float64)
-    if len(P) and len(Q):
-        bias[valid] = multipath_bias_m(P, n, Q, nq, effects, max(g // 2, 1), fx)
-    # Cell centres of the coarse grid sit at g//2 + g·i: cv2.resize's pixel-centre mapping
-    # of a (h/g)-row image onto h rows matches that for g dividing h; close enough otherwise.
-    full = cv2.resize(bias.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.where(np.isfinite(z_m), full, 0.0).astype(np.float32)
+    """The multipath depth error (H, W) float32 m of a clean depth image with the effects'
+    parameters (`gtcapture.multipath.multipath_bias_image`, which the calibration's
+    compensation shares)."""
+    return one_bounce.multipath_bias_image(z_m, normals_cam, dirs_cam, fx, grid_px=effects.multipath_grid_px,
+                                           albedo=effects.multipath_albedo, modulation_hz=effects.modulation_hz)
 
 
 def interference_effects(ratio: np.ndarray, effects: SensorEffects, rng: np.random.Generator
