@@ -13,7 +13,7 @@ even seeds only (odd seeds use the recording's own temporal median); then
 - the camera-moved check on trials of empty-room frames: cam1 untouched, rotated 0.5°, moved
   5 mm (random axis / direction), cam0 always untouched.
 Prints one JSON object.  Usage: python bench/bench_calibration.py [--seeds 5] [--poses 15]
-[--without EFFECTS] [--with multipath] [--workers 2] [--workdir DIR]  (sessions kept in DIR are reused: only the
+[--without EFFECTS] [--with multipath] [--no-compensation] [--compensation-albedo A] [--workers 2] [--workdir DIR]  (sessions kept in DIR are reused: only the
 calibration and checks run again).
 """
 
@@ -32,6 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from calibration.calibrate import calibrate_session, write_calibration
 from calibration.drift import check_session
+from calibration.multipath import MultipathCompensation
 from gtcapture.frames import invert_transform, make_transform, rotation_angle_rad
 from gtcapture.layout import Session, read_extrinsics
 from gtcapture.sim.board import simulate_background, simulate_board_recording
@@ -67,7 +68,7 @@ def floor_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
 
 
 def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], with_: tuple[str, ...],
-             workers: int) -> dict:
+             workers: int, compensation: MultipathCompensation | None) -> dict:
     rng = np.random.default_rng(seed)
     intr = kinect_intrinsics("v2")
     T_true = place_cameras(2, rng=rng)
@@ -86,7 +87,7 @@ def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], with
     simulate_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    result = calibrate_session(session)
+    result = calibrate_session(session, multipath=compensation)
     runtime_s = time.perf_counter() - t0
     if result.passed:  # a failed calibration is reported (its errors, its QA failures) but not written
         write_calibration(session, result, force=True)
@@ -144,6 +145,9 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--without", default="", help=f"effects to switch off, comma separated, or 'all' ({EFFECT_NAMES})")
     ap.add_argument("--with", dest="with_", default="", help="effects to switch on beyond the defaults (multipath)")
+    ap.add_argument("--compensation-albedo", type=float, default=MultipathCompensation().albedo,
+                    help="albedo the calibration's multipath compensation assumes (the simulator's is 0.6)")
+    ap.add_argument("--no-compensation", action="store_true", help="calibrate without multipath compensation")
     ap.add_argument("--workers", type=int, default=2, help="processes recording the board (one camera each)")
     ap.add_argument("--workdir", help="keep the simulated sessions here (default: a temporary directory)")
     args = ap.parse_args()
@@ -151,10 +155,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.workdir or tmp)
         with_ = tuple(n for n in args.with_.split(",") if n)
-        runs = [run_seed(seed, args.poses, root, without, with_, args.workers)
+        compensation = None if args.no_compensation else MultipathCompensation(albedo=args.compensation_albedo)
+        runs = [run_seed(seed, args.poses, root, without, with_, args.workers, compensation)
                 for seed in range(args.first_seed, args.first_seed + args.seeds)]
     summary = {
         "effects_off": list(without),
+        "multipath_compensation": None if compensation is None else dataclasses.asdict(compensation),
         "max_rotation_error_deg": max(r["rotation_error_deg"] for r in runs),
         "max_translation_error_mm": max(r["translation_error_mm"] for r in runs),
         "max_floor_angle_error_deg": max(r["floor_angle_error_deg"] for r in runs),

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -128,7 +129,9 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
     board_size_m : (width, height) m; default session.json "board_size_m" or 1.2 × 0.9.
     stride : pixel step of the detector; frame_step : use every frame_step-th frame.
     multipath : how the multipath of time-of-flight cameras is compensated
-        (calibration.multipath) in the board poses and the floor; None = not at all.
+        (calibration.multipath) in the board poses and the floor; None = not at all.  It is
+        kept for a pair of cameras only where it makes them agree better on the board's
+        tilt (qa pairs.<pair>.multipath says which and by how much).
     Raises CalibrationFailed (or DegenerateCalibration) with advice when it cannot be done;
     returns a result whose qa says pass or fail otherwise.
     """
@@ -154,30 +157,45 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
             reasons = "; ".join(f"{n}× {r}" for r, n in sorted(det.rejected.items(), key=lambda kv: -kv[1])[:3])
             raise CalibrationFailed(f"{cam} never saw the whole board in {det.n_frames} frames ({reasons}): check that "
                                     "the camera is on and that the board is fully in its view", source=str(stream.path))
-        try:
-            floors[cam] = detect_floor(_compensated_background(backgrounds[cam], stream.intrinsics, multipath),
-                                       stream.intrinsics)
-        except InputError as e:
-            floors[cam] = None
-            cam_qa.setdefault(cam, {})["floor_error"] = str(e)
         cam_qa.setdefault(cam, {}).update({"frames_recorded": len(table), "frames": det.n_frames,
                                            "frames_with_board": len(det.detections),
                                            "rejected": det.rejected, "background": backgrounds[cam].source})
 
-    T_ref_cam, pairs, all_poses = {ref: np.eye(4)}, {}, []
+    T_ref_cam, pairs, all_poses, compensate_floor = {ref: np.eye(4)}, {}, [], set()
     for cam in cams[1:]:
         poses = pair_poses(detections[ref], detections[cam])
-        if multipath is not None:
-            poses = _compensated_poses(poses, session.board(ref), session.board(cam), multipath)
         check_pose_set(np.stack([p.plane_a.normal for p in poses]) if poses else np.zeros((0, 3)), pose_gates, ref)
         T_ref_cam[cam], rms = estimate(poses)
+        multipath_qa = None
+        if multipath is not None and (applies_to(session.board(ref).intrinsics) or applies_to(session.board(cam).intrinsics)):
+            compensated = _compensated_poses(poses, session.board(ref), session.board(cam), multipath)
+            T_comp, rms_comp = estimate(compensated)
+            # Kept only where it makes the two cameras agree better on the board's tilt, the
+            # sharpest sign of multipath (each camera sees the board's lower part read too far by
+            # its own amount); a scene without it is only made worse by subtracting a prediction.
+            angle_raw = _rms_pose_angle_deg(T_ref_cam[cam], poses)
+            angle_comp = _rms_pose_angle_deg(T_comp, compensated)
+            multipath_qa = {"compensated": bool(angle_comp < angle_raw),
+                            "rms_pose_angle_deg": {"as_measured": round(angle_raw, 4), "compensated": round(angle_comp, 4)}}
+            if multipath_qa["compensated"]:
+                poses, T_ref_cam[cam], rms = compensated, T_comp, rms_comp
+                compensate_floor.update((ref, cam))
         errors = [pose_error(T_ref_cam[cam], p) for p in poses]
         pair = {"n_poses": len(poses), "refined_rms_mm": 1000.0 * rms,
                 "poses": [{"offset_mm": round(o, 3), "angle_deg": round(a, 4), "window_host_s": p.window_s.round(3).tolist(),
                            "frames": [len(p.frames_a), len(p.frames_b)]} for (o, a), p in zip(errors, poses)],
-                "leave_one_out": leave_one_out(T_ref_cam[cam], poses)}
+                "leave_one_out": leave_one_out(T_ref_cam[cam], poses), "multipath": multipath_qa}
         pairs[f"{ref}-{cam}"] = pair
         all_poses.extend(poses)
+    for cam in cams:
+        try:
+            floors[cam] = detect_floor(_compensated_background(backgrounds[cam], session.board(cam).intrinsics,
+                                                               multipath if cam in compensate_floor else None),
+                                       session.board(cam).intrinsics)
+        except InputError as e:
+            floors[cam] = None
+            cam_qa[cam]["floor_error"] = str(e)
+        cam_qa[cam]["floor_multipath_compensated"] = cam in compensate_floor
     if floors[ref] is None:
         raise CalibrationFailed(f"no floor in {ref}'s view, so no world frame: {cam_qa[ref]['floor_error']}")
     centers_ref = np.stack([p.center_a for p in all_poses])
@@ -206,6 +224,11 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
     return CalibrationResult(T_world_cam, qa, backgrounds)
 
 
+def _rms_pose_angle_deg(T_a_b: np.ndarray, poses: list) -> float:
+    """RMS (deg) over the poses of the angle between the two cameras' board normals under T_a_b."""
+    return float(np.sqrt(np.mean([pose_error(T_a_b, p)[1] ** 2 for p in poses])))
+
+
 def _compensated_poses(poses: list, stream_a: DepthStream, stream_b: DepthStream, multipath: MultipathCompensation,
                        workers: int = 2) -> list:
     """The poses with their board points corrected for multipath (calibration.multipath), the
@@ -213,15 +236,23 @@ def _compensated_poses(poses: list, stream_a: DepthStream, stream_b: DepthStream
     with ThreadPoolExecutor(max_workers=workers) as pool:
         bias_a = list(pool.map(lambda p: _pose_bias(stream_a, p.frames_a, multipath), poses))
         bias_b = list(pool.map(lambda p: _pose_bias(stream_b, p.frames_b, multipath), poses))
-    return [compensated_pose(p, a, b, stream_a.intrinsics, stream_b.intrinsics) for p, a, b in zip(poses, bias_a, bias_b)]
+    return [compensated_pose(p, a, b, stream_a.intrinsics, stream_b.intrinsics, multipath)
+            for p, a, b in zip(poses, bias_a, bias_b)]
 
 
-def _pose_bias(stream: DepthStream, frames: np.ndarray, multipath: MultipathCompensation) -> np.ndarray | None:
-    """The predicted multipath error (H, W) m of a still pose, from its middle frame; None for a
-    camera without multipath."""
+def _pose_bias(stream: DepthStream, frames: np.ndarray, multipath: MultipathCompensation,
+               n_frames: int = 15) -> np.ndarray | None:
+    """The predicted multipath error (H, W) m of a still pose, from the per-pixel median of
+    n_frames of its frames spread over the pose (less noise, fewer holes); None for a camera
+    without multipath."""
     if not applies_to(stream.intrinsics):
         return None
-    depth_m = stream.read_frame(int(frames[len(frames) // 2])).astype(np.float32) * np.float32(stream.intrinsics.depth_scale_m)
+    picks = frames[np.unique(np.linspace(0, len(frames) - 1, n_frames).round().astype(int))]
+    stack = np.stack([stream.read_frame(int(i)) for i in picks]).astype(np.float32)
+    stack[stack == 0] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: no reading in any frame
+        depth_m = np.nan_to_num(np.nanmedian(stack, axis=0)) * np.float32(stream.intrinsics.depth_scale_m)
     return multipath_bias_from_depth(depth_m, stream.intrinsics, multipath)
 
 
