@@ -62,7 +62,8 @@ class SimulationConfig:
     workers : processes rendering depth (the board recording and each trial; one camera
     each); 1 = in this process.
     effects_off : Kinect effects to switch off (gtcapture.sim.sensor_effects.EFFECT_NAMES);
-    () = every effect of the sensor on.
+    () = every effect of the sensor on.  effects_on : effects to switch on beyond the
+    sensor's defaults (e.g. multipath, modelled but off by default); effects_off wins.
     joint_map : a JSON file {body joint: source joint} for a BVH skeleton no built-in map fits.
     """
 
@@ -78,6 +79,7 @@ class SimulationConfig:
     background_frames: int = 10
     workers: int = 2
     effects_off: tuple[str, ...] = ()
+    effects_on: tuple[str, ...] = ()
     joint_map: str | None = None
     displacement: DisplacementModel = field(default_factory=DisplacementModel)
 
@@ -104,7 +106,7 @@ class SimulationConfig:
             raise InputError(f"kinect must be v1 or v2, got {self.kinect!r}")
         from gtcapture.sim.sensor_effects import EFFECT_NAMES
 
-        unknown = [n for n in self.effects_off if n not in EFFECT_NAMES]
+        unknown = [n for n in (*self.effects_off, *self.effects_on) if n not in EFFECT_NAMES]
         if unknown:
             raise InputError(f"unknown Kinect effects {unknown}; expected some of {list(EFFECT_NAMES)}")
 
@@ -223,7 +225,8 @@ def _build_studio(out: str | Path, config: SimulationConfig, subject: Subject, s
     intr = kinect_intrinsics(config.kinect)
     T_world_cam = place_cameras(2, rng=rng_cam)
     # Each device's own errors from a child seed: the placement and clocks stay as they were.
-    effects = default_effects(config.kinect, intr).without(*config.effects_off)
+    effects = replace(default_effects(config.kinect, intr), **{n: True for n in config.effects_on}
+                      ).without(*config.effects_off)
     cameras = studio_cameras(T_world_cam, config.kinect, rng=np.random.default_rng(s_cameras.spawn(1)[0]),
                              effects=effects)
     clocks = {cam: CameraClock.random(rng_cam) for cam in cameras}
