@@ -163,6 +163,7 @@ def test_trial_depth_renders_the_same_in_parallel_and_inline(session, tmp_path):
     (["--motion", "MISSING"], "no such BVH"),
     (["--motion", "UNKNOWN"], "no joint map fits"),
     (["--joint-map", "map.json"], "procedural"),
+    (["--with-effect", "sunlight"], "unknown Kinect effects"),
 ])
 def test_simulate_refuses_bad_arguments_before_any_work(tmp_path, argv, match, capsys):
     """With depth on, the board alone takes minutes: every refusal must come first, and nothing is written."""
@@ -193,3 +194,11 @@ def test_simulate_takes_a_joint_map_for_an_unknown_skeleton(tmp_path):
     assert main(["simulate", str(tmp_path / "refused"), *common]) == 2
     assert main(["simulate", str(tmp_path / "s"), *common, "--joint-map", str(jm)]) == 0
     assert Session(tmp_path / "s").trial_ids() == ["odd-01"]
+
+
+def test_effects_on_adds_an_effect_the_sensor_leaves_off(tmp_path):
+    config = SimulationConfig(depth=False, seconds=IMU_SESSION_SECONDS, effects_on=("multipath",),
+                              effects_off=("interference",))
+    session = simulate_session(tmp_path / "s", config, progress=False)
+    effects = json.loads((session.truth_dir / "session.json").read_text())["sensor_effects"]
+    assert "multipath" in effects and "edge_noise" in effects and "interference" not in effects

@@ -30,6 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--without-effect", action="append", default=[], metavar="EFFECT",
                    help="switch a Kinect effect off (repeatable; 'all' = the noise model alone): "
                         + ", ".join(EFFECT_NAMES))
+    p.add_argument("--with-effect", action="append", default=[], metavar="EFFECT",
+                   help="switch on an effect the sensor leaves off by default (repeatable), e.g. multipath")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -40,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     config = SimulationConfig(motion=args.motion, seconds=args.seconds, speed=args.speed, trials=args.trials,
                               kinect=args.kinect, seed=args.seed, depth=not args.no_depth,
                               repetitions=args.repetitions, workers=args.workers, joint_map=args.joint_map,
-                              effects_off=EFFECT_NAMES if "all" in args.without_effect else tuple(args.without_effect))
+                              effects_off=EFFECT_NAMES if "all" in args.without_effect else tuple(args.without_effect),
+                              effects_on=tuple(args.with_effect))
     session = simulate_session(args.out, config, progress=not args.quiet)
     print(f"wrote {session.path} ({len(session.trial_ids())} trials: {', '.join(session.trial_ids())})")
     return 0
