@@ -87,8 +87,9 @@ def main() -> None:
         root = Path(args.workdir or tmp)
         runs = [run_variant(root, name, off, with_, args) for name, off in variants(with_).items()]
     base = runs[0]["mpjpe_cm"]
-    summary = {"motion": args.motion, "seconds": args.seconds, "seed": args.seed,
+    summary = {"motion": args.motion, "seconds": args.seconds, "seed": args.seed, "with": list(with_),
                "mpjpe_cm": {r["variant"]: r["mpjpe_cm"] for r in runs},
+               "p95_cm": {r["variant"]: r["p95_cm"] for r in runs},
                "cost_of_each_effect_cm": {r["variant"].removeprefix("without_"): round(base - r["mpjpe_cm"], 2)
                                           for r in runs[1:-1]},
                "cost_of_all_effects_cm": round(base - runs[-1]["mpjpe_cm"], 2)}
