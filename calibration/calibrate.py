@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import warnings
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -250,9 +249,8 @@ def _pose_bias(stream: DepthStream, frames: np.ndarray, multipath: MultipathComp
     picks = frames[np.unique(np.linspace(0, len(frames) - 1, n_frames).round().astype(int))]
     stack = np.stack([stream.read_frame(int(i)) for i in picks]).astype(np.float32)
     stack[stack == 0] = np.nan
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: no reading in any frame
-        depth_m = np.nan_to_num(np.nanmedian(stack, axis=0)) * np.float32(stream.intrinsics.depth_scale_m)
+    stack[:, np.isnan(stack).all(axis=0)] = 0.0  # no reading in any frame: stays 0 (no all-NaN median)
+    depth_m = np.nanmedian(stack, axis=0) * np.float32(stream.intrinsics.depth_scale_m)
     return multipath_bias_from_depth(depth_m, stream.intrinsics, multipath)
 
 

@@ -2,7 +2,8 @@
 
 Pure functions over arrays; `gtcapture.sim.kinect.DepthCamera` applies them.  Each effect has a
 switch in `SensorEffects`; `default_effects(model)` turns on those that belong to the sensor
-(multipath excepted, for now: the calibration does not cope with it yet):
+(multipath excepted, for now: even with the calibration's compensation, calibration.multipath,
+it leaves the calibration outside its QA):
 
 - **edge noise** (v2): the IR illumination falls off towards the image edges, so the axial σ
   grows there: σ = g(ρ) σ_z with g(ρ) = 1 + a ρ^p over the normalised image radius ρ (1 at the
@@ -45,9 +46,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from gtcapture import multipath as one_bounce
-from gtcapture.multipath import DEFAULT_ALBEDO, KINECT_V2_MODULATION_HZ
 from gtcapture.camera import CameraIntrinsics
 from gtcapture.errors import InputError
+from gtcapture.multipath import DEFAULT_ALBEDO, KINECT_V2_MODULATION_HZ
 
 # Edge-noise ratios measured on real Kinect v2 frames (issue 10): σ / σ_centre-model.
 EDGE_NOISE_RING = (0.8, 1.0, 2.3)  # ρ from, ρ to, ratio
@@ -160,8 +161,9 @@ def default_effects(model: str, intrinsics: CameraIntrinsics) -> SensorEffects:
     if model != "v2":
         raise InputError(f"unknown Kinect model {model!r}; expected 'v1' or 'v2'")
     a, p = fit_edge_noise_gain(intrinsics)
-    # Multipath is modelled but not on by default: it costs the calibration 0.38° and 13 mm
-    # (docs/kinect-sim.md), beyond its bounds, until calibration compensates it.
+    # Multipath is modelled but not on by default: uncompensated it costs the calibration 0.74°
+    # and 20 mm, compensated 0.11° and 2.2 mm with one pose's cameras 0.17° apart, beyond the
+    # QA's 0.1° (docs/kinect-sim.md).
     return SensorEffects(edge_noise=True, edge_gain_a=a, edge_gain_p=p, interference=True, device_errors=True,
                          motion_artefacts=True)
 
