@@ -110,11 +110,8 @@ def _submit_trial(client, plans: list[StagePlan]) -> tuple[dict, dict]:
             chunk_frames.update({f: c.stop - c.start for f, c in zip(chunk_futs, chunks)})
         else:
             outputs = [str(p) for p in plan.stage.outputs(trial, plan.options)]
-            # evaluate last among the ready tasks: the trials' evaluates then end the run side by
-            # side instead of the last trial's alone while the other workers idle
             fut = client.submit(batch_tasks.run_command, path, plan.stage.name, plan.stage.argv(trial, plan.options),
-                                outputs, plan.key, plan.parts, *prev, key=f"{plan.stage.name}-{tag}", retries=1,
-                                priority=-1 if plan.stage.name == "evaluate" else 0)
+                                outputs, plan.key, plan.parts, *prev, key=f"{plan.stage.name}-{tag}", retries=1)
         futures[fut] = plan.stage.name
         prev = [fut]
     return futures, chunk_frames
