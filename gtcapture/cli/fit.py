@@ -143,16 +143,17 @@ def stored_shape(trial: Trial) -> SubjectShape | None:
 
 
 def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, shape: SubjectShape | None = None,
-                 progress: bool = False) -> tuple[TrackResult, np.ndarray, np.ndarray]:
+                 progress: bool = False, free_space: bool = True) -> tuple[TrackResult, np.ndarray, np.ndarray]:
     """capsules-v2 fit of every paired frame; returns the fit, t_s (F,) the frames' exposure
     times on the host clock and damaged (F,) bool.  latency_s overrides the session's per-camera
-    latencies."""
+    latencies; free_space: with the free-space term (each camera's depth image, where the body
+    is not; gtcapture.fit.free_space)."""
     seg = PersonSegmenter.for_trial(trial)
     latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
     latency.update(latency_s or {})
     pairs = pair_frames(seg.streams, latency)
     paths, damaged = _damaged_frames(seg, pairs)
-    frames = ForegroundFrames(seg, pairs, damaged=damaged)
+    frames = ForegroundFrames(seg, pairs, damaged=damaged, free_space=free_space)
     bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
     try:
         fit = track(frames, pairs.t_host_s, shape=shape, largest_cluster=seg.largest_cluster, cameras=pairs.cameras,

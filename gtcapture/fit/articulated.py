@@ -29,6 +29,7 @@ from gtcapture.fit.capsule_kernel import (
     rotation_and_left_jacobian,
     signed_distances,
 )
+from gtcapture.fit.free_space import FREE_MARGIN_M, FreeSpaceView, capsule_surface_samples, free_space_normal_equations
 from gtcapture.fit.joints import FITTED_JOINTS, FittedJoint, parameters_from_rotvecs
 from gtcapture.fit.skeleton import CapsuleBody, _skew
 
@@ -64,12 +65,14 @@ class ArticulatedFitter:
     dims : the subject's BodyDimensions; girth : multiplier on every capsule radius;
     joints : the fitted joints (FITTED_JOINTS, or joints.all_balls() for free 3-DOF elbows and
     knees); huber_m : Huber scale, m; predict_w, rest_w, upright_w, rom_w : prior weights (per
-    rad or m, against point distances in m, per N_REF_POINTS points); iterations : LM steps.
+    rad or m, against point distances in m, per N_REF_POINTS points); free_space_w : weight of
+    the free-space residuals (gtcapture.fit.free_space; per m, per N_REF_POINTS points), used
+    when fit_frame is given camera views; iterations : LM steps.
     """
 
     def __init__(self, dims: BodyDimensions, *, girth: float = 1.0, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
                  huber_m: float = 0.015, predict_w: float = 0.15, rest_w: float = 0.05, upright_w: float = 3.0,
-                 rom_w: float = 3.0, iterations: int = 8):
+                 rom_w: float = 3.0, free_space_w: float = 1.0, iterations: int = 8):
         if [j.name for j in joints] != [j.name for j in FITTED_JOINTS]:
             raise InputError(f"joints must be {[j.name for j in FITTED_JOINTS]} in that order")
         self.dims, self.girth, self.joints = dims, girth, joints
@@ -77,6 +80,7 @@ class ArticulatedFitter:
         self.r0, self.r1 = girth * self.body.r0, girth * self.body.r1
         self.huber_m, self.iterations = huber_m, iterations
         self.predict_w, self.rest_w, self.upright_w, self.rom_w = predict_w, rest_w, upright_w, rom_w
+        self.free_space_w = free_space_w
         self._joint_index = np.array([_IDX[j.name] for j in joints])
         self._dof_joint = np.concatenate([[k] * j.n_dof for k, j in enumerate(joints)])  # (D,) joint of each DOF
         self._dof_start = np.cumsum([0] + [j.n_dof for j in joints])[:-1]
@@ -89,6 +93,11 @@ class ArticulatedFitter:
                 rest[3 + self._dof_start[k]:3 + self._dof_start[k] + 3] = _REST_WEAK.get(j.name, 1.0)
         self._rest_scale = rest  # per parameter: rest-pull multiplier (balls below the root only)
         self._offsets = tpose_offsets(dims)[0]
+        # surface samples of the free-space term, in their bone's T-pose frame
+        samples, owner = capsule_surface_samples(self.body.a_rest, self.body.b_rest, self.r0, self.r1)
+        self._sample_owner = owner
+        self._sample_bone = self.body.bone[owner]
+        self._sample_local = samples - self.body.rest[self._sample_bone]
         self._is_hinge = np.array([j.hinge_axis is not None for j in joints])
         self._hinge_axes = np.array([j.hinge_axis or (0.0, 0.0, 0.0) for j in joints], dtype=np.float64)
         # rotvecs = (x[3 + _gather] · _coef) reshaped (K, 3)
@@ -129,6 +138,10 @@ class ArticulatedFitter:
         Rb, pb = R[self.body.bone], p[self.body.bone]
         return (np.einsum("pij,pj->pi", Rb, self.body._a_local) + pb,
                 np.einsum("pij,pj->pi", Rb, self.body._b_local) + pb)
+
+    def surface_samples(self, p: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """World surface samples (S, 3) m of the free-space term on a pose's capsules."""
+        return np.einsum("sij,sj->si", R[self._sample_bone], self._sample_local) + p[self._sample_bone]
 
     def signed_distance(self, x: np.ndarray, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances (N,) m of points (N, 3) to the posed surface and the nearest capsule (N,)."""
@@ -173,31 +186,61 @@ class ArticulatedFitter:
                 cost += 0.5 * w2 * (angle - hi) ** 2
         return A, g, cost
 
-    def _evaluate(self, x, pts, x_pred, scale):
+    def free_space(self, x: np.ndarray, views, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, float, int]:
+        """The free-space term of parameters x over camera views (FreeSpaceView, None for a
+        camera left out): normal equations A (n, n), g (n,), cost and the number of (sample,
+        camera) pairs in free space; weight free_space_w per scale·N_REF_POINTS points."""
+        p, R, omega, pivot = self.kinematics(x)
+        return self._free_space(self.surface_samples(p, R), omega, pivot, views, scale)
+
+    def _free_space(self, samples, omega, pivot, views, scale):
+        A = np.zeros((self.n_params, self.n_params))
+        g = np.zeros(self.n_params)
+        cost, n_free = 0.0, 0
+        weight = np.sqrt(scale) * self.free_space_w
+        for view in views:
+            if view is None:
+                continue
+            Av, gv, cv, nv = free_space_normal_equations(samples, self._sample_owner, self.moves, omega, pivot,
+                                                         view.distance_px, view.depth_m, view.K, view.T_cam_world,
+                                                         FREE_MARGIN_M, weight)
+            A += Av
+            g += gv
+            cost += cv
+            n_free += nv
+        return A, g, cost, n_free
+
+    def _evaluate(self, x, pts, x_pred, scale, views):
         p, R, omega, pivot = self.kinematics(x)
         a, b = self.capsules(p, R)
         # the kernel's columns: root translation, then the DOFs — the parameter order
         A, g, cost, dist, nearest = normal_equations(pts, a, b, self.r0, self.r1, self.moves, omega, pivot,
                                                      self.huber_m)
         Ap, gp, cp = self._priors(x, x_pred, scale)
-        return A + Ap, g + gp, cost + cp, dist, nearest
+        A, g, cost = A + Ap, g + gp, cost + cp
+        if views and self.free_space_w > 0:
+            Af, gf, cf, _ = self._free_space(self.surface_samples(p, R), omega, pivot, views, scale)
+            A, g, cost = A + Af, g + gf, cost + cf
+        return A, g, cost, dist, nearest
 
     def fit_frame(self, points_world: np.ndarray, x_start: np.ndarray, x_pred: np.ndarray | None = None, *,
-                  iterations: int | None = None) -> FrameResult:
-        """Fit points (N, 3) world metres from x_start, pulled towards x_pred (None: no pull)."""
+                  iterations: int | None = None, views: tuple[FreeSpaceView | None, ...] | None = None) -> FrameResult:
+        """Fit points (N, 3) world metres from x_start, pulled towards x_pred (None: no pull);
+        views: the frame's FreeSpaceView per camera (None entries for cameras left out) for the
+        free-space term, None: without it."""
         pts = np.ascontiguousarray(points_world, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise InputError(f"points must be (N, 3) world metres, got {pts.shape}")
         scale = len(pts) / N_REF_POINTS
         x = np.array(x_start, dtype=np.float64)
-        A, g, cost, dist, nearest = self._evaluate(x, pts, x_pred, scale)
+        A, g, cost, dist, nearest = self._evaluate(x, pts, x_pred, scale, views)
         lam = 1e-2
         for _ in range(iterations or self.iterations):
             H = A + lam * np.diag(np.diag(A) + 1e-6 * np.trace(A) / len(x))
             dx = -np.linalg.solve(H, g)
             dx *= min(1.0, MAX_STEP / max(float(np.max(np.abs(dx))), 1e-12))
             x_new = x + dx
-            A2, g2, cost2, dist2, nearest2 = self._evaluate(x_new, pts, x_pred, scale)
+            A2, g2, cost2, dist2, nearest2 = self._evaluate(x_new, pts, x_pred, scale, views)
             if cost2 < cost:
                 converged = cost - cost2 < STOP_RELATIVE * cost or np.max(np.abs(dx)) < STOP_STEP
                 x, A, g, cost, dist, nearest = x_new, A2, g2, cost2, dist2, nearest2

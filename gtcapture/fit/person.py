@@ -16,6 +16,7 @@ import open3d as o3d
 
 from calibration.background import BackgroundModel, foreground_mask, stream_background
 from gtcapture.errors import FormatError, InputError
+from gtcapture.fit.free_space import FreeSpaceView, free_space_view
 from gtcapture.layout import DepthStream, Trial
 
 FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its depth noise)
@@ -104,20 +105,39 @@ class PersonSegmenter:
         """(N, 3) world-frame foreground points, metres, above the floor, of one camera's raw
         depth image (H, W): the pixels in front of the background (`foreground_mask`'s test)
         at the stride, back-projected along precomputed rays."""
+        return self._camera(cam, depth_raw)[0]
+
+    def _camera(self, cam: str, depth_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """camera_points, and the strided depth (h, w) m and its foreground mask (h, w) bool."""
         intr = self.streams[cam].intrinsics
         if depth_raw.shape != (intr.height, intr.width):
             raise InputError(f"{cam}: depth image is {depth_raw.shape[1]}×{depth_raw.shape[0]}, camera is "
                              f"{intr.width}×{intr.height}")
         z = depth_raw[::self.stride, ::self.stride].astype(np.float64) * intr.depth_scale_m
-        fg = np.flatnonzero(foreground_mask(z, self.backgrounds[cam]))
+        mask = foreground_mask(z, self.backgrounds[cam])
+        fg = np.flatnonzero(mask)
         pts = self._rays_world[cam][fg] * z.reshape(-1)[fg, None] + self.T_world_cam[cam][:3, 3]
-        return pts[pts[:, 1] > FLOOR_MARGIN_M]
+        return pts[pts[:, 1] > FLOOR_MARGIN_M], z, mask
 
     def foreground(self, depth_raw: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Foreground points of every camera above the floor: points (N, 3) world metres and
         camera (N,) int8, the index of each point's camera in `self.streams` order."""
-        parts = [self.camera_points(cam, depth_raw[cam]) for cam in self.streams]
-        return np.concatenate(parts), np.repeat(np.arange(len(parts), dtype=np.int8), [len(p) for p in parts])
+        return self.foreground_and_views(depth_raw, views=False)[:2]
+
+    def foreground_and_views(self, depth_raw: dict[str, np.ndarray], *, views: bool = True
+                             ) -> tuple[np.ndarray, np.ndarray, tuple[FreeSpaceView, ...]]:
+        """`foreground`, and each camera's FreeSpaceView (gtcapture.fit.free_space) in
+        `self.streams` order (empty tuple with views=False)."""
+        parts, out = [], []
+        for cam in self.streams:
+            pts, z, mask = self._camera(cam, depth_raw[cam])
+            parts.append(pts)
+            if views:
+                intr = self.streams[cam].intrinsics
+                out.append(free_space_view(z, mask, intr.fx, intr.fy, intr.cx, intr.cy, self.stride,
+                                           self.T_world_cam[cam]))
+        return (np.concatenate(parts), np.repeat(np.arange(len(parts), dtype=np.int8), [len(p) for p in parts]),
+                tuple(out))
 
     def largest_cluster(self, points_world: np.ndarray) -> np.ndarray:
         """(M, 3) the largest connected cluster (DBSCAN on the voxel-downsampled cloud) of
@@ -149,29 +169,33 @@ class ForegroundFrames:
     """The foreground points of a trial's frame pairs, read on demand with a read-ahead of
     `ahead` pairs on `workers` threads (PNG decoding and back-projection release the GIL).
 
-    frames[i] → (points (N, 3) world m, camera (N,) int8 index into segmenter.streams' order);
-    the points of a camera whose paired frame is more than max_gap_s from the first camera's
-    are left out (it dropped frames: the fit goes on with the others).  A frame flagged in
-    damaged (F,) bool, or whose PNG does not decode (then flagged), has no points.
+    frames[i] → (points (N, 3) world m, camera (N,) int8 index into segmenter.streams' order),
+    and with free_space=True a third element: each camera's FreeSpaceView (same order);
+    the points (and the view: None) of a camera whose paired frame is more than max_gap_s from
+    the first camera's are left out (it dropped frames: the fit goes on with the others).  A
+    frame flagged in damaged (F,) bool, or whose PNG does not decode (then flagged), has no
+    points and no views.
     """
 
     def __init__(self, segmenter: PersonSegmenter, pairs: FramePairs, *, ahead: int = 6, workers: int = 2,
-                 max_gap_s: float = 0.020, damaged: np.ndarray | None = None):
+                 max_gap_s: float = 0.020, damaged: np.ndarray | None = None, free_space: bool = False):
         self.segmenter, self.pairs, self.ahead, self.max_gap_s = segmenter, pairs, ahead, max_gap_s
         self.damaged = np.zeros(len(pairs), bool) if damaged is None else damaged
+        self.free_space = free_space
         self._pool = ThreadPoolExecutor(max_workers=workers)
         self._futures: dict[int, Future] = {}
 
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def _load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+    def _load(self, i: int) -> tuple:
         cams = self.pairs.cameras
-        nothing = (np.zeros((0, 3)), np.zeros(0, np.int8))
+        nothing = (np.zeros((0, 3)), np.zeros(0, np.int8)) + (((None,) * len(cams),) if self.free_space else ())
         if self.damaged[i]:
             return nothing
         try:
-            points, camera = self.segmenter.foreground(self.segmenter.read({c: self.pairs.frames[c][i] for c in cams}))
+            points, camera, views = self.segmenter.foreground_and_views(
+                self.segmenter.read({c: self.pairs.frames[c][i] for c in cams}), views=self.free_space)
         except FormatError:  # complete on disk but not decodable
             self.damaged[i] = True
             return nothing
@@ -180,9 +204,11 @@ class ForegroundFrames:
         # points show another moment, so they are left out
         stale = [k for k, c in enumerate(self.segmenter.streams) if self.pairs.camera_gap_s[c][i] > self.max_gap_s]
         keep = ~np.isin(camera, stale)
-        return points[keep], camera[keep]
+        if not self.free_space:
+            return points[keep], camera[keep]
+        return points[keep], camera[keep], tuple(None if k in stale else v for k, v in enumerate(views))
 
-    def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+    def __getitem__(self, i: int) -> tuple:
         if not 0 <= i < len(self):
             raise IndexError(i)
         for k in range(i, min(i + self.ahead + 1, len(self))):

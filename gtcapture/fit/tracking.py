@@ -165,7 +165,8 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
     """Fit a trial's frames.
 
     frames : sequence (len F, indexable) of (points (N, 3) world m, camera (N,) int) foreground
-    points; t_s (F,) their times, s; shape : the subject's stored shape (None: fit it);
+    points, optionally with a third element, the frame's FreeSpaceView per camera
+    (gtcapture.fit.free_space; None for a camera left out) for the free-space term; t_s (F,) their times, s; shape : the subject's stored shape (None: fit it);
     largest_cluster : callable (N, 3) → (M, 3) selecting the person in the first frame;
     smooth_cutoff_hz : the smoothing pass's cutoff (None: none); cameras : the names of the
     camera indices; progress : called per frame.
@@ -205,7 +206,8 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
     seg_res = np.full((F, n_seg), np.nan)
     x_prev = x_prev2 = start.x
     for i in range(F):
-        pts, cam = frames[i]
+        pts, cam = frames[i][:2]
+        views = frames[i][2] if len(frames[i]) > 2 else None  # free-space views, if the loader gives them
         x_pred = x_prev if i < 2 else x_prev + (x_prev - x_prev2)
         d = fitter.signed_distance(x_pred, pts)[0] if len(pts) else np.zeros(0)
         near = np.flatnonzero(np.abs(d) < GATE_M)
@@ -215,7 +217,7 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
             held[i] = True
         else:
             keep = near if len(near) <= MAX_POINTS else rng.choice(near, MAX_POINTS, replace=False)
-            fit = fitter.fit_frame(pts[keep], x_pred, x_pred)
+            fit = fitter.fit_frame(pts[keep], x_pred, x_pred, views=views)
             xs[i] = fit.x
             r = np.abs(fit.residual_m)
             ok = r < INLIER_M

@@ -1,0 +1,129 @@
+"""The free-space term of skeleton fit v2 (gtcapture.fit.free_space): its analytic gradient and
+Gauss–Newton matrix against finite differences, the views of the loader, and a sparsely seen
+arm held inside the silhouettes."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gtcapture.fit.articulated import ArticulatedFitter
+from gtcapture.fit.free_space import FREE_MARGIN_M, capsule_surface_samples, free_space_normal_equations
+from gtcapture.fit.joints import FITTED_JOINTS
+from gtcapture.fit.skeleton import CAPSULES
+from tests.synthetic import BODY_DIMS as DIMS
+from tests.synthetic import JOINT_INDEX as IDX
+from tests.synthetic import person_segmenter
+
+_NAMES = [j.name for j in FITTED_JOINTS]
+_LEFT_ARM = [i for i, c in enumerate(CAPSULES) if c.bone in ("LShoulder", "LForearm", "LHand")]
+
+
+@pytest.fixture(scope="module")
+def scene(rendered):
+    """The last rendered frame: its points, views, the fitter and the fit of all its points."""
+    cameras, empty, depth, p_true = rendered
+    points, _, views = person_segmenter(cameras, empty).foreground_and_views(depth[-1])
+    fitter = ArticulatedFitter(DIMS)
+    x0 = np.zeros(fitter.n_params)
+    x0[:3] = p_true[-1, 0]
+    rng = np.random.default_rng(0)
+    fit = fitter.fit_frame(points[rng.choice(len(points), 1200, replace=False)], x0, iterations=40)
+    return points, views, fitter, fit.x, p_true[-1]
+
+
+def _raise_left_arm(fitter, x, angle_rad):
+    x = x.copy()
+    i = 3 + fitter._dof_start[_NAMES.index("LShoulder")]
+    x[i:i + 3] = (Rotation.from_rotvec([0.0, 0.0, angle_rad]) * Rotation.from_rotvec(x[i:i + 3])).as_rotvec()
+    return x
+
+
+def test_samples_lie_on_the_capsule_surfaces(rng):
+    a = rng.normal(0.0, 1.0, (4, 3))
+    b = a + rng.normal(0.0, 0.3, (4, 3))
+    r0, r1 = rng.uniform(0.02, 0.06, 4), rng.uniform(0.02, 0.06, 4)
+    samples, owner = capsule_surface_samples(a, b, r0, r1)
+    from gtcapture.fit.capsule_kernel import signed_distances
+    d, _ = signed_distances(samples, a, b, r0, r1)
+    # on its own capsule's surface (the nearest surface may be another capsule's, closer)
+    for p in range(4):
+        own, _ = signed_distances(samples[owner == p], a[p:p + 1], b[p:p + 1], r0[p:p + 1], r1[p:p + 1])
+        np.testing.assert_allclose(own, 0.0, atol=1e-12)
+    assert np.all(d <= 1e-12)
+
+
+def test_gradient_and_gauss_newton_match_finite_differences(scene):
+    _, views, fitter, x_fit, _ = scene
+    x = _raise_left_arm(fitter, x_fit, -0.5)  # the arm out in the free space beside the body
+    x[:3] += [0.03, 0.0, 0.02]
+    A, g, cost, n_free = fitter.free_space(x, views)
+    assert n_free > 20 and cost > 0
+
+    def residuals(x):
+        p, R = fitter.pose(x)
+        samples = fitter.surface_samples(p, R)
+        out = []
+        for v in views:
+            for s in range(len(samples)):
+                # one sample at a time: its residual is √(2 cost)
+                c = free_space_normal_equations(samples[s:s + 1], fitter._sample_owner[s:s + 1], fitter.moves,
+                                                *fitter.kinematics(x)[2:], v.distance_px, v.depth_m, v.K,
+                                                v.T_cam_world, FREE_MARGIN_M, 1.0)[2]
+                out.append(np.sqrt(2 * c))
+        return np.array(out)
+
+    h = 1e-7
+    r = residuals(x)
+    J = np.stack([(residuals(x + h * e) - residuals(x - h * e)) / (2 * h) for e in np.eye(len(x))], axis=1)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-4, atol=1e-6 * np.abs(g).max())
+    np.testing.assert_allclose(A, J.T @ J, rtol=1e-4, atol=1e-6 * np.abs(A).max())
+
+
+def test_a_sparsely_seen_arm_stays_inside_the_silhouettes(scene):
+    points, views, fitter, x_fit, p_true = scene
+    # the left arm keeps 3 % of its points (a dark sleeve, a grazing view); the prediction has it
+    # raised 34° — without the free-space term only the prediction's pull and 3 % of the arm
+    # decide where it goes
+    near = fitter.signed_distance(x_fit, points)[1]
+    rng = np.random.default_rng(1)
+    keep = ~np.isin(near, _LEFT_ARM) | (rng.random(len(points)) < 0.03)
+    sparse = points[keep][rng.choice(int(keep.sum()), 1200, replace=False)]
+    x_pred = _raise_left_arm(fitter, x_fit, -0.6)
+    err_cm = {}
+    for name, v in (("without", None), ("with", views)):
+        x = fitter.fit_frame(sparse, x_pred, x_pred, views=v).x
+        err_cm[name] = 100 * np.linalg.norm(fitter.pose(x)[0][IDX["LForearm"]] - p_true[IDX["LForearm"]])
+        err_cm[name + "_cost"] = fitter.free_space(x, views)[2]
+    assert err_cm["with"] < 3.0, err_cm
+    assert err_cm["without"] > 2 * err_cm["with"], err_cm
+    assert err_cm["with_cost"] < 0.1 * err_cm["without_cost"], err_cm
+
+
+def test_frames_carry_the_views_of_cameras_still_in_step(tmp_path, rendered):
+    from calibration.background import background_from_frames
+    from gtcapture.fit.person import ForegroundFrames, PersonSegmenter, pair_frames
+    from gtcapture.layout import DepthStream
+
+    cameras, empty, depth, _ = rendered
+    streams = {c: DepthStream(tmp_path / c, cam.intrinsics) for c, cam in cameras.items()}
+    for k, d in enumerate(depth[:3]):
+        t = 100.0 + k / 30.0
+        streams["cam0"].write_frame(k, d["cam0"], t, t)
+        if k != 1:  # cam1 dropped a frame
+            streams["cam1"].write_frame(k, d["cam1"], t + 0.005, t + 0.005)
+    for s in streams.values():
+        s.close()
+    seg = PersonSegmenter(streams, {c: background_from_frames(empty[c], cam.intrinsics, "empty-room")
+                                    for c, cam in cameras.items()}, {c: cam.T_world_cam for c, cam in cameras.items()})
+    frames = ForegroundFrames(seg, pair_frames(streams), free_space=True)
+    try:
+        items = [frames[k] for k in range(3)]
+    finally:
+        frames.close()
+    assert [[v is not None for v in item[2]] for item in items] == [[True, True], [True, False], [True, True]]
+    view = items[0][2][0]
+    h, w = view.distance_px.shape
+    assert (h, w) == (cameras["cam0"].intrinsics.height // 2, cameras["cam0"].intrinsics.width // 2)
+    # the person's pixels are not free space, the room around them is
+    fg = view.distance_px == 0
+    assert 0.01 < fg.mean() < 0.5 and view.distance_px.max() > 20
