@@ -479,23 +479,25 @@ def read_extrinsics(path: Path, cameras: list[str] | None = None) -> dict[str, n
 
 
 def write_subject_shape(path: Path, height_m: float, scale: dict[str, float], girth: float, *, source: dict,
-                        overwrite: bool = False) -> Path:
+                        clothing_m: float = 0.0, overwrite: bool = False) -> Path:
     """Write subjects/<id>.json: {"format": "gtcapture-subject", "version": 1, "height_m",
     "scale" {BodyDimensions scale key: multiplier}, "girth" (capsule radius multiplier),
-    "source" (where it was fitted: trial, frames)}."""
+    "clothing_m" (added to every capsule radius, m), "source" (where it was fitted: trial, frames)}."""
     return atomic.write_json(Path(path), {"format": SUBJECT_FORMAT, "version": 1, "height_m": float(height_m),
                                           "scale": {k: float(v) for k, v in scale.items()}, "girth": float(girth),
-                                          "source": source}, overwrite=overwrite)
+                                          "clothing_m": float(clothing_m), "source": source}, overwrite=overwrite)
 
 
 def read_subject_shape(path: Path) -> dict:
-    """subjects/<id>.json → {"height_m": float, "scale": {key: float}, "girth": float, "source": dict}."""
+    """subjects/<id>.json → {"height_m": float, "scale": {key: float}, "girth": float, "clothing_m": float
+    (0 in files written before it was fitted), "source": dict}."""
     d = _read_json(Path(path), "subject shape")
     if d.get("format") != SUBJECT_FORMAT:
         raise FormatError(f"not a subject shape (format={d.get('format')!r})", source=str(path))
     try:
         return {"height_m": float(d["height_m"]), "scale": {str(k): float(v) for k, v in d["scale"].items()},
-                "girth": float(d["girth"]), "source": d.get("source", {})}
+                "girth": float(d["girth"]), "clothing_m": float(d.get("clothing_m", 0.0)),
+                "source": d.get("source", {})}
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise FormatError(f"subject shape needs height_m, scale {{key: number}} and girth ({e})",
                           source=str(path)) from None

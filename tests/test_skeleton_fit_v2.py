@@ -136,9 +136,15 @@ def test_no_person_is_an_error_naming_the_frame(rendered):
 
 def test_subject_shape_round_trip_and_bad_file(tmp_path):
     path = tmp_path / "subjects" / "s1.json"
-    write_subject_shape(path, 1.74, {"arm": 1.02}, 0.98, source={"trial": "t1"})
+    write_subject_shape(path, 1.74, {"arm": 1.02}, 0.98, source={"trial": "t1"}, clothing_m=0.011)
     d = read_subject_shape(path)
     assert d["height_m"] == 1.74 and d["scale"] == {"arm": 1.02} and d["girth"] == 0.98
+    assert d["clothing_m"] == 0.011
+    import json
+    older = json.loads(path.read_text())
+    del older["clothing_m"]
+    (tmp_path / "older.json").write_text(json.dumps(older))
+    assert read_subject_shape(tmp_path / "older.json")["clothing_m"] == 0.0  # written before it was fitted
     with pytest.raises(FileExistsError):
         write_subject_shape(path, 1.7, {}, 1.0, source={})
     path.write_text('{"format": "gtcapture-subject", "height_m": 1.7}')

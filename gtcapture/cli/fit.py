@@ -139,7 +139,7 @@ def stored_shape(trial: Trial) -> SubjectShape | None:
     if not subject or not trial.session.subject_path(subject).is_file():
         return None
     d = read_subject_shape(trial.session.subject_path(subject))
-    return SubjectShape(BodyDimensions(d["height_m"], d["scale"]), d["girth"])
+    return SubjectShape(BodyDimensions(d["height_m"], d["scale"]), d["girth"], d["clothing_m"])
 
 
 def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, shape: SubjectShape | None = None,
@@ -210,6 +210,7 @@ def run(args: argparse.Namespace) -> int:
     if args.model == "capsules-v2" and (args.refit_shape or shape is None) and trial.meta.get("subject"):
         path = write_subject_shape(trial.session.subject_path(trial.meta["subject"]), fit.dims.height_m,
                                    fit.dims.scale, fit.shape.girth, source={"trial": trial.trial_id},
+                                   clothing_m=fit.shape.clothing_m,
                                    overwrite=True)
         outputs_note = f", subject shape → {path}"
     else:

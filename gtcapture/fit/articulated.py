@@ -62,7 +62,8 @@ class FrameResult:
 class ArticulatedFitter:
     """Levenberg–Marquardt fit of one frame of the capsule body with anatomical joints.
 
-    dims : the subject's BodyDimensions; girth : multiplier on every capsule radius;
+    dims : the subject's BodyDimensions; girth : multiplier on every capsule radius; clothing_m :
+    added to every radius after it, m;
     joints : the fitted joints (FITTED_JOINTS, or joints.all_balls() for free 3-DOF elbows and
     knees); huber_m : Huber scale, m; predict_w, rest_w, upright_w, rom_w : prior weights (per
     rad or m, against point distances in m, per N_REF_POINTS points); free_space_w : weight of
@@ -70,14 +71,15 @@ class ArticulatedFitter:
     when fit_frame is given camera views; iterations : LM steps.
     """
 
-    def __init__(self, dims: BodyDimensions, *, girth: float = 1.0, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
+    def __init__(self, dims: BodyDimensions, *, girth: float = 1.0, clothing_m: float = 0.0, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
                  huber_m: float = 0.015, predict_w: float = 0.15, rest_w: float = 0.05, upright_w: float = 3.0,
                  rom_w: float = 3.0, free_space_w: float = 1.0, iterations: int = 8):
         if [j.name for j in joints] != [j.name for j in FITTED_JOINTS]:
             raise InputError(f"joints must be {[j.name for j in FITTED_JOINTS]} in that order")
         self.dims, self.girth, self.joints = dims, girth, joints
         self.body = CapsuleBody(dims)
-        self.r0, self.r1 = girth * self.body.r0, girth * self.body.r1
+        self.clothing_m = clothing_m
+        self.r0, self.r1 = girth * self.body.r0 + clothing_m, girth * self.body.r1 + clothing_m
         self.huber_m, self.iterations = huber_m, iterations
         self.predict_w, self.rest_w, self.upright_w, self.rom_w = predict_w, rest_w, upright_w, rom_w
         self.free_space_w = free_space_w

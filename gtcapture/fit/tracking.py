@@ -6,7 +6,7 @@ smoothing pass.
   cost wins.  A start whose thighs or knees are bent more than STANDING_MAX_DEG is refused
   (InputError) unless the subject's shape is given: a seated subject's cloud gives no height.
 - **Shape**: unless given, the subject's height, segment-length scales (BodyDimensions.scale)
-  and girth are fitted to SHAPE_FRAMES frames of the first SHAPE_WINDOW_S seconds, alternating
+  girth and clothing thickness are fitted to SHAPE_FRAMES frames of the first SHAPE_WINDOW_S seconds, alternating
   the frames' poses and a Gauss–Newton step of the shape (finite differences).
 - **Tracking**: every frame's foreground points (both cameras) within GATE_M of the surface
   predicted at constant velocity are the subject's — a second person or the board holder
@@ -33,6 +33,12 @@ MAX_POINTS = 1200  # points per frame given to the fit (a seeded random subset)
 SHAPE_WINDOW_S = 0.5
 SHAPE_FRAMES = 5
 STANDING_MAX_DEG = 30.0
+CLOTHING_RANGE_M = (-0.01, 0.04)  # the fitted clothing thickness is kept within this
+# The clothing's pull towards 0 weighs like a log-scale prior per CLOTHING_PRIOR_M metres: so
+# weak that the data decide (upper-arms, seed 1: fitted 9.9 mm, girth 0.984 vs the simulated
+# subject's 0.985; with a 2 cm scale the pull kept it at 0.3 mm, girth 1.025, and the
+# capsules, too thin, sat 7–18 mm towards the cameras: mean joint error 19.4 → 16.8 mm)
+CLOTHING_PRIOR_M = 1.0
 # (name, {joint: rotation vector}) of the standing poses tried at the start; arms as rotations
 # about the forward axis z (left arm: −, right arm: +, 80° arms down, 45° A-pose)
 START_POSES: tuple[tuple[str, dict[str, tuple[float, float, float]]], ...] = (
@@ -46,10 +52,12 @@ _SEG_OF_CAPSULE = np.array([SEGMENTS.index(c.bone) if c.bone in SEGMENTS else -1
 
 @dataclass(frozen=True)
 class SubjectShape:
-    """A subject's body: dims (height and segment-length scales) and girth (radius multiplier)."""
+    """A subject's body: dims (height and segment-length scales), girth (radius multiplier) and
+    clothing_m (added to every capsule radius, m: clothes add a thickness, not a proportion)."""
 
     dims: BodyDimensions
     girth: float = 1.0
+    clothing_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -97,7 +105,7 @@ def fit_start(cloud: np.ndarray, shape: SubjectShape | None, joints: tuple[Fitte
         candidates = [SubjectShape(BodyDimensions(float(np.clip(h, 1.0, 2.5)))) for h in top * (1.0 + HEIGHT_STEPS)]
     # the start pose at the middle candidate height, then the height for that pose
     middle = candidates[len(candidates) // 2]
-    fitter = ArticulatedFitter(middle.dims, girth=middle.girth, joints=joints, **fitter_kwargs)
+    fitter = ArticulatedFitter(middle.dims, girth=middle.girth, clothing_m=middle.clothing_m, joints=joints, **fitter_kwargs)
     fits = [(fitter.fit_frame(cloud, _start_parameters(fitter, cloud, pose), iterations=30), name)
             for name, pose in START_POSES]
     fit, name = min(fits, key=lambda f: f[0].cost)
@@ -105,7 +113,7 @@ def fit_start(cloud: np.ndarray, shape: SubjectShape | None, joints: tuple[Fitte
     for s in candidates:
         if s is middle:
             continue
-        other = ArticulatedFitter(s.dims, girth=s.girth, joints=joints, **fitter_kwargs)
+        other = ArticulatedFitter(s.dims, girth=s.girth, clothing_m=s.clothing_m, joints=joints, **fitter_kwargs)
         f = other.fit_frame(cloud, fit.x, iterations=15)
         if f.cost < best[1].cost:
             best = (other, f, name)
@@ -115,20 +123,22 @@ def fit_start(cloud: np.ndarray, shape: SubjectShape | None, joints: tuple[Fitte
 def fit_shape(frames: list[np.ndarray], x0: np.ndarray, shape: SubjectShape, joints: tuple[FittedJoint, ...],
               *, rounds: int = 4, prior_w: float = 2.0, floor_w: float = 0.3, **fitter_kwargs) -> SubjectShape:
     """Subject shape fitted to person clouds (each (N, 3) world m) of standing frames, poses
-    starting from x0.  Unknowns: log height, log scales (8), log girth and each frame's root
+    starting from x0.  Unknowns: log height, log scales (8), log girth, the clothing thickness
+    (m; pulled towards 0 with prior_w per CLOTHING_PRIOR_M) and each frame's root
     height; residuals: the frames' robust point distances, the ankles at their standing height
     above the floor (y = 0; weight floor_w·√N per metre — the soles are on the floor, which
     separates the height from the segment scales), and a weak pull (prior_w·√(N/1500) per unit
-    log) of the scales and girth towards 1.  Poses and shape alternate for `rounds` rounds."""
+    log) of the scales and girth towards 1, the clothing towards 0.  Poses and shape alternate for `rounds` rounds."""
     n_pts = sum(len(f) for f in frames)
     feet = [JOINT_NAMES.index(n) for n in ("LFoot", "RFoot")]
 
     def make(s):
         dims = BodyDimensions(float(np.clip(np.exp(s[0]), 1.0, 2.5)), dict(zip(_SCALE_KEYS, np.exp(s[1:9]))))
-        return ArticulatedFitter(dims, girth=float(np.exp(s[9])), joints=joints, **fitter_kwargs)
+        return ArticulatedFitter(dims, girth=float(np.exp(s[9])), clothing_m=float(np.clip(s[10], *CLOTHING_RANGE_M)),
+                                 joints=joints, **fitter_kwargs)
 
     s = np.concatenate([[np.log(shape.dims.height_m)], np.log([shape.dims.scale.get(k, 1.0) for k in _SCALE_KEYS]),
-                        [np.log(shape.girth)], np.full(len(frames), x0[1])])
+                        [np.log(shape.girth), shape.clothing_m], np.full(len(frames), x0[1])])
     xs = [x0.copy() for _ in frames]
     delta = fitter_kwargs.get("huber_m", 0.015)
 
@@ -137,26 +147,26 @@ def fit_shape(frames: list[np.ndarray], x0: np.ndarray, shape: SubjectShape, joi
         parts = []
         for k, (x, pts) in enumerate(zip(xs, frames)):
             x = x.copy()
-            x[1] = u[10 + k]
+            x[1] = u[11 + k]
             r = f.signed_distance(x, pts)[0]
             a = np.abs(r)
             parts.append(np.where(a <= delta, r, np.sign(r) * np.sqrt(np.maximum(2 * delta * a - delta**2, 0.0))))
             ankle_y = f.pose(x)[0][feet, 1]
             parts.append(floor_w * np.sqrt(len(pts)) * (ankle_y - f.dims.length_m("ankle_height")))
-        parts.append(prior_w * np.sqrt(n_pts / 1500.0) * u[1:10])
+        parts.append(prior_w * np.sqrt(n_pts / 1500.0) * np.r_[u[1:10], u[10] / CLOTHING_PRIOR_M])
         return np.concatenate(parts)
 
     for _ in range(rounds):
         fitter = make(s)
-        xs = [fitter.fit_frame(pts, np.r_[x[0], s[10 + k], x[2:]], iterations=15).x
+        xs = [fitter.fit_frame(pts, np.r_[x[0], s[11 + k], x[2:]], iterations=15).x
               for k, (x, pts) in enumerate(zip(xs, frames))]
-        s[10:] = [x[1] for x in xs]
+        s[11:] = [x[1] for x in xs]
         r = residuals(s)
         h = 1e-4
         J = np.stack([(residuals(s + h * e) - r) / h for e in np.eye(len(s))], axis=1)
         s = s - np.linalg.lstsq(J, r, rcond=None)[0]
     f = make(s)
-    return SubjectShape(f.dims, f.girth)
+    return SubjectShape(f.dims, f.girth, f.clothing_m)
 
 
 def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
@@ -192,8 +202,8 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
             pts = frames[int(i)][0]
             d = fitter.signed_distance(start.x, pts)[0]
             clouds.append(_subset(pts[np.abs(d) < GATE_M], MAX_POINTS, rng))
-        shape = fit_shape(clouds, start.x, SubjectShape(fitter.dims, fitter.girth), joints, **fitter_kwargs)
-        fitter = ArticulatedFitter(shape.dims, girth=shape.girth, joints=joints, **fitter_kwargs)
+        shape = fit_shape(clouds, start.x, SubjectShape(fitter.dims, fitter.girth, fitter.clothing_m), joints, **fitter_kwargs)
+        fitter = ArticulatedFitter(shape.dims, girth=shape.girth, clothing_m=shape.clothing_m, joints=joints, **fitter_kwargs)
         start = fitter.fit_frame(first, start.x, iterations=20)
 
     n_seg = len(SEGMENTS)
