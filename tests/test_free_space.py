@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gtcapture.fit.articulated import ArticulatedFitter
-from gtcapture.fit.free_space import FREE_MARGIN_M, capsule_surface_samples, free_space_normal_equations
+from gtcapture.fit.free_space import FREE_MARGIN_M, VIEW_STEP, capsule_surface_samples, free_space_normal_equations
 from gtcapture.fit.joints import FITTED_JOINTS
 from gtcapture.fit.skeleton import CAPSULES
 from tests.synthetic import BODY_DIMS as DIMS
@@ -123,7 +123,8 @@ def test_frames_carry_the_views_of_cameras_still_in_step(tmp_path, rendered):
     assert [[v is not None for v in item[2]] for item in items] == [[True, True], [True, False], [True, True]]
     view = items[0][2][0]
     h, w = view.distance_px.shape
-    assert (h, w) == (cameras["cam0"].intrinsics.height // 2, cameras["cam0"].intrinsics.width // 2)
+    step = 2 * VIEW_STEP  # the segmentation's stride, then the views' own
+    assert (h, w) == (-(-cameras["cam0"].intrinsics.height // step), -(-cameras["cam0"].intrinsics.width // step))
     # the person's pixels are not free space, the room around them is
     fg = view.distance_px == 0
-    assert 0.01 < fg.mean() < 0.5 and view.distance_px.max() > 20
+    assert 0.01 < fg.mean() < 0.5 and view.distance_px.max() > 10

@@ -29,16 +29,19 @@ import numba
 import numpy as np
 
 FREE_MARGIN_M = 0.05  # a reading this far behind a model point makes the point's pixel free space
+# the views subsample the segmentation's (strided) image by this again: the distance transform
+# of a 256×212 image cost ≈ 4–7 ms a camera on the shared machine, of a 128×106 one a quarter
+VIEW_STEP = 2
 
 
 @dataclass(frozen=True)
 class FreeSpaceView:
-    """One camera's free-space image at the segmentation's stride.
+    """One camera's free-space image, subsampled (by the segmentation's stride × VIEW_STEP).
 
-    distance_px (h, w) float64: distance transform of the free pixels, in strided pixels, to the
-    nearest pixel that is not free (0 there); depth_m (h, w) float64 the strided readings
-    (0: none); K (4,) fx, fy, cx, cy of the strided image (pixel k of the strided image is
-    pixel stride·k of the full one); T_cam_world (4, 4).
+    distance_px (h, w) float32: distance transform of the free pixels, in subsampled pixels, to
+    the nearest pixel that is not free (0 there); depth_m (h, w) float32 the subsampled readings
+    (0: none); K (4,) fx, fy, cx, cy of the subsampled image (its pixel k is pixel step·k of the
+    full one); T_cam_world (4, 4).
     """
 
     distance_px: np.ndarray
@@ -51,11 +54,12 @@ def free_space_view(depth_m: np.ndarray, foreground: np.ndarray, fx: float, fy: 
                     stride: int, T_world_cam: np.ndarray) -> FreeSpaceView:
     """The view of a strided depth image depth_m (h, w) metres (0: no reading) and its
     foreground mask (h, w) bool, for a camera with full-resolution intrinsics fx, fy, cx, cy (px)
-    subsampled by `stride`, placed at T_world_cam (4, 4)."""
-    free = (depth_m > 0) & ~foreground
-    distance = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    K = np.array([fx / stride, fy / stride, cx / stride, cy / stride])
-    return FreeSpaceView(distance.astype(np.float64), np.ascontiguousarray(depth_m, dtype=np.float64), K,
+    subsampled by `stride`, placed at T_world_cam (4, 4); subsampled again by VIEW_STEP."""
+    z = np.ascontiguousarray(depth_m[::VIEW_STEP, ::VIEW_STEP], dtype=np.float32)
+    free = (z > 0) & ~foreground[::VIEW_STEP, ::VIEW_STEP]
+    distance = cv2.distanceTransform(free.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
+    step = stride * VIEW_STEP
+    return FreeSpaceView(distance, z, np.array([fx / step, fy / step, cx / step, cy / step]),
                          np.linalg.inv(T_world_cam))
 
 
