@@ -170,7 +170,7 @@ def fit_shape(frames: list[np.ndarray], x0: np.ndarray, shape: SubjectShape, joi
 
 
 def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
-          largest_cluster=None, smooth_cutoff_hz: float | None = 6.0, cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
+          largest_cluster=None, smooth_cutoff_hz: float | str | None = "residual", cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
           **fitter_kwargs) -> TrackResult:
     """Fit a trial's frames.
 
@@ -178,7 +178,8 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
     points, optionally with a third element, the frame's FreeSpaceView per camera
     (gtcapture.fit.free_space; None for a camera left out) for the free-space term; t_s (F,) their times, s; shape : the subject's stored shape (None: fit it);
     largest_cluster : callable (N, 3) → (M, 3) selecting the person in the first frame;
-    smooth_cutoff_hz : the smoothing pass's cutoff (None: none); cameras : the names of the
+    smooth_cutoff_hz : the smoothing pass's cutoff, Hz, or "residual": each signal's own by
+    residual analysis (gtcapture.fit.smoothing; None: no smoothing); cameras : the names of the
     camera indices; progress : called per frame.
     """
     rng = np.random.default_rng(seed)
