@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gtcapture.fit.articulated import ArticulatedFitter
-from gtcapture.fit.free_space import FREE_MARGIN_M, VIEW_STEP, capsule_surface_samples, free_space_normal_equations
+from gtcapture.fit.free_space import FREE_MARGIN_M, MIN_HEIGHT_M, VIEW_STEP, capsule_surface_samples, free_space_normal_equations
 from gtcapture.fit.joints import FITTED_JOINTS
 from gtcapture.fit.skeleton import CAPSULES
 from tests.synthetic import BODY_DIMS as DIMS
@@ -57,7 +57,7 @@ def test_gradient_and_gauss_newton_match_finite_differences(scene):
     x = _raise_left_arm(fitter, x_fit, -0.5)  # the arm out in the free space beside the body
     x[:3] += [0.03, 0.0, 0.02]
     A, g, cost, n_free = fitter.free_space(x, views)
-    assert n_free > 20 and cost > 0
+    assert n_free > 10 and cost > 0
 
     def residuals(x):
         p, R = fitter.pose(x)
@@ -68,7 +68,7 @@ def test_gradient_and_gauss_newton_match_finite_differences(scene):
                 # one sample at a time: its residual is √(2 cost)
                 c = free_space_normal_equations(samples[s:s + 1], fitter._sample_owner[s:s + 1], fitter.moves,
                                                 *fitter.kinematics(x)[2:], v.distance_px, v.depth_m, v.K,
-                                                v.T_cam_world, FREE_MARGIN_M, 1.0)[2]
+                                                v.T_cam_world, FREE_MARGIN_M, MIN_HEIGHT_M, 1.0)[2]
                 out.append(np.sqrt(2 * c))
         return np.array(out)
 

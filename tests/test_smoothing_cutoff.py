@@ -44,3 +44,11 @@ def test_parameters_get_a_cutoff_per_signal():
     assert np.std(out[:, 3:6] - slow) < np.std(smooth_rotvec_parameters(x, RATE_HZ, 6.0)[:, 3:6] - slow)
     with pytest.raises(InputError, match="residual"):
         smooth_rotvec_parameters(x, RATE_HZ, "auto")
+
+
+def test_the_cli_option_takes_a_frequency_or_residual():
+    from gtcapture.cli.fit import parse_smooth_cutoff
+    assert parse_smooth_cutoff("residual") == "residual" and parse_smooth_cutoff("4.5") == 4.5
+    for bad in ("0", "-3", "auto"):
+        with pytest.raises(InputError, match="smooth-cutoff"):
+            parse_smooth_cutoff(bad)

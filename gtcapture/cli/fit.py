@@ -52,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--latency", action="append", default=[], metavar="CAM=S",
                    help="a camera's exposure-to-host latency, s (capsules-v2; default: cameras/<cam>.json's "
                         "latency_s, else 0.030); repeatable")
+    p.add_argument("--smooth-cutoff", default="6", metavar="HZ|residual",
+                   help="capsules-v2: the smoothing pass's cutoff in Hz, or 'residual' for each signal's own by "
+                        "Winter's residual analysis (default %(default)s)")
     p.add_argument("--refit-shape", action="store_true",
                    help="fit the subject's shape again even if SESSION/subjects/<subject>.json has it (and replace it)")
     p.add_argument("--force", action="store_true", help="replace an existing gt/skeleton.bvh")
@@ -133,6 +136,19 @@ def parse_latencies(items: list[str], cameras: list[str]) -> dict[str, float]:
     return out
 
 
+def parse_smooth_cutoff(text: str) -> float | str:
+    """--smooth-cutoff: "residual" or a frequency in Hz (> 0); InputError otherwise."""
+    if text == "residual":
+        return text
+    try:
+        hz = float(text)
+    except ValueError:
+        hz = -1.0
+    if not hz > 0:
+        raise InputError(f"--smooth-cutoff takes a frequency in Hz or 'residual', got {text!r}")
+    return hz
+
+
 def stored_shape(trial: Trial) -> SubjectShape | None:
     """The trial's subject's shape from SESSION/subjects/<subject>.json, None if not stored."""
     subject = trial.meta.get("subject")
@@ -143,11 +159,13 @@ def stored_shape(trial: Trial) -> SubjectShape | None:
 
 
 def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, shape: SubjectShape | None = None,
-                 progress: bool = False, free_space: bool = True) -> tuple[TrackResult, np.ndarray, np.ndarray]:
+                 progress: bool = False, free_space: bool = True, smooth_cutoff_hz: float | str = 6.0
+                 ) -> tuple[TrackResult, np.ndarray, np.ndarray]:
     """capsules-v2 fit of every paired frame; returns the fit, t_s (F,) the frames' exposure
     times on the host clock and damaged (F,) bool.  latency_s overrides the session's per-camera
     latencies; free_space: with the free-space term (each camera's depth image, where the body
-    is not; gtcapture.fit.free_space)."""
+    is not; gtcapture.fit.free_space); smooth_cutoff_hz: the smoothing pass's cutoff, Hz, or
+    "residual" (each signal's own, gtcapture.fit.smoothing)."""
     seg = PersonSegmenter.for_trial(trial)
     latency = {c: trial.session.camera_latency_s(c) for c in seg.streams}
     latency.update(latency_s or {})
@@ -157,7 +175,7 @@ def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, sha
     bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
     try:
         fit = track(frames, pairs.t_host_s, shape=shape, largest_cluster=seg.largest_cluster, cameras=pairs.cameras,
-                    progress=bar.update)
+                    progress=bar.update, smooth_cutoff_hz=smooth_cutoff_hz)
     except InputError as e:
         raise InputError(f"trial {trial.trial_id}: {e}") from None
     finally:
@@ -203,9 +221,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         shape = None if args.refit_shape else stored_shape(trial)
         latency = parse_latencies(args.latency, trial.session.camera_names)
-        fit, t_s, damaged = fit_trial_v2(trial, latency_s=latency, shape=shape, progress=not args.quiet)
+        fit, t_s, damaged = fit_trial_v2(trial, latency_s=latency, shape=shape, progress=not args.quiet,
+                                         smooth_cutoff_hz=parse_smooth_cutoff(args.smooth_cutoff))
         settings = {"model": args.model, "height_m": fit.dims.height_m, "start_pose": fit.start_pose,
-                    "latency_overrides_s": latency, "shape": "stored" if shape is not None else "fitted"}
+                    "latency_overrides_s": latency, "shape": "stored" if shape is not None else "fitted",
+                    "smooth_cutoff": args.smooth_cutoff}
     write_ground_truth(trial, fit, t_s, damaged, overwrite=args.force)
     if args.model == "capsules-v2" and (args.refit_shape or shape is None) and trial.meta.get("subject"):
         path = write_subject_shape(trial.session.subject_path(trial.meta["subject"]), fit.dims.height_m,

@@ -29,7 +29,7 @@ from gtcapture.fit.capsule_kernel import (
     rotation_and_left_jacobian,
     signed_distances,
 )
-from gtcapture.fit.free_space import FREE_MARGIN_M, FreeSpaceView, capsule_surface_samples, free_space_normal_equations
+from gtcapture.fit.free_space import FREE_MARGIN_M, MIN_HEIGHT_M, FreeSpaceView, capsule_surface_samples, free_space_normal_equations
 from gtcapture.fit.joints import FITTED_JOINTS, FittedJoint, parameters_from_rotvecs
 from gtcapture.fit.skeleton import CapsuleBody, _skew
 
@@ -205,7 +205,7 @@ class ArticulatedFitter:
                 continue
             Av, gv, cv, nv = free_space_normal_equations(samples, self._sample_owner, self.moves, omega, pivot,
                                                          view.distance_px, view.depth_m, view.K, view.T_cam_world,
-                                                         FREE_MARGIN_M, weight)
+                                                         FREE_MARGIN_M, MIN_HEIGHT_M, weight)
             A += Av
             g += gv
             cost += cv

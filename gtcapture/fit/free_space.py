@@ -29,6 +29,10 @@ import numba
 import numpy as np
 
 FREE_MARGIN_M = 0.05  # a reading this far behind a model point makes the point's pixel free space
+# Samples lower than this (world y, m) are left out: within the foreground test's margin (5 cm)
+# of the floor the soles' pixels are background whether or not a foot is there, and a toe 1 cm
+# above the floor seen at 10° has the floor 6 cm behind it (walking: a 136 mm toe error)
+MIN_HEIGHT_M = 0.10
 # the views subsample the segmentation's (strided) image by this again: the distance transform
 # of a 256×212 image cost ≈ 4–7 ms a camera on the shared machine, of a 128×106 one a quarter
 VIEW_STEP = 2
@@ -103,9 +107,10 @@ def _bilinear(img, u, v):
 
 @numba.njit(cache=True, nogil=True)
 def free_space_normal_equations(samples, owner, moves, omega, pivot, distance_px, depth_m, K, T_cam_world,
-                                margin_m, weight):
+                                margin_m, min_height_m, weight):
     """Gauss–Newton normal equations of ½ weight² Σ r_s², r_s = DT(u_s, v_s) · z_s / fx for
-    the samples s whose nearest pixel's reading is more than margin_m behind them.
+    the samples s at least min_height_m above the floor (world y) whose nearest pixel's reading
+    is more than margin_m behind them.
 
     samples (S, 3) world m, posed; owner (S,) capsule of each; moves (P, D) bool; omega, pivot
     (D, 3) the rotational DOFs' world axes and pivots; distance_px, depth_m (h, w) and K (4,)
@@ -128,6 +133,8 @@ def free_space_normal_equations(samples, owner, moves, omega, pivot, distance_px
     w2 = weight * weight
     for s in range(samples.shape[0]):
         sx, sy, sz = samples[s, 0], samples[s, 1], samples[s, 2]
+        if sy < min_height_m:
+            continue
         qx = R[0, 0] * sx + R[0, 1] * sy + R[0, 2] * sz + t[0]
         qy = R[1, 0] * sx + R[1, 1] * sy + R[1, 2] * sz + t[1]
         qz = R[2, 0] * sx + R[2, 1] * sy + R[2, 2] * sz + t[2]

@@ -170,7 +170,7 @@ def fit_shape(frames: list[np.ndarray], x0: np.ndarray, shape: SubjectShape, joi
 
 
 def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
-          largest_cluster=None, smooth_cutoff_hz: float | str | None = "residual", cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
+          largest_cluster=None, smooth_cutoff_hz: float | str | None = 6.0, cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
           **fitter_kwargs) -> TrackResult:
     """Fit a trial's frames.
 
