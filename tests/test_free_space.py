@@ -7,7 +7,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gtcapture.fit.articulated import ArticulatedFitter
-from gtcapture.fit.free_space import FREE_MARGIN_M, MIN_HEIGHT_M, VIEW_STEP, capsule_surface_samples, free_space_normal_equations
+from gtcapture.fit.free_space import (
+    FREE_MARGIN_M,
+    MIN_HEIGHT_M,
+    VIEW_STEP,
+    capsule_surface_samples,
+    free_space_normal_equations,
+)
 from gtcapture.fit.joints import FITTED_JOINTS
 from gtcapture.fit.skeleton import CAPSULES
 from tests.synthetic import BODY_DIMS as DIMS

@@ -29,7 +29,13 @@ from gtcapture.fit.capsule_kernel import (
     rotation_and_left_jacobian,
     signed_distances,
 )
-from gtcapture.fit.free_space import FREE_MARGIN_M, MIN_HEIGHT_M, FreeSpaceView, capsule_surface_samples, free_space_normal_equations
+from gtcapture.fit.free_space import (
+    FREE_MARGIN_M,
+    MIN_HEIGHT_M,
+    FreeSpaceView,
+    capsule_surface_samples,
+    free_space_normal_equations,
+)
 from gtcapture.fit.joints import FITTED_JOINTS, FittedJoint, parameters_from_rotvecs
 from gtcapture.fit.skeleton import CapsuleBody, _skew
 

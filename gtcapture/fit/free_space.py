@@ -93,7 +93,6 @@ def capsule_surface_samples(a: np.ndarray, b: np.ndarray, r0: np.ndarray, r1: np
 @numba.njit(cache=True, nogil=True)
 def _bilinear(img, u, v):
     """Bilinear value of img (h, w) at (u, v) px (column, row) and its derivatives; inside only."""
-    h, w = img.shape
     i0 = int(np.floor(v))
     j0 = int(np.floor(u))
     fu, fv = u - j0, v - i0
