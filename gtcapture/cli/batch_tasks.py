@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from gtcapture.cli import chunked_fit
-from gtcapture.cli.fit import fit_settings, write_ground_truth
+from gtcapture.cli.fit import fit_settings, parse_smooth_cutoff, write_ground_truth
 from gtcapture.cli.stage_keys import record_key
 from gtcapture.content_hash import file_digest, stat_fingerprint
 from gtcapture.layout import Trial
@@ -107,15 +107,15 @@ def fit_stitch(trial_path: str, key: str, parts: dict, body: tuple[chunked_fit.C
     trial = Trial.open(trial_path)
     t0 = time.perf_counter()
     with _stage_context(trial, "fit"):
+        settings = parts["settings"]
         fit, t_s, seam_mm = chunked_fit.stitch([c[0] for c in chunks], [c[1] for c in chunks],
-                                               [c[2] for c in chunks])
+                                               [c[2] for c in chunks], parse_smooth_cutoff(settings["smooth_cutoff"]))
         damaged = np.concatenate([c[3][c[0].lead_in:] for c in chunks])
         write_ground_truth(trial, fit, t_s, damaged, overwrite=True)
         outputs = [trial.skeleton_path, trial.confidence_path]
-        settings = parts["settings"]
         trial.record_outputs("fit", outputs, damaged_frames=int(damaged.sum()),
                              **fit_settings(fit, settings["model"], chunked_fit.latency_overrides(trial, settings),
-                                            body[0].source),
+                                            body[0].source, settings["smooth_cutoff"]),
                              chunk_frames=settings["chunk_frames"], overlap_frames=settings["overlap_frames"],
                              seam_mm=[None if not np.isfinite(s) else round(float(s), 2) for s in seam_mm])
         digests = _record(trial, [str(p) for p in outputs], key, parts)

@@ -35,7 +35,7 @@ from gtcapture.errors import InputError
 from gtcapture.fit.articulated import ArticulatedFitter
 from gtcapture.fit.person import pair_frames
 from gtcapture.fit.skeleton import SequenceFit
-from gtcapture.fit.tracking import SHAPE_WINDOW_S, SubjectShape, TrackResult, smooth_forward
+from gtcapture.fit.tracking import SHAPE_WINDOW_S, SMOOTH_CUTOFF_HZ, SubjectShape, TrackResult, smooth_forward
 from gtcapture.layout import Trial
 
 DEFAULT_CHUNK_FRAMES = 300  # 10 s of Kinect frames at 30 Hz
@@ -97,7 +97,8 @@ def fit_body(trial: Trial, settings: dict) -> ChunkBody:
     # (a camera's latency shifts all its times alike: host times give the window)
     t_s = pair_frames({c: trial.kinect(c) for c in trial.session.camera_names}).t_host_s
     n = int(np.searchsorted(t_s - t_s[0], SHAPE_WINDOW_S, side="right"))
-    fit, _, _ = fit_trial_v2(trial, latency_s=latency_overrides(trial, settings), frames=range(n), smooth=False)
+    fit, _, _ = fit_trial_v2(trial, latency_s=latency_overrides(trial, settings), frames=range(n),
+                             smooth_cutoff_hz=None)
     return ChunkBody(fit.shape, "fitted")
 
 
@@ -113,15 +114,15 @@ def fit_chunk(trial: Trial, chunk: Chunk, settings: dict, body: ChunkBody
     if settings["model"] == "capsules-v1":
         return fit_trial(trial, height_m=body.shape.dims.height_m, frames=chunk.frames)
     return fit_trial_v2(trial, latency_s=latency_overrides(trial, settings), shape=body.shape, frames=chunk.frames,
-                        smooth=False)
+                        smooth_cutoff_hz=None)
 
 
-def stitch(chunks: list[Chunk], fits: list[SequenceFit], t_s: list[np.ndarray]
-           ) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
+def stitch(chunks: list[Chunk], fits: list[SequenceFit], t_s: list[np.ndarray],
+           smooth_cutoff_hz: float | str = SMOOTH_CUTOFF_HZ) -> tuple[SequenceFit, np.ndarray, np.ndarray]:
     """One fit of frames [chunks[0].start, chunks[-1].stop), its t_s (F,) s, and seam_mm
     (len(chunks) − 1,) the largest joint distance, mm, between neighbouring chunks at the last
     frame of the later one's lead-in.  Fits of capsules-v2 (TrackResult, forward passes) give a
-    TrackResult smoothed over the whole; its per-frame figures come from the chunk that keeps
+    TrackResult smoothed over the whole at smooth_cutoff_hz (Hz or "residual"); its per-frame figures come from the chunk that keeps
     the frame."""
     if len(chunks) != len(fits) or len(fits) != len(t_s) or not chunks:
         raise InputError(f"{len(chunks)} chunks, {len(fits)} fits and {len(t_s)} time arrays")
@@ -169,5 +170,5 @@ def stitch(chunks: list[Chunk], fits: list[SequenceFit], t_s: list[np.ndarray]
             extras[name] = value
     extras["x_forward"] = x
     fitter = ArticulatedFitter(first.shape.dims, girth=first.shape.girth)
-    x_smooth = smooth_forward(fitter, x, times, extras["recovered"])
+    x_smooth = smooth_forward(fitter, x, times, extras["recovered"], smooth_cutoff_hz)
     return TrackResult(dims, x_smooth, *columns, **extras), times, np.array(seam_mm)

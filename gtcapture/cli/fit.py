@@ -52,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--latency", action="append", default=[], metavar="CAM=S",
                    help="a camera's exposure-to-host latency, s (capsules-v2; default: cameras/<cam>.json's "
                         "latency_s, else 0.030); repeatable")
+    p.add_argument("--smooth-cutoff", default="6", metavar="HZ|residual",
+                   help="capsules-v2: the smoothing pass's cutoff in Hz, or 'residual' for each signal's own by "
+                        "Winter's residual analysis (default %(default)s)")
     p.add_argument("--refit-shape", action="store_true",
                    help="fit the subject's shape again even if SESSION/subjects/<subject>.json has it (and replace it)")
     p.add_argument("--force", action="store_true", help="replace an existing gt/skeleton.bvh")
@@ -133,24 +136,40 @@ def parse_latencies(items: list[str], cameras: list[str]) -> dict[str, float]:
     return out
 
 
+def parse_smooth_cutoff(text: str) -> float | str:
+    """--smooth-cutoff: "residual" or a frequency in Hz (> 0); InputError otherwise."""
+    if text == "residual":
+        return text
+    try:
+        hz = float(text)
+    except ValueError:
+        hz = -1.0
+    if not hz > 0:
+        raise InputError(f"--smooth-cutoff takes a frequency in Hz or 'residual', got {text!r}")
+    return hz
+
+
 def stored_shape(trial: Trial) -> SubjectShape | None:
     """The trial's subject's shape from SESSION/subjects/<subject>.json, None if not stored."""
     subject = trial.meta.get("subject")
     if not subject or not trial.session.subject_path(subject).is_file():
         return None
     d = read_subject_shape(trial.session.subject_path(subject))
-    return SubjectShape(BodyDimensions(d["height_m"], d["scale"]), d["girth"])
+    return SubjectShape(BodyDimensions(d["height_m"], d["scale"]), d["girth"], d["clothing_m"])
 
 
 def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, shape: SubjectShape | None = None,
-                 progress: bool = False, frames: range | None = None, smooth: bool = True, seed: int = 0
-                 ) -> tuple[TrackResult, np.ndarray, np.ndarray]:
+                 progress: bool = False, frames: range | None = None, free_space: bool = True,
+                 smooth_cutoff_hz: float | str | None = 6.0, seed: int = 0) -> tuple[TrackResult, np.ndarray, np.ndarray]:
     """capsules-v2 fit of the paired frames of a trial (all, or the pair indices `frames`, the
     start among their first frames, see track()); returns the fit, t_s (F,) the frames' exposure
     times on the host clock and damaged (F,) bool.  latency_s overrides the session's per-camera
-    latencies; smooth=False leaves out the smoothing pass (x is the forward pass); seed: of
-    track()'s random point subsets.  Bad input (no calibration, a stream cut short, no person or
-    two people in the first frame, too many damaged frames) is an InputError naming the trial."""
+    latencies; free_space: with the free-space term (each camera's depth image, where the body
+    is not; gtcapture.fit.free_space); smooth_cutoff_hz: the smoothing pass's cutoff, Hz, or
+    "residual" (each signal's own, gtcapture.fit.smoothing), None: no smoothing (x is the forward
+    pass); seed: of track()'s random point subsets.  Bad input (no calibration, a stream cut
+    short, no person or two people in the first frame, too many damaged frames) is an
+    InputError naming the trial."""
     try:
         if not trial.session.calibration_path.is_file():
             raise InputError("the session has no calibration (run `gtcapture calibrate SESSION` first)",
@@ -165,11 +184,11 @@ def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, sha
                              source=str(trial.path))
         pairs = pairs.take(np.asarray(frames))
         paths, damaged = _damaged_frames(seg, pairs)
-        clouds = ForegroundFrames(seg, pairs, damaged=damaged)
+        clouds = ForegroundFrames(seg, pairs, damaged=damaged, free_space=free_space)
         bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
         try:
             fit = track(clouds, pairs.t_host_s, shape=shape, largest_cluster=seg.only_person, cameras=pairs.cameras,
-                        progress=bar.update, seed=seed, **({} if smooth else {"smooth_cutoff_hz": None}))
+                        progress=bar.update, seed=seed, smooth_cutoff_hz=smooth_cutoff_hz)
         finally:
             bar.close()
             clouds.close()
@@ -179,15 +198,17 @@ def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, sha
     return fit, pairs.t_host_s, damaged
 
 
-def fit_settings(fit: SequenceFit, model: str, latency_overrides_s: dict[str, float], shape_source: str) -> dict:
+def fit_settings(fit: SequenceFit, model: str, latency_overrides_s: dict[str, float], shape_source: str,
+                 smooth_cutoff: str) -> dict:
     """What trial.json's provenance records of a fit: the model, the height and, for capsules-v2,
-    the start pose, the latency overrides, whether the shape was "stored" or "fitted" and the
-    frames re-initialised and judged lost."""
+    the start pose, the latency overrides, whether the shape was "stored" or "fitted", the
+    frames re-initialised and judged lost and the --smooth-cutoff."""
     if model == "capsules-v1":
         return {"model": model, "height_m": fit.dims.height_m}
     return {"model": model, "height_m": fit.dims.height_m, "start_pose": fit.start_pose,
             "latency_overrides_s": latency_overrides_s, "shape": shape_source,
-            "recovered_frames": int(fit.recovered.sum()), "lost_frames": int(fit.lost.sum())}
+            "recovered_frames": int(fit.recovered.sum()), "lost_frames": int(fit.lost.sum()),
+            "smooth_cutoff": smooth_cutoff}
 
 
 def write_ground_truth(trial: Trial, fit: SequenceFit, t_host_s: np.ndarray, damaged: np.ndarray | None = None, *,
@@ -229,12 +250,15 @@ def run(args: argparse.Namespace) -> int:
     else:
         shape = None if args.refit_shape else stored_shape(trial)
         latency = parse_latencies(args.latency, trial.session.camera_names)
-        fit, t_s, damaged = fit_trial_v2(trial, latency_s=latency, shape=shape, progress=not args.quiet)
-    settings = fit_settings(fit, args.model, latency, "stored" if shape is not None else "fitted")
+        fit, t_s, damaged = fit_trial_v2(trial, latency_s=latency, shape=shape, progress=not args.quiet,
+                                         smooth_cutoff_hz=parse_smooth_cutoff(args.smooth_cutoff))
+    settings = fit_settings(fit, args.model, latency, "stored" if shape is not None else "fitted",
+                            args.smooth_cutoff)
     write_ground_truth(trial, fit, t_s, damaged, overwrite=args.force)
     if args.model == "capsules-v2" and (args.refit_shape or shape is None) and trial.meta.get("subject"):
         path = write_subject_shape(trial.session.subject_path(trial.meta["subject"]), fit.dims.height_m,
                                    fit.dims.scale, fit.shape.girth, source={"trial": trial.trial_id},
+                                   clothing_m=fit.shape.clothing_m,
                                    overwrite=True)
         outputs_note = f", subject shape → {path}"
     else:

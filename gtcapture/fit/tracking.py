@@ -9,7 +9,7 @@ smoothing pass.
   more than STANDING_MAX_DEG is refused (InputError) unless the subject's shape is given: a
   seated subject's cloud gives no height.
 - **Shape**: unless given, the subject's height, segment-length scales (BodyDimensions.scale)
-  and girth are fitted to SHAPE_FRAMES frames of the first SHAPE_WINDOW_S seconds, alternating
+  girth and clothing thickness are fitted to SHAPE_FRAMES frames of the first SHAPE_WINDOW_S seconds, alternating
   the frames' poses and a Gauss–Newton step of the shape (finite differences).
 - **Tracking** (`Tracker`): every frame's foreground points (all cameras; a camera that
   dropped the frame simply adds none) within GATE_M of the surface predicted at constant
@@ -58,15 +58,25 @@ RETRY_FRAMES = 3  # frames between re-initialisation attempts while the detector
 MAX_RETRY_FRAMES = 12  # … doubling up to this (0.4 s at 30 Hz: a lost track is retried within 1 s)
 SMOOTH_MIN_FRAMES = 12  # stretches between re-initialisations this short are not smoothed
 SMOOTH_CUTOFF_HZ = 6.0  # the smoothing pass (gtcapture.fit.smoothing)
+CLOTHING_RANGE_M = (-0.01, 0.04)  # the fitted clothing thickness is kept within this
+# The clothing's pull towards 0 weighs like a log-scale prior per CLOTHING_PRIOR_M metres.
+# Nearly free (1 m) the data decide (upper-arms, seed 1: 9.7 mm, girth 0.984 vs the simulated
+# subject's 0.985; mean joint error 19.4 → 16.8 mm, the capsules no longer 7–18 mm towards the
+# cameras) but the height falls by 2–4 cm (1.720 → 1.698 m there; the guard-stance test 1.677
+# for 1.72 m): the thicker head and feet take it up.  Until the height is held by something
+# else, the pull keeps it near 0 (0.3 mm there).
+CLOTHING_PRIOR_M = 0.02
 _SCALE_KEYS = ("arm", "forearm", "thigh", "shin", "shoulder_width", "hip_width", "torso", "foot")
 
 
 @dataclass(frozen=True)
 class SubjectShape:
-    """A subject's body: dims (height and segment-length scales) and girth (radius multiplier)."""
+    """A subject's body: dims (height and segment-length scales), girth (radius multiplier) and
+    clothing_m (added to every capsule radius, m: clothes add a thickness, not a proportion)."""
 
     dims: BodyDimensions
     girth: float = 1.0
+    clothing_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -114,7 +124,7 @@ def fit_start(cloud: np.ndarray, shape: SubjectShape | None, joints: tuple[Fitte
         candidates = [SubjectShape(BodyDimensions(float(np.clip(h, 1.0, 2.5)))) for h in top * (1.0 + HEIGHT_STEPS)]
     # the start pose at the middle candidate height, then the height for that pose
     middle = candidates[len(candidates) // 2]
-    fitter = ArticulatedFitter(middle.dims, girth=middle.girth, joints=joints, **fitter_kwargs)
+    fitter = ArticulatedFitter(middle.dims, girth=middle.girth, clothing_m=middle.clothing_m, joints=joints, **fitter_kwargs)
     fits = [(fitter.fit_frame(cloud, _start_parameters(fitter, cloud, pose), iterations=30), name)
             for name, pose in START_POSES]
     fit, name = min(fits, key=lambda f: f[0].cost)
@@ -122,7 +132,7 @@ def fit_start(cloud: np.ndarray, shape: SubjectShape | None, joints: tuple[Fitte
     for s in candidates:
         if s is middle:
             continue
-        other = ArticulatedFitter(s.dims, girth=s.girth, joints=joints, **fitter_kwargs)
+        other = ArticulatedFitter(s.dims, girth=s.girth, clothing_m=s.clothing_m, joints=joints, **fitter_kwargs)
         f = other.fit_frame(cloud, fit.x, iterations=15)
         if f.cost < best[1].cost:
             best = (other, f, name)
@@ -132,20 +142,22 @@ def fit_start(cloud: np.ndarray, shape: SubjectShape | None, joints: tuple[Fitte
 def fit_shape(frames: list[np.ndarray], x0: np.ndarray, shape: SubjectShape, joints: tuple[FittedJoint, ...],
               *, rounds: int = 4, prior_w: float = 2.0, floor_w: float = 0.3, **fitter_kwargs) -> SubjectShape:
     """Subject shape fitted to person clouds (each (N, 3) world m) of standing frames, poses
-    starting from x0.  Unknowns: log height, log scales (8), log girth and each frame's root
+    starting from x0.  Unknowns: log height, log scales (8), log girth, the clothing thickness
+    (m; pulled towards 0 with prior_w per CLOTHING_PRIOR_M) and each frame's root
     height; residuals: the frames' robust point distances, the ankles at their standing height
     above the floor (y = 0; weight floor_w·√N per metre — the soles are on the floor, which
     separates the height from the segment scales), and a weak pull (prior_w·√(N/1500) per unit
-    log) of the scales and girth towards 1.  Poses and shape alternate for `rounds` rounds."""
+    log) of the scales and girth towards 1, the clothing towards 0.  Poses and shape alternate for `rounds` rounds."""
     n_pts = sum(len(f) for f in frames)
     feet = [JOINT_NAMES.index(n) for n in ("LFoot", "RFoot")]
 
     def make(s):
         dims = BodyDimensions(float(np.clip(np.exp(s[0]), 1.0, 2.5)), dict(zip(_SCALE_KEYS, np.exp(s[1:9]))))
-        return ArticulatedFitter(dims, girth=float(np.exp(s[9])), joints=joints, **fitter_kwargs)
+        return ArticulatedFitter(dims, girth=float(np.exp(s[9])), clothing_m=float(np.clip(s[10], *CLOTHING_RANGE_M)),
+                                 joints=joints, **fitter_kwargs)
 
     s = np.concatenate([[np.log(shape.dims.height_m)], np.log([shape.dims.scale.get(k, 1.0) for k in _SCALE_KEYS]),
-                        [np.log(shape.girth)], np.full(len(frames), x0[1])])
+                        [np.log(shape.girth), shape.clothing_m], np.full(len(frames), x0[1])])
     xs = [x0.copy() for _ in frames]
     delta = fitter_kwargs.get("huber_m", 0.015)
 
@@ -154,26 +166,26 @@ def fit_shape(frames: list[np.ndarray], x0: np.ndarray, shape: SubjectShape, joi
         parts = []
         for k, (x, pts) in enumerate(zip(xs, frames)):
             x = x.copy()
-            x[1] = u[10 + k]
+            x[1] = u[11 + k]
             r = f.signed_distance(x, pts)[0]
             a = np.abs(r)
             parts.append(np.where(a <= delta, r, np.sign(r) * np.sqrt(np.maximum(2 * delta * a - delta**2, 0.0))))
             ankle_y = f.pose(x)[0][feet, 1]
             parts.append(floor_w * np.sqrt(len(pts)) * (ankle_y - f.dims.length_m("ankle_height")))
-        parts.append(prior_w * np.sqrt(n_pts / 1500.0) * u[1:10])
+        parts.append(prior_w * np.sqrt(n_pts / 1500.0) * np.r_[u[1:10], u[10] / CLOTHING_PRIOR_M])
         return np.concatenate(parts)
 
     for _ in range(rounds):
         fitter = make(s)
-        xs = [fitter.fit_frame(pts, np.r_[x[0], s[10 + k], x[2:]], iterations=15).x
+        xs = [fitter.fit_frame(pts, np.r_[x[0], s[11 + k], x[2:]], iterations=15).x
               for k, (x, pts) in enumerate(zip(xs, frames))]
-        s[10:] = [x[1] for x in xs]
+        s[11:] = [x[1] for x in xs]
         r = residuals(s)
         h = 1e-4
         J = np.stack([(residuals(s + h * e) - r) / h for e in np.eye(len(s))], axis=1)
         s = s - np.linalg.lstsq(J, r, rcond=None)[0]
     f = make(s)
-    return SubjectShape(f.dims, f.girth)
+    return SubjectShape(f.dims, f.girth, f.clothing_m)
 
 
 @dataclass(frozen=True)
@@ -222,8 +234,9 @@ class Tracker:
         """The constant-velocity prediction from the two previous frames' parameters."""
         return self.x_prev if self.first else self.x_prev + (self.x_prev - self.x_prev2)
 
-    def step(self, points: np.ndarray, camera: np.ndarray) -> FrameOutcome:
-        """Track one frame's foreground points (N, 3) world m with their camera (N,) indices."""
+    def step(self, points: np.ndarray, camera: np.ndarray, views=None) -> FrameOutcome:
+        """Track one frame's foreground points (N, 3) world m with their camera (N,) indices;
+        views: the frame's FreeSpaceView per camera for the free-space term (None: without)."""
         fitter = self.fitter
         x_pred = self.prediction()
         d = fitter.signed_distance(x_pred, points)[0] if len(points) else np.zeros(0)
@@ -240,7 +253,7 @@ class Tracker:
             return FrameOutcome(x_pred, len(near), np.nan, 0.0, True, in_view, False,
                                 ("no points near the prediction",) if in_view else (), None)
         keep = _subset_index(near, MAX_POINTS, self.rng)
-        fit = fitter.fit_frame(points[keep], x_pred, x_pred)
+        fit = fitter.fit_frame(points[keep], x_pred, x_pred, views=views)
         segments = segment_figures(fit, camera[keep], self.n_cameras)
         beyond = points[(np.abs(d) >= GATE_M) & (np.abs(d) < BAND_M)]
         reasons = lost_reasons(fitter, fit, segments, len(near), beyond)
@@ -300,9 +313,9 @@ def _subset_index(index: np.ndarray, n: int, rng: np.random.Generator) -> np.nda
 
 
 def smooth_forward(fitter: ArticulatedFitter, x_rv_forward: np.ndarray, t_s: np.ndarray, recovered: np.ndarray,
-                   smooth_cutoff_hz: float | None = SMOOTH_CUTOFF_HZ) -> np.ndarray:
+                   smooth_cutoff_hz: float | str | None = SMOOTH_CUTOFF_HZ) -> np.ndarray:
     """The smoothing pass over forward-pass parameters x_rv_forward (F, 3 + 3K) (v1 layout) at
-    times t_s (F,) s: zero-phase low-pass of each stretch between re-initialisations
+    times t_s (F,) s (cutoff in Hz, or "residual": gtcapture.fit.smoothing): zero-phase low-pass of each stretch between re-initialisations
     (recovered (F,) bool) longer than SMOOTH_MIN_FRAMES, hinges kept on their axes; unchanged
     when smooth_cutoff_hz is None."""
     if smooth_cutoff_hz is None:
@@ -321,15 +334,18 @@ def smooth_forward(fitter: ArticulatedFitter, x_rv_forward: np.ndarray, t_s: np.
 
 
 def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
-          largest_cluster=None, smooth_cutoff_hz: float | None = SMOOTH_CUTOFF_HZ, cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
+          largest_cluster=None, smooth_cutoff_hz: float | str | None = SMOOTH_CUTOFF_HZ, cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
           recover: bool = True, **fitter_kwargs) -> TrackResult:
     """Fit a trial's frames.
 
     frames : sequence (len F, indexable) whose items start with (points (N, 3) world m,
-    camera (N,) int) foreground points (further items are ignored); t_s (F,) their times, s;
+    camera (N,) int) foreground points, optionally followed by the frame's FreeSpaceView per
+    camera (gtcapture.fit.free_space; None for a camera left out) for the free-space term
+    (further items are ignored); t_s (F,) their times, s;
     shape : the subject's stored shape (None: fit it); largest_cluster : callable (N, 3) →
     (M, 3) selecting the person in the first frame (it may raise InputError, e.g. for two
-    people); smooth_cutoff_hz : the smoothing pass's cutoff (None: none); cameras : the names
+    people); smooth_cutoff_hz : the smoothing pass's cutoff, Hz, or "residual": each signal's
+    own by residual analysis (gtcapture.fit.smoothing; None: none); cameras : the names
     of the camera indices; progress : called per frame; recover : re-initialise lost tracks.
     """
     rng = np.random.default_rng(seed)
@@ -360,8 +376,8 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
             pts = frames[int(i)][0]
             d = fitter.signed_distance(start.x, pts)[0]
             clouds.append(_subset(pts[np.abs(d) < GATE_M], MAX_POINTS, rng))
-        shape = fit_shape(clouds, start.x, SubjectShape(fitter.dims, fitter.girth), joints, **fitter_kwargs)
-        fitter = ArticulatedFitter(shape.dims, girth=shape.girth, joints=joints, **fitter_kwargs)
+        shape = fit_shape(clouds, start.x, SubjectShape(fitter.dims, fitter.girth, fitter.clothing_m), joints, **fitter_kwargs)
+        fitter = ArticulatedFitter(shape.dims, girth=shape.girth, clothing_m=shape.clothing_m, joints=joints, **fitter_kwargs)
         start = fitter.fit_frame(first, start.x, iterations=20)
 
     tracker = Tracker(fitter, start.x, len(cameras), rng=rng, recover=recover)
@@ -378,7 +394,8 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
         if i == s0 - 1:
             tracker = Tracker(fitter, xs[s0], len(cameras), rng=rng, recover=recover)
         pts, cam = frames[i][:2]
-        out = tracker.step(pts, cam)
+        views = frames[i][2] if len(frames[i]) > 2 else None  # free-space views, if the loader gives them
+        out = tracker.step(pts, cam, views)
         xs[i], n_points[i], mean_res[i], inlier[i] = out.x, out.n_points, out.mean_residual_m, out.inlier_fraction
         held[i], lost[i], recovered[i] = out.held, out.lost, out.recovered
         if out.segments is not None:
