@@ -35,11 +35,19 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from gtcapture.body import JOINT_NAMES, PAPER_JOINTS, BodyDimensions, body_pose_world, paper_joint_rotations, segment_bones_m
+from gtcapture.body import (
+    JOINT_NAMES,
+    PAPER_JOINTS,
+    BodyDimensions,
+    body_pose_world,
+    paper_joint_rotations,
+    segment_bones_m,
+)
 from gtcapture.bvh import forward_kinematics
 from gtcapture.bvh_parse import read_bvh
 from gtcapture.cli import main as gtcapture_main
 from gtcapture.cli.fit import fit_trial, fit_trial_v2
+from gtcapture.errors import InputError
 from gtcapture.fit.skeleton import SequenceFit
 from gtcapture.layout import Trial
 
@@ -116,7 +124,11 @@ def bench_trial(trial: Trial, models: tuple[str, ...] = MODELS) -> dict:
     held = None
     for model in models:
         t = time.perf_counter()
-        fit, t_s, _ = _fit(trial, model)
+        try:
+            fit, t_s, _ = _fit(trial, model)
+        except InputError as e:  # a trial the fit refuses is reported, and the bench goes on
+            out[model] = {"error": str(e)}
+            continue
         runtime_s = time.perf_counter() - t
         p_fit, R_fit = body_pose_world(fit.dims, fit.root_position_m(), fit.R_local())
         fps = len(t_s) / runtime_s
@@ -138,6 +150,8 @@ def bench_trial(trial: Trial, models: tuple[str, ...] = MODELS) -> dict:
                                                "best_lag_ms": _errors(truth, t0, t_s, p_fwd, R_fit)["best_lag_ms"]}
         if held is None:
             held = (t_s, np.broadcast_to(p_fit[:1], p_fit.shape), np.broadcast_to(R_fit[:1], R_fit.shape))
+    if held is None:
+        return out
     t_s, p_hold, R_hold = held
     ref = _errors(truth, t0, t_s, p_hold, R_hold)
     out["reference_first_frame_held"] = {"position_error_mm_mean": ref["position_error_mm"]["mean"],
@@ -147,12 +161,13 @@ def bench_trial(trial: Trial, models: tuple[str, ...] = MODELS) -> dict:
 
 def summary(results: list[dict], model: str) -> dict:
     """Over the trials fitted with `model`: mean of the trials' mean errors, the worst p95 and
-    max, frames over 10 cm, the mean swing error, the largest |lag|, mean jitter (and truth's),
+    max, frames over 10 cm, the mean swing error, how many trials the fit refused, the largest |lag|, mean jitter (and truth's),
     frames per second over all frames."""
-    rs = [r[model] for r in results if model in r]
+    rs = [r[model] for r in results if model in r and "error" not in r[model]]
+    refused = sum(1 for r in results if "error" in r.get(model, {}))
     if not rs:
-        return {}
-    return {"trials": len(rs),
+        return {"refused": refused}
+    return {"trials": len(rs), "refused": refused,
             "position_error_mm_mean": round(float(np.mean([r["position_error_mm"]["mean"] for r in rs])), 1),
             "position_error_mm_p95_worst": max(r["position_error_mm"]["p95"] for r in rs),
             "position_error_mm_max": max(r["position_error_mm"]["max"] for r in rs),

@@ -146,6 +146,17 @@ def test_two_people_from_the_first_frame_are_refused(sequence):
               shape=SubjectShape(DIMS, 1.0), largest_cluster=seg.only_person)
 
 
+def test_stray_pixels_are_no_people(sequence):
+    seg, _, _ = sequence
+    rng = np.random.default_rng(0)
+    # three specks of a few points each, reaching 1.5–2.9 m (flying pixels, a lamp): no person at all
+    specks = np.vstack([c + 0.01 * rng.standard_normal((n, 3)) for c, n in
+                        (((3.4, 2.9, 0.3), 8), ((0.3, 2.4, -2.0), 6), ((0.1, 1.5, -2.0), 6))])
+    with pytest.raises(InputError, match=r"frame 0: no person in view"):
+        track([(specks, np.zeros(len(specks), np.int8))] * 3, np.arange(3) / RATE_HZ,
+              shape=SubjectShape(DIMS, 1.0), largest_cluster=seg.only_person)
+
+
 def test_a_stream_cut_short_is_refused_naming_trial_camera_and_frame(tmp_path, rendered, capsys):
     from gtcapture.cli import main
 

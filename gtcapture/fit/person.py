@@ -21,7 +21,8 @@ from gtcapture.layout import DepthStream, Trial
 
 FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its depth noise)
 PERSON_MIN_HEIGHT_M = 1.0  # a cluster reaching this high above the floor is a standing person …
-PERSON_MIN_SHARE = 0.25  # … when it has at least this share of the largest cluster's points
+PERSON_MIN_SHARE = 0.25  # … when it has at least this share of the largest cluster's points …
+PERSON_MIN_POINTS = 100  # … and at least this many (a few stray pixels reaching high are no one)
 CUT_SHORT_S = 1.0  # a stream ending (or starting) this much before (after) another's is cut short
 
 
@@ -182,10 +183,11 @@ class PersonSegmenter:
     def only_person(self, points_world: np.ndarray) -> np.ndarray:
         """The largest cluster of points (N, 3), the subject alone in view; InputError when
         another cluster is a standing person too (reaching PERSON_MIN_HEIGHT_M, with at least
-        PERSON_MIN_SHARE of the largest one's points): the fit could not tell which is the
-        subject."""
+        PERSON_MIN_POINTS points and PERSON_MIN_SHARE of the largest one's): the fit could not
+        tell which is the subject."""
         found = self.clusters(points_world)
-        people = [c for c in found if c[:, 1].max() >= PERSON_MIN_HEIGHT_M and len(c) >= PERSON_MIN_SHARE * len(found[0])]
+        people = [c for c in found if c[:, 1].max() >= PERSON_MIN_HEIGHT_M
+                  and len(c) >= max(PERSON_MIN_POINTS, PERSON_MIN_SHARE * len(found[0]))]
         if len(people) > 1:
             where = ", ".join(f"{len(c)} points reaching {c[:, 1].max():.2f} m at x, z = "
                               f"({c[:, 0].mean():.2f}, {c[:, 2].mean():.2f}) m" for c in people)
