@@ -149,3 +149,21 @@ def test_bvh_motion_from_a_real_file():
     # after the lead-in, the file's joints move as in the file (non-root joints are heading-free)
     _, R_file = raw.pose(np.array([0.05]))
     np.testing.assert_allclose(R_start[0, 1:], R_file[0, 1:], atol=2e-3)
+
+
+def test_a_clip_recorded_far_from_the_origin_is_performed_in_the_capture_volume(tmp_path):
+    from gtcapture.bvh import write_bvh
+    from gtcapture.retarget import body_bvh
+    from gtcapture.sim.motion import bvh_motion
+
+    n = 60  # 2 s at 30 Hz: a walk from 4.4 m to 2.9 m behind the file's origin
+    root_m = np.stack([np.full(n, 0.3), np.full(n, 0.92), np.linspace(-4.4, -2.9, n)], axis=1)
+    R = np.broadcast_to(np.eye(3), (n, len(JOINT_NAMES), 3, 3)).copy()
+    path = write_bvh(tmp_path / "far.bvh", body_bvh(DIMS, root_m, R, 1 / 30))
+    m = bvh_motion(path, dims=DIMS)
+    root, _ = m.pose(np.linspace(0.0, m.duration_s, 400))
+    middle = 0.5 * (root.min(axis=0) + root.max(axis=0))
+    assert abs(middle[0]) < 0.005 and abs(middle[2]) < 0.005  # the path is centred on the world origin
+    assert np.ptp(root[:, 2]) == pytest.approx(1.5, abs=0.01)  # and walked as in the file
+    kept = bvh_motion(path, dims=DIMS, calibration_pose=False)  # the file as it is
+    assert kept.pose(np.array([0.0]))[0][0, 2] == pytest.approx(-4.4, abs=0.01)

@@ -186,8 +186,11 @@ def bvh_motion(path: str | Path, *, dims: BodyDimensions | None = None, seconds:
     speed : plays the file `speed` times faster; seconds : keeps the first `seconds` of the result.
     calibration_pose : as in the studio, the subject first holds the T-pose facing north for
     TPOSE_HOLD_S, then blends (min-jerk, BVH_LEAD_IN_S) into the file's first frame; the file's
-    motion is turned about the vertical so that it starts facing north (+z) too.  False keeps
-    the file as it is (start pose and heading).  joint_map : as gtcapture.retarget.retarget_to_body
+    motion is turned about the vertical so that it starts facing north (+z) too, and moved
+    along the floor so that its horizontal path (the root's x, z range over the kept seconds)
+    is centred on the capture volume (the world origin): a clip recorded anywhere is performed
+    in view of the studio's cameras.  False keeps the file as it is (start pose, heading and
+    place).  joint_map : as gtcapture.retarget.retarget_to_body
     (default: matched by role).
     """
     if not 0.2 <= speed <= 3.0:
@@ -206,6 +209,9 @@ def bvh_motion(path: str | Path, *, dims: BodyDimensions | None = None, seconds:
     if seconds is not None:
         keep = t <= seconds + 1e-9
         t, root, R = t[keep], root[keep], R[keep]
+    if calibration_pose:
+        middle = 0.5 * (root.min(axis=0) + root.max(axis=0))
+        root = root - [middle[0], 0.0, middle[2]]
     return SplineMotion(Path(path).stem, res.dims, t, root, R)
 
 
