@@ -59,11 +59,23 @@ def test_samples_lie_on_the_capsule_surfaces(rng):
 
 
 def test_gradient_and_gauss_newton_match_finite_differences(scene):
+    import copy
+
     _, views, fitter, x_fit, _ = scene
     x = _raise_left_arm(fitter, x_fit, -0.5)  # the arm out in the free space beside the body
     x[:3] += [0.03, 0.0, 0.02]
     A, g, cost, n_free = fitter.free_space(x, views)
     assert n_free > 10 and cost > 0
+    # the gradient is the Huber cost's own (samples both within and beyond its scale)
+    h = 1e-7
+    g_fd = np.array([(fitter.free_space(x + h * e, views)[2] - fitter.free_space(x - h * e, views)[2]) / (2 * h)
+                     for e in np.eye(len(x))])
+    np.testing.assert_allclose(g, g_fd, rtol=1e-4, atol=1e-6 * np.abs(g).max())
+
+    # without the Huber loss, the Gauss–Newton matrix is JᵀJ of the residuals
+    plain = copy.copy(fitter)
+    plain.huber_m, plain.free_space_w = np.inf, 1.0
+    A, g, _, _ = plain.free_space(x, views)
 
     def residuals(x):
         p, R = fitter.pose(x)
@@ -74,12 +86,12 @@ def test_gradient_and_gauss_newton_match_finite_differences(scene):
                 # one sample at a time: its residual is √(2 cost)
                 c = free_space_normal_equations(samples[s:s + 1], fitter._sample_owner[s:s + 1], fitter.moves,
                                                 *fitter.kinematics(x)[2:], v.distance_px, v.depth_m, v.K,
-                                                v.T_cam_world, FREE_MARGIN_M, MIN_HEIGHT_M, 1.0)[2]
+                                                v.T_cam_world, FREE_MARGIN_M, MIN_HEIGHT_M, 1.0, np.inf)[2]
                 out.append(np.sqrt(2 * c))
         return np.array(out)
 
-    h = 1e-7
     r = residuals(x)
+    assert r.max() > fitter.huber_m  # some samples are beyond the Huber scale: the first check meant something
     J = np.stack([(residuals(x + h * e) - residuals(x - h * e)) / (2 * h) for e in np.eye(len(x))], axis=1)
     np.testing.assert_allclose(g, J.T @ r, rtol=1e-4, atol=1e-6 * np.abs(g).max())
     np.testing.assert_allclose(A, J.T @ J, rtol=1e-4, atol=1e-6 * np.abs(A).max())

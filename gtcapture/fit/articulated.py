@@ -73,13 +73,18 @@ class ArticulatedFitter:
     joints : the fitted joints (FITTED_JOINTS, or joints.all_balls() for free 3-DOF elbows and
     knees); huber_m : Huber scale, m; predict_w, rest_w, upright_w, rom_w : prior weights (per
     rad or m, against point distances in m, per N_REF_POINTS points); free_space_w : weight of
-    the free-space residuals (gtcapture.fit.free_space; per m, per N_REF_POINTS points), used
-    when fit_frame is given camera views; iterations : LM steps.
+    the free-space residuals (gtcapture.fit.free_space, Huber-robust at huber_m; per m, per
+    N_REF_POINTS points), used when fit_frame is given camera views — 0.6 measured on 6 s
+    two-Kinect trials (bench/bench_skeleton_fit.py): mean joint error upper-arms 19.5 mm, CMU
+    131_01 33.4, 131_03 38.3, Bandai run 38.4 (without the term 19.6 / 33.1 / 48.9 / 38.0; at
+    1.0 19.4 / 36.1 / 48.9 / 38.5 and without the Huber loss 19.4 / 46.2 / 57.9 / 37.6; at 0.3
+    a sparsely seen arm is no longer held in the silhouettes, tests/test_free_space.py);
+    iterations : LM steps.
     """
 
     def __init__(self, dims: BodyDimensions, *, girth: float = 1.0, clothing_m: float = 0.0, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
                  huber_m: float = 0.015, predict_w: float = 0.15, rest_w: float = 0.05, upright_w: float = 3.0,
-                 rom_w: float = 3.0, free_space_w: float = 1.0, iterations: int = 8):
+                 rom_w: float = 3.0, free_space_w: float = 0.6, iterations: int = 8):
         if [j.name for j in joints] != [j.name for j in FITTED_JOINTS]:
             raise InputError(f"joints must be {[j.name for j in FITTED_JOINTS]} in that order")
         self.dims, self.girth, self.joints = dims, girth, joints
@@ -211,7 +216,7 @@ class ArticulatedFitter:
                 continue
             Av, gv, cv, nv = free_space_normal_equations(samples, self._sample_owner, self.moves, omega, pivot,
                                                          view.distance_px, view.depth_m, view.K, view.T_cam_world,
-                                                         FREE_MARGIN_M, MIN_HEIGHT_M, weight)
+                                                         FREE_MARGIN_M, MIN_HEIGHT_M, weight, self.huber_m)
             A += Av
             g += gv
             cost += cv

@@ -106,10 +106,12 @@ def _bilinear(img, u, v):
 
 @numba.njit(cache=True, nogil=True)
 def free_space_normal_equations(samples, owner, moves, omega, pivot, distance_px, depth_m, K, T_cam_world,
-                                margin_m, min_height_m, weight):
-    """Gauss–Newton normal equations of ½ weight² Σ r_s², r_s = DT(u_s, v_s) · z_s / fx for
-    the samples s at least min_height_m above the floor (world y) whose nearest pixel's reading
-    is more than margin_m behind them.
+                                margin_m, min_height_m, weight, huber_m):
+    """Gauss–Newton normal equations (iteratively reweighted) of weight² Σ ρ(r_s), ρ Huber's
+    loss of scale huber_m (½ r² within it, linear beyond: a limb far outside the silhouettes,
+    a lost track, pulls with a bounded force instead of flinging the fit), r_s = DT(u_s, v_s) ·
+    z_s / fx for the samples s at least min_height_m above the floor (world y) whose nearest
+    pixel's reading is more than margin_m behind them.
 
     samples (S, 3) world m, posed; owner (S,) capsule of each; moves (P, D) bool; omega, pivot
     (D, 3) the rotational DOFs' world axes and pivots; distance_px, depth_m (h, w) and K (4,)
@@ -151,7 +153,12 @@ def free_space_normal_equations(samples, owner, moves, omega, pivot, distance_px
             continue
         n_free += 1
         r = dt * qz / fx
-        cost += 0.5 * w2 * r * r
+        if r <= huber_m:
+            wr = w2
+            cost += 0.5 * w2 * r * r
+        else:
+            wr = w2 * huber_m / r
+            cost += w2 * huber_m * (r - 0.5 * huber_m)
         # dr/dq = (z/fx) (∂DT/∂u du/dq + ∂DT/∂v dv/dq) + DT/fx · ∂z/∂q
         c = qz / fx
         gx = c * ddu * fx / qz
@@ -175,7 +182,7 @@ def free_space_normal_equations(samples, owner, moves, omega, pivot, distance_px
                 k += 1
         for a_ in range(k):
             ia = active[a_]
-            wa = w2 * row[ia]
+            wa = wr * row[ia]
             g[ia] += wa * r
             for b_ in range(a_, k):
                 A[ia, active[b_]] += wa * row[active[b_]]
