@@ -60,6 +60,40 @@ def signed_distances(points, a, b, r0, r1):
 
 
 @numba.njit(cache=True, nogil=True)
+def accumulate_residual(A, g, row, active, moves_p, omega, pivot, px, py, pz, mx, my, mz, w, r):
+    """Add one residual r, weighted w (IRLS), to the Gauss–Newton normal equations A (M, M)
+    (upper triangle; `mirror` fills the rest) and g (M,).  Its gradient with respect to the
+    world position (px, py, pz) of the point it belongs to is (mx, my, mz); the point moves
+    with +δ under a root translation δ and with ω_d × (p − pivot_d) under each DOF d it is
+    carried by (moves_p (D,) bool).  row (M,) and active (M,) int are scratch."""
+    row[0], row[1], row[2] = mx, my, mz
+    active[0], active[1], active[2] = 0, 1, 2
+    k = 3
+    for d in range(omega.shape[0]):
+        if moves_p[d]:
+            vx, vy, vz = px - pivot[d, 0], py - pivot[d, 1], pz - pivot[d, 2]
+            # m · (ω × v) = ω · (v × m)
+            row[3 + d] = (omega[d, 0] * (vy * mz - vz * my) + omega[d, 1] * (vz * mx - vx * mz)
+                          + omega[d, 2] * (vx * my - vy * mx))
+            active[k] = 3 + d
+            k += 1
+    for u in range(k):
+        iu = active[u]
+        wu = w * row[iu]
+        g[iu] += wu * r
+        for v in range(u, k):
+            A[iu, active[v]] += wu * row[active[v]]
+
+
+@numba.njit(cache=True, nogil=True)
+def mirror(A):
+    """Copy the upper triangle of A (M, M) into its lower one, in place."""
+    for u in range(A.shape[0]):
+        for v in range(u):
+            A[u, v] = A[v, u]
+
+
+@numba.njit(cache=True, nogil=True)
 def normal_equations(points, a, b, r0, r1, moves, omega, pivot, huber_m):
     """Gauss–Newton normal equations of Σ ρ(r_i), ρ the Huber function of scale huber_m.
 
@@ -94,26 +128,8 @@ def normal_equations(points, a, b, r0, r1, moves, omega, pivot, huber_m):
         else:
             w = huber_m / ar
             cost += huber_m * (ar - 0.5 * huber_m)
-        row[0], row[1], row[2] = -nx, -ny, -nz
-        active[0], active[1], active[2] = 0, 1, 2
-        k = 3
-        for d in range(D):
-            if moves[p, d]:
-                vx, vy, vz = px - pivot[d, 0], py - pivot[d, 1], pz - pivot[d, 2]
-                # −ω · (v × m)
-                row[3 + d] = -(omega[d, 0] * (vy * nz - vz * ny) + omega[d, 1] * (vz * nx - vx * nz)
-                               + omega[d, 2] * (vx * ny - vy * nx))
-                active[k] = 3 + d
-                k += 1
-        for u in range(k):
-            iu = active[u]
-            wu = w * row[iu]
-            g[iu] += wu * r
-            for v in range(u, k):
-                A[iu, active[v]] += wu * row[active[v]]
-    for u in range(M):
-        for v in range(u):
-            A[u, v] = A[v, u]
+        accumulate_residual(A, g, row, active, moves[p], omega, pivot, px, py, pz, -nx, -ny, -nz, w, r)
+    mirror(A)
     return A, g, cost, dist, nearest
 
 

@@ -28,6 +28,8 @@ import cv2
 import numba
 import numpy as np
 
+from gtcapture.fit.capsule_kernel import accumulate_residual, mirror
+
 FREE_MARGIN_M = 0.05  # a reading this far behind a model point makes the point's pixel free space
 # Samples lower than this (world y, m) are left out: within the foreground test's margin (5 cm)
 # of the floor the soles' pixels are background whether or not a foot is there, and a toe 1 cm
@@ -168,25 +170,6 @@ def free_space_normal_equations(samples, owner, moves, omega, pivot, distance_px
         mx = R[0, 0] * gx + R[1, 0] * gy + R[2, 0] * gz
         my = R[0, 1] * gx + R[1, 1] * gy + R[2, 1] * gz
         mz = R[0, 2] * gx + R[1, 2] * gy + R[2, 2] * gz
-        row[0], row[1], row[2] = mx, my, mz
-        active[0], active[1], active[2] = 0, 1, 2
-        k = 3
-        p = owner[s]
-        for d in range(D):
-            if moves[p, d]:
-                vx, vy, vz = sx - pivot[d, 0], sy - pivot[d, 1], sz - pivot[d, 2]
-                # m · (ω × v) = ω · (v × m)
-                row[3 + d] = (omega[d, 0] * (vy * mz - vz * my) + omega[d, 1] * (vz * mx - vx * mz)
-                              + omega[d, 2] * (vx * my - vy * mx))
-                active[k] = 3 + d
-                k += 1
-        for a_ in range(k):
-            ia = active[a_]
-            wa = wr * row[ia]
-            g[ia] += wa * r
-            for b_ in range(a_, k):
-                A[ia, active[b_]] += wa * row[active[b_]]
-    for a_ in range(M):
-        for b_ in range(a_):
-            A[a_, b_] = A[b_, a_]
+        accumulate_residual(A, g, row, active, moves[owner[s]], omega, pivot, sx, sy, sz, mx, my, mz, wr, r)
+    mirror(A)
     return A, g, cost, n_free
