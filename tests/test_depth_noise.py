@@ -18,6 +18,7 @@ from gtcapture.sim.depth_noise import (
     dropout_probability,
     gaussian_sigma_m,
     measure_plane_noise,
+    out_of_range,
     quantisation_step_m,
     v1_depth_from_disparity,
     v1_disparity_from_depth,
@@ -88,10 +89,11 @@ def test_gaussian_part_is_reduced_by_the_quantisation():
 
 def test_dropouts_range_and_grazing():
     m = noise_model("v2")
-    assert dropout_probability(m, 0.3, 0.0) == 1.0 and dropout_probability(m, 5.0, 0.0) == 1.0
-    assert dropout_probability(m, 2.0, 0.0) == pytest.approx(m.random_dropout)
-    assert dropout_probability(m, 2.0, np.deg2rad(88)) == 1.0
-    p = dropout_probability(m, np.full(5, 2.0), np.deg2rad([60, 72, 76, 80, 84]))
+    assert out_of_range(m, np.array([0.3, 5.0, np.nan])).all() and not out_of_range(m, 2.0)
+    assert dropout_probability(m, 0.0) == pytest.approx(m.random_dropout)
+    assert dropout_probability(m, np.deg2rad(88)) == 1.0
+    assert dropout_probability(m, 0.0, extra_dropout=0.5) == pytest.approx(1.0 - 0.5 * (1.0 - m.random_dropout))
+    p = dropout_probability(m, np.deg2rad([60, 72, 76, 80, 84]))
     assert np.all(np.diff(p) > 0)
     rng = np.random.default_rng(0)
     z = np.array([[0.3, 2.0, 6.0, np.nan]])

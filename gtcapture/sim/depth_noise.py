@@ -69,16 +69,21 @@ def gaussian_sigma_m(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndar
     return np.sqrt(np.maximum((gain * axial_sigma_m(model, z_m, theta_rad)) ** 2 - quant_var, 0.0))
 
 
-def dropout_probability(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
-    """Probability (H, W) that a pixel reports no reading: out of range → 1, a smooth ramp at
-    grazing incidence, and the model's random dropout rate everywhere."""
-    z = as_float(z_m)
+def dropout_probability(model: DepthNoiseModel, theta_rad: np.ndarray, extra_dropout=None) -> np.ndarray:
+    """Probability (shape of theta_rad) that a pixel at an in-range depth reports no reading:
+    a smooth ramp at grazing incidence, the model's random dropout rate everywhere and, if
+    given, a further probability extra_dropout (broadcastable).  Out of range see `out_of_range`."""
     ramp = np.clip((as_float(theta_rad) - model.grazing_start_rad)
                    / (model.grazing_full_rad - model.grazing_start_rad), 0.0, 1.0)
     grazing = ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep
-    p = 1.0 - (1.0 - grazing) * (1.0 - model.random_dropout)
-    out_of_range = ~((z >= model.z_min_m) & (z <= model.z_max_m))
-    return np.where(out_of_range, 1.0, p)
+    kept = (1.0 - grazing) * (1.0 - model.random_dropout)
+    return 1.0 - (kept if extra_dropout is None else kept * (1.0 - extra_dropout))
+
+
+def out_of_range(model: DepthNoiseModel, z_m: np.ndarray) -> np.ndarray:
+    """(shape of z_m) bool: depths the sensor reports nothing at (outside its range, or NaN)."""
+    z = as_float(z_m)
+    return ~((z >= model.z_min_m) & (z <= model.z_max_m))
 
 
 # A depth edge: a 4-neighbour farther by more than max(3 cm, 2 % of the depth).  The relative
@@ -118,58 +123,92 @@ class PixelEffects:
     extra_dropout: np.ndarray | None = None
 
 
-def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseModel,
-                      rng: np.random.Generator, *, behind_edge_m: np.ndarray | None = None,
-                      effects: PixelEffects = PixelEffects()) -> np.ndarray:
-    """Noisy depth (H, W) metres from the clean one (float32 or float64 as z_m); 0 = no reading.
+@dataclass(frozen=True)
+class NoiseTerms:
+    """What a frame's noise takes from its clean geometry alone, flat over the pixels (N,)
+    float32: sigma_m — σ (m) of the Gaussian depth noise (`gaussian_sigma_m` at the pixel's
+    clean depth and incidence, times its gain; 0 where nothing is hit); p_drop — probability
+    of no reading at an in-range depth (`dropout_probability`; 1 where nothing is hit).
+    Computed once for a scene that holds still (`noise_terms`), drawn from every frame
+    (`draw_depth_noise`)."""
 
-    z_m : (H, W) float clean depth along the optical axis, NaN = nothing hit.
-    theta_rad : (H, W) incidence angle between surface normal and viewing ray.
-    behind_edge_m : (H, W) from `depth_edges` (NaN off edges); None = no edge effects.
-    effects : per-pixel gains, biases and dropouts (`PixelEffects`).
+    sigma_m: np.ndarray
+    p_drop: np.ndarray
+
+    def with_pixels(self, index: np.ndarray, terms: "NoiseTerms") -> "NoiseTerms":
+        """A copy with the pixels at flat indices index (K,) taken from terms (K,)."""
+        sigma, p_drop = self.sigma_m.copy(), self.p_drop.copy()
+        sigma[index], p_drop[index] = terms.sigma_m, terms.p_drop
+        return NoiseTerms(sigma, p_drop)
+
+
+def noise_terms(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray, *, sigma_gain=None,
+                extra_dropout=None) -> NoiseTerms:
+    """The NoiseTerms of clean depths z_m (any shape, m along the optical axis, NaN = nothing
+    hit) at incidences theta_rad (same shape, rad; NaN = grazing), with the effects' σ gain
+    and extra dropout probability (same size or None; `PixelEffects`).  The noise's σ is the
+    model's at the true surface: the biases added before the draw do not change it."""
+    z = as_float(z_m).reshape(-1)
+    hit = np.isfinite(z)
+    theta = np.where(np.isnan(theta_rad), HALF_PI, theta_rad).reshape(-1).astype(z.dtype, copy=False)
+    gain = 1.0 if sigma_gain is None else np.asarray(sigma_gain).reshape(-1)
+    extra = None if extra_dropout is None else np.asarray(extra_dropout).reshape(-1)
+    sigma = gaussian_sigma_m(model, np.where(hit, z, model.z_min_m), theta, gain)
+    p_drop = dropout_probability(model, theta, extra)
+    return NoiseTerms(np.where(hit, sigma, 0.0).astype(z.dtype, copy=False),
+                      np.where(hit, p_drop, 1.0).astype(z.dtype, copy=False))
+
+
+def draw_depth_noise(z_m: np.ndarray, terms: NoiseTerms, model: DepthNoiseModel, rng: np.random.Generator, *,
+                     behind_edge_m: np.ndarray | None = None, bias_m: np.ndarray | None = None,
+                     disparity_offset: np.ndarray | None = None) -> np.ndarray:
+    """Noisy depth (shape and float dtype of z_m) metres; 0 = no reading.
+
+    z_m : depth along the optical axis (m), NaN = nothing hit (its clean depth, or that of a
+        frame whose motion smeared or shadowed some pixels: NaN there reads nothing).
+    terms : `noise_terms` of the clean geometry (flat, z_m.size).
+    behind_edge_m : from `depth_edges` (NaN off edges); None = no edge effects.
+    bias_m, disparity_offset : the effects' depth bias and v1 disparity offset (`PixelEffects`).
     Order: flying pixels at edges, biases, Gaussian axial noise, quantisation (v1 disparity,
     with its offset), dropouts (range, grazing angle, random, edges, extra), rounding to the
     1 mm output step.
     """
     z_m = as_float(z_m)
-    hit = np.flatnonzero(np.isfinite(z_m))
-    z = z_m.reshape(-1)[hit]  # a copy: only pixels that see something get noise
-    theta = as_float(theta_rad).reshape(-1)[hit]
-    theta[np.isnan(theta)] = HALF_PI
-
-    def at_hits(a):
-        return None if a is None else np.asarray(a).reshape(-1)[hit].astype(z.dtype, copy=False)
-
-    gain, bias, disp, extra = (at_hits(a) for a in (effects.sigma_gain, effects.bias_m, effects.disparity_offset,
-                                                     effects.extra_dropout))
+    z = z_m.reshape(-1).copy()
     edge_drop = np.zeros(0, dtype=np.int64)
     if behind_edge_m is not None:
-        behind = as_float(behind_edge_m).reshape(-1)[hit]
-        edge = np.flatnonzero(~np.isnan(behind))
+        behind = as_float(behind_edge_m).reshape(-1)
+        edge = np.flatnonzero(~np.isnan(behind) & np.isfinite(z))
         with np.errstate(invalid="ignore"):
             farther = np.isfinite(behind[edge]) & (behind[edge] > z[edge])
         fly = edge[farther & (rng.random(len(edge)) < model.flying_pixel_prob)]
         z[fly] += rng.random(len(fly)) * (behind[fly] - z[fly])
         edge_drop = edge[rng.random(len(edge)) < model.edge_dropout_prob]
-    if bias is not None:
-        z += bias
-    sigma = gaussian_sigma_m(model, z, theta, 1.0 if gain is None else gain).astype(z.dtype, copy=False)
-    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * sigma
+    if bias_m is not None:
+        z += np.asarray(bias_m).reshape(-1)
+    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * terms.sigma_m
     if model.disparity_quantised:
         d = v1_disparity_from_depth(np.maximum(z_noisy, 1e-3))
-        if disp is not None:
-            d = np.minimum(d + disp, NYU_DISPARITY_OFFSET - 1.0)
+        if disparity_offset is not None:
+            d = np.minimum(d + np.asarray(disparity_offset).reshape(-1), NYU_DISPARITY_OFFSET - 1.0)
         z_noisy = v1_depth_from_disparity(np.rint(d))
-    p_drop = dropout_probability(model, z_noisy, theta)
-    if extra is not None:
-        p_drop = 1.0 - (1.0 - p_drop) * (1.0 - extra)
-    drop = rng.random(len(z), dtype=np.float32) < p_drop
+    drop = rng.random(len(z), dtype=np.float32) < terms.p_drop
+    drop |= out_of_range(model, z_noisy)
     drop[edge_drop] = True
     z_noisy = np.round(z_noisy / OUTPUT_STEP_M) * OUTPUT_STEP_M
     z_noisy[drop] = 0.0
-    out = np.zeros(z_m.size, dtype=z_m.dtype)
-    out[hit] = z_noisy
-    return out.reshape(z_m.shape)
+    return z_noisy.astype(z_m.dtype, copy=False).reshape(z_m.shape)
+
+
+def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseModel,
+                      rng: np.random.Generator, *, behind_edge_m: np.ndarray | None = None,
+                      effects: PixelEffects = PixelEffects()) -> np.ndarray:
+    """Noisy depth (H, W) metres (float32 or float64 as z_m; 0 = no reading) of one frame of
+    clean depth z_m (H, W) m (NaN = nothing hit) at incidences theta_rad (H, W) rad, with the
+    effects' per-pixel gains, biases and dropouts: `noise_terms` then `draw_depth_noise`."""
+    terms = noise_terms(model, z_m, theta_rad, sigma_gain=effects.sigma_gain, extra_dropout=effects.extra_dropout)
+    return draw_depth_noise(z_m, terms, model, rng, behind_edge_m=behind_edge_m, bias_m=effects.bias_m,
+                            disparity_offset=effects.disparity_offset)
 
 
 # RANSAC's band (± ransac_threshold_m) would truncate the noise of a far v1 plane (σ ≈ 26 mm at

@@ -35,7 +35,14 @@ from gtcapture.depth_model import DepthNoiseModel, axial_sigma_m, lateral_sigma_
 from gtcapture.errors import InputError
 from gtcapture.frames import check_transform, make_transform
 from gtcapture.layout import DepthStream
-from gtcapture.sim.depth_noise import PixelEffects, PlaneNoise, apply_depth_noise, depth_edges, measure_plane_noise
+from gtcapture.sim.depth_noise import (
+    NoiseTerms,
+    PlaneNoise,
+    depth_edges,
+    draw_depth_noise,
+    measure_plane_noise,
+    noise_terms,
+)
 from gtcapture.sim.sensor_effects import (
     DeviceErrors,
     SensorEffects,
@@ -45,6 +52,7 @@ from gtcapture.sim.sensor_effects import (
     edge_noise_gain,
     illumination_ratio,
     interference_effects,
+    interference_stripes_m,
     motion_smear,
     multipath_bias_image,
     normalised_radius,
@@ -250,20 +258,29 @@ class _Scene:
 class _Geometry:
     """The clean cast of one frame's world (all (H·W,) flat): depth t (m along the ray with
     z = 1, inf = miss), incidence theta (rad), world normals (H·W, 3), the scenes cast, and
-    what the noise and the effects derive from the geometry alone: the depth edges (depth
+    what the noise and the effects derive from the geometry alone (`DepthCamera._geometry`,
+    kept while the scene holds still): the clean depth z (NaN = miss), the depth edges (depth
     behind each edge pixel, NaN elsewhere, `depth_edges`), the band of pixels whose rays the
-    lateral noise jitters (flat indices (K,)) with their σ_L (K,) px, the multipath bias and
-    the irradiance from the other cameras' illuminators over this one's."""
+    lateral noise jitters (flat indices (K,)) with their σ_L (K,) px, the multipath bias, the
+    irradiance from the other cameras' illuminators over this one's, the σ gain, extra
+    dropout probability and stripe strength of the effects, the surface's depth bias
+    (multipath + the device's, m) and the noise's terms (`noise_terms`)."""
 
     t: np.ndarray
     theta: np.ndarray
     normals_world: np.ndarray
     scenes: list
+    z: np.ndarray | None = None
     behind_edge_m: np.ndarray | None = None
     band: np.ndarray | None = None
     band_sigma_px: np.ndarray | None = None
     multipath_m: np.ndarray | None = None
     lit_ratio: np.ndarray | None = None
+    sigma_gain: np.ndarray | None = None
+    extra_dropout: np.ndarray | None = None
+    stripe_strength: np.ndarray | None = None
+    bias_m: np.ndarray | None = None
+    terms: NoiseTerms | None = None
 
 
 class DepthCamera:
@@ -408,14 +425,15 @@ class DepthCamera:
         return z
 
     def _geometry(self, meshes_world: list[trimesh.Trimesh]) -> _Geometry:
-        """`_clean` plus the geometry-only effects, reused while the meshes do not move (a held
-        board, a subject standing still): the key is the bytes of every vertex."""
+        """`_clean` plus the geometry-only effects and noise terms, reused while the meshes do
+        not move (a held board, a subject standing still): the key is the bytes of every vertex."""
         key = _vertex_key(meshes_world)
         if self._last is not None and self._last[0] == key:
             return self._last[1]
         geo = self._clean(meshes_world)
         h, w = self.shape
-        z = np.where(np.isfinite(geo.t), geo.t, np.nan).reshape(h, w)
+        geo.z = np.where(np.isfinite(geo.t), geo.t, np.nan)
+        z = geo.z.reshape(h, w)
         # Lateral noise: the pixels next to a depth edge see the edge displaced by σ_L px
         # (Nguyen 2012); `_render_noisy` re-casts those rays through jittered sub-pixel positions.
         geo.behind_edge_m = depth_edges(z).reshape(-1)
@@ -425,11 +443,25 @@ class DepthCamera:
             n_cam = (geo.normals_world @ self.T_world_cam[:3, :3]).reshape(h, w, 3)
             geo.multipath_m = multipath_bias_image(z, n_cam, self._dirs_cam.reshape(h, w, 3), self.effects,
                                                    self.intrinsics.fx).reshape(-1)
+        geo.sigma_gain = None if self._edge_gain is None else self._edge_gain.reshape(-1)
         if self.effects.interference and self.other_cameras:
-            geo.lit_ratio = self._lit_by_others(np.where(np.isfinite(geo.t), geo.t, np.nan), geo.normals_world,
-                                                geo.scenes)
+            geo.lit_ratio = self._lit_by_others(geo.z, geo.normals_world, geo.scenes)
+            lit_gain, geo.stripe_strength, holes = interference_effects(geo.lit_ratio.reshape(h, w), self.effects)
+            geo.sigma_gain = lit_gain.reshape(-1) if geo.sigma_gain is None else geo.sigma_gain * lit_gain.reshape(-1)
+            geo.extra_dropout = holes.reshape(-1)
+        geo.bias_m = self._surface_bias_m(geo.z, geo.multipath_m)
+        geo.terms = noise_terms(self.noise, geo.z, geo.theta, sigma_gain=geo.sigma_gain,
+                                extra_dropout=geo.extra_dropout)
         self._last = (key, geo)
         return geo
+
+    def _surface_bias_m(self, z: np.ndarray, multipath_m: np.ndarray | None) -> np.ndarray | None:
+        """The depth bias (K,) float32 m of surface points at clean depths z (K,) m: multipath
+        (K,) m, or None, plus the device's bias; None when there is neither."""
+        if not (self.effects.device_errors and (self.device.depth_bias_m or self.device.depth_bias_per_m)):
+            return multipath_m
+        device = np.nan_to_num(depth_bias_m(z, self.device)).astype(np.float32)
+        return device if multipath_m is None else multipath_m + device
 
     @staticmethod
     def _incidence_rad(unit_world: np.ndarray, normals_world: np.ndarray) -> np.ndarray:
@@ -457,10 +489,12 @@ class DepthCamera:
     def _render_noisy(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator,
                       meshes_before: list[trimesh.Trimesh] | None = None) -> np.ndarray:
         """Noisy depth (H, W) float32 metres, 0 = no reading (the renderer works in float32,
-        open3d's ray precision; 1 mm output steps need far less)."""
+        open3d's ray precision; 1 mm output steps need far less).  While the scene holds still
+        only the random parts are drawn per frame: the lateral jitter of the band's rays (and
+        their noise terms), the flying pixels, the stripes, the Gaussian noise, the dropouts."""
         h, w = self.shape
         geo = self._geometry(meshes_world)
-        t, theta, band = geo.t.copy(), geo.theta.copy(), geo.band
+        z, band, terms, bias = geo.z, geo.band, geo.terms, geo.bias_m
         if len(band):
             jitter = rng.standard_normal((len(band), 2)) * geo.band_sigma_px[:, None]
             dirs = self._dirs_cam[band].copy()
@@ -468,34 +502,27 @@ class DepthCamera:
             dirs[:, 1] += jitter[:, 1] / self.intrinsics.fy
             t_band, n_band = self._cast_all(geo.scenes, dirs)
             unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-            t[band] = t_band
-            theta[band] = self._incidence_rad(unit @ self.T_world_cam[:3, :3].T, n_band)
+            z = z.copy()
+            z[band] = np.where(np.isfinite(t_band), t_band, np.nan)
+            theta_band = self._incidence_rad(unit @ self.T_world_cam[:3, :3].T, n_band)
             # Keep the edges found before the jitter: a pixel that now sees the background has
-            # z ≈ its "behind" depth, and apply_depth_noise mixes only towards a farther depth.
-        z = np.where(np.isfinite(t), t, np.nan)
+            # z ≈ its "behind" depth, and draw_depth_noise mixes only towards a farther depth.
+            terms = terms.with_pixels(band, noise_terms(
+                self.noise, z[band], theta_band,
+                sigma_gain=None if geo.sigma_gain is None else geo.sigma_gain[band],
+                extra_dropout=None if geo.extra_dropout is None else geo.extra_dropout[band]))
+            if bias is not None:
+                bias = bias.copy()
+                bias[band] = self._surface_bias_m(z[band], None if geo.multipath_m is None else geo.multipath_m[band])
         if self.effects.motion_artefacts and meshes_before is not None and _vertex_key(meshes_before) != self._last[0]:
             z = motion_smear(z, self._clean_depth(meshes_before), self.effects, rng)
         if self.noise.projector_baseline_m > 0:
             z = np.where(self._in_projector_shadow(z, geo.scenes), np.nan, z)
-        return apply_depth_noise(z.reshape(h, w), theta.reshape(h, w), self.noise, rng,
-                                 behind_edge_m=geo.behind_edge_m.reshape(h, w),
-                                 effects=self._pixel_effects(z, geo, rng))
-
-    def _pixel_effects(self, z: np.ndarray, geo: _Geometry, rng: np.random.Generator) -> PixelEffects:
-        """The per-pixel gains, biases and dropouts of this frame's effects (flat z (H·W,) m)."""
-        h, w = self.shape
-        gain = self._edge_gain
-        bias = None if geo.multipath_m is None else geo.multipath_m.reshape(h, w)
-        if self.effects.device_errors and (self.device.depth_bias_m or self.device.depth_bias_per_m):
-            device_bias = np.nan_to_num(depth_bias_m(z, self.device)).reshape(h, w).astype(np.float32)
-            bias = device_bias if bias is None else bias + device_bias
-        holes = None
-        if geo.lit_ratio is not None:
-            lit_gain, stripes, holes = interference_effects(geo.lit_ratio.reshape(h, w), self.effects, rng)
-            gain = lit_gain if gain is None else gain * lit_gain
+        if geo.stripe_strength is not None:
+            stripes = interference_stripes_m(geo.stripe_strength, self.effects, rng).reshape(-1)
             bias = stripes if bias is None else bias + stripes
-        return PixelEffects(sigma_gain=gain, bias_m=bias, disparity_offset=self._corner_disparity,
-                            extra_dropout=holes)
+        return draw_depth_noise(z.reshape(h, w), terms, self.noise, rng, behind_edge_m=geo.behind_edge_m.reshape(h, w),
+                                bias_m=bias, disparity_offset=self._corner_disparity)
 
     def render(self, meshes_world: list[trimesh.Trimesh], rng: np.random.Generator, *,
                meshes_before: list[trimesh.Trimesh] | None = None) -> np.ndarray:

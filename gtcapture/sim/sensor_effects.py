@@ -23,8 +23,8 @@ it leaves the calibration outside its QA):
   P. Seitz, "Solid-state time-of-flight range camera", IEEE J. Quantum Electron. 37(3), 2001),
   so σ grows by √(1 + r), r the other illuminator's irradiance over this one's at the surface;
   the depth also gets stripes drifting from frame to frame and holes, growing with r
-  (`interference_effects`; Sarbolandi, Lefloch, Kolb, CVIU 139, 2015, describe the effect;
-  the stripe and hole magnitudes are our choice).
+  (`interference_effects`, `interference_stripes_m`; Sarbolandi, Lefloch, Kolb, CVIU 139, 2015,
+  describe the effect; the stripe and hole magnitudes are our choice).
 - **device errors** (v2): the lens distortion left after the factory intrinsics
   (`DeviceErrors.residual_distortion`, the rays the device really casts) and a depth bias of a
   few mm that depends on distance (`depth_bias_m`); drawn per device by `DeviceErrors.random`.
@@ -213,21 +213,23 @@ def multipath_bias_image(z_m: np.ndarray, normals_cam: np.ndarray, dirs_cam: np.
                                            albedo=effects.multipath_albedo, modulation_hz=effects.modulation_hz)
 
 
-def interference_effects(ratio: np.ndarray, effects: SensorEffects, rng: np.random.Generator
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def interference_effects(ratio: np.ndarray, effects: SensorEffects) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The other illuminators' irradiance over this camera's own at each pixel's surface point
-    (ratio (H, W) ≥ 0, 0 where no other camera lights it) → the σ gain √(1 + r) (H, W), the
-    stripe depth error (H, W) m (rows, random phase per frame) and the hole probability (H, W)."""
-    h, _ = ratio.shape
+    (ratio (H, W) ≥ 0, 0 where no other camera lights it) → the σ gain √(1 + r), the stripes'
+    strength min(r, 1) (`interference_stripes_m`) and the hole probability, each (H, W) float32."""
+    r = np.asarray(ratio, dtype=np.float32)
+    strength = np.minimum(r, 1.0)
+    return np.sqrt(1.0 + r), strength, (strength * effects.interference_hole_prob).astype(np.float32)
+
+
+def interference_stripes_m(strength: np.ndarray, effects: SensorEffects, rng: np.random.Generator) -> np.ndarray:
+    """One frame's interference stripes (H, W) float32 m: strength (H, W) (`interference_effects`)
+    × stripe_m × a sine over the image rows with a random phase per frame."""
+    h = strength.shape[0]
     phase = rng.uniform(0.0, 2.0 * math.pi)
     stripes = effects.interference_stripe_m * np.sin(2.0 * math.pi * np.arange(h) / effects.interference_period_px
                                                      + phase)
-    r = np.asarray(ratio, dtype=np.float32)
-    strength = np.minimum(r, 1.0)
-    gain = np.sqrt(1.0 + r).astype(np.float32)
-    stripe_m = (strength * stripes[:, None]).astype(np.float32)
-    holes = (strength * effects.interference_hole_prob).astype(np.float32)
-    return gain, stripe_m, holes
+    return strength * stripes.astype(np.float32)[:, None]
 
 
 def illumination_ratio(p_world: np.ndarray, normals_world: np.ndarray, own_world: np.ndarray,
