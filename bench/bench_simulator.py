@@ -6,13 +6,21 @@ checked against the truth; and the garment-displacement error table the paper's 
 paper's Table III.
 
     .venv/bin/python bench/bench_simulator.py [--seconds 75] [--motion upper-arms] [--no-table]
-        [--table-seconds 40] [--table-seeds 2] [--skip-trial] [--sessions 20:0,4:0,4:1]
+        [--table-seconds 40] [--table-seeds 2] [--skip-trial] [--sessions 20:0,4:0,4:1] [--baseline REV]
 
 --sessions: SECONDS:SEED trials simulated with the defaults of `gtcapture simulate` (the demo
 runs 20 s, seed 0): wall time of the board recording, the empty room and the trial, the board
 recording's milliseconds per frame beside the trial's in the same run (its reference), then
 `calibrate_session` on the session: T_cam0_cam1's rotation / translation error against
 truth/extrinsics.json, cam0's height error and the QA.  '' = none.
+Before each session, `reference_s`: the wall seconds of a fixed CPU load (sorting random numbers),
+the machine's speed at that moment on a shared machine.
+
+--baseline REV: each session is simulated and calibrated first by the code at git revision REV
+(this repository's, extracted to a temporary directory and run by its own bench_simulator.py in
+a subprocess), then by this code, one after the other: "before" and "after" side by side with
+their references, the ratios after / before of the board recording's and the trial's wall
+time and of the session's CPU time, and the change of every calibration figure.
 
 Prints one JSON object.
 """
@@ -20,9 +28,13 @@ Prints one JSON object.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import resource
+import subprocess
+import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -46,6 +58,21 @@ PAPER_TABLE_III = {
     "boxing": [9.9247, 15.929, 33.679, 50.91, 43.939, 42.817, 11.162, 6.1338, 5.5107, 11.533, 12.635, 11.122],
     "walking": [8.5368, 13.814, 27.774, 38.49, 32.475, 31.875, 16.76, 18.161, 14.535, 13.827, 22.365, 18.115],
 }
+
+
+ROOT = Path(__file__).resolve().parents[1]
+# What --baseline compares: the timings (after / before) and the calibration figures (after − before).
+TIMINGS = ("board_wall_s", "trial_wall_s", "simulate_wall_s", "simulate_cpu_s")
+CALIBRATION = ("T_cam0_cam1_error_deg", "T_cam0_cam1_error_mm", "cam0_height_error_mm", "poses_paired", "score_mm")
+
+
+def reference_s() -> float:
+    """Wall seconds of a fixed CPU load: sorting 2 M random float64 numbers five times."""
+    values = np.random.default_rng(0).random(2_000_000)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        np.sort(values)
+    return round(time.perf_counter() - t0, 3)
 
 
 def _count_png(path: Path) -> int:
@@ -81,6 +108,7 @@ def bench_session(seconds: float, seed: int) -> dict:
     """One session with `gtcapture simulate`'s defaults and a `seconds` trial of upper-arms:
     wall time per recording and the CPU time of the whole (less sensitive to a shared
     machine's load), then its calibration against the truth."""
+    reference = reference_s()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "session"
         t0, cpu0 = time.perf_counter(), _cpu_s()
@@ -99,7 +127,8 @@ def bench_session(seconds: float, seed: int) -> dict:
     rel_true, rel_est = (invert_transform(T["cam0"]) @ T["cam1"] for T in (true, est))
     delta = invert_transform(rel_true) @ rel_est
     pair = next(iter(result.qa["pairs"].values()))
-    return {"trial_s": seconds, "seed": seed, "simulate_wall_s": round(total_s, 1), "simulate_cpu_s": round(cpu_s, 1),
+    return {"trial_s": seconds, "seed": seed, "reference_s": reference,
+            "simulate_wall_s": round(total_s, 1), "simulate_cpu_s": round(cpu_s, 1),
             "board_wall_s": round(board_s, 1), "board_duration_s": rec["board"]["duration_s"],
             "board_frames": n_board, "board_ms_per_frame": round(1000 * board_s / n_board, 1),
             "trial_depth_ms_per_frame": round(1000 * rec["upper-arms-01"]["wall_time_s"]["depth"] / n_trial, 1),
@@ -110,6 +139,33 @@ def bench_session(seconds: float, seed: int) -> dict:
             "cam0_height_error_mm": round(1000 * float(est["cam0"][1, 3] - true["cam0"][1, 3]), 2),
             "qa_passed": result.passed, "poses_paired": pair["n_poses"],
             "score_mm": round(float(result.qa["score_mm"]), 3)}
+
+
+def extract_revision(rev: str, into: Path) -> Path:
+    """This repository's files at git revision rev, written under `into`; returns that directory."""
+    tar = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev], capture_output=True, check=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(tar)) as archive:
+        archive.extractall(into, filter="data")
+    return into
+
+
+def baseline_session(code: Path, seconds: float, seed: int) -> dict:
+    """`bench_session` as the code in directory `code` (an `extract_revision`) measures it."""
+    proc = subprocess.run([sys.executable, str(code / "bench" / "bench_simulator.py"), "--no-table", "--skip-trial",
+                           "--sessions", f"{seconds}:{seed}"], cwd=code, env={**os.environ, "PYTHONPATH": str(code)},
+                          capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the baseline's bench_simulator.py failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
+    return json.loads(proc.stdout)["sessions"][0]
+
+
+def compare_sessions(before: dict, after: dict) -> dict:
+    """The session before and after side by side: timing ratios after / before, calibration
+    changes after − before (and whether QA passes in each)."""
+    return {"trial_s": after["trial_s"], "seed": after["seed"], "before": before, "after": after,
+            "after_over_before": {k: round(after[k] / before[k], 3) for k in (*TIMINGS, "reference_s")},
+            "calibration_change": {k: round(after[k] - before[k], 4) for k in CALIBRATION},
+            "qa_passed_before_after": [before["qa_passed"], after["qa_passed"]]}
 
 
 def bench_table(seconds: float, seeds: int) -> dict:
@@ -160,15 +216,24 @@ def main() -> None:
     ap.add_argument("--no-table", action="store_true")
     ap.add_argument("--skip-trial", action="store_true")
     ap.add_argument("--sessions", default="20:0,4:0,4:1", help="SECONDS:SEED,... sessions to simulate and calibrate")
+    ap.add_argument("--baseline", metavar="REV", help="git revision whose code simulates each session first")
     args = ap.parse_args()
     result = {"load_average_at_start": list(os.getloadavg())}
     if not args.no_table:
         result["baseline_displacement_error"] = bench_table(args.table_seconds, args.table_seeds)
     if not args.skip_trial:
         result["trial"] = bench_trial(args.motion, args.seconds)
-    if args.sessions:
-        result["sessions"] = [bench_session(float(sec), int(seed))
-                              for sec, seed in (item.split(":") for item in args.sessions.split(","))]
+    sessions = [(float(sec), int(seed)) for sec, seed in (item.split(":") for item in args.sessions.split(","))
+                ] if args.sessions else []
+    if args.baseline:
+        result["baseline"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", args.baseline], capture_output=True,
+                                            text=True, check=True).stdout.strip()
+        with tempfile.TemporaryDirectory() as tmp:
+            code = extract_revision(args.baseline, Path(tmp))
+            result["sessions"] = [compare_sessions(baseline_session(code, sec, seed), bench_session(sec, seed))
+                                  for sec, seed in sessions]
+    elif sessions:
+        result["sessions"] = [bench_session(sec, seed) for sec, seed in sessions]
     result["load_average_at_end"] = list(os.getloadavg())
     print(json.dumps(result, indent=1))
 

@@ -135,7 +135,7 @@ class NoiseTerms:
     sigma_m: np.ndarray
     p_drop: np.ndarray
 
-    def with_pixels(self, index: np.ndarray, terms: "NoiseTerms") -> "NoiseTerms":
+    def with_pixels(self, index: np.ndarray, terms: NoiseTerms) -> NoiseTerms:
         """A copy with the pixels at flat indices index (K,) taken from terms (K,)."""
         sigma, p_drop = self.sigma_m.copy(), self.p_drop.copy()
         sigma[index], p_drop[index] = terms.sigma_m, terms.p_drop

@@ -359,24 +359,25 @@ class DepthCamera:
             self._static_cache = (scene, t, self._incidence_rad(self._unit_world, n), n)
         return self._static_cache
 
-    def _roi(self, vertices_world: np.ndarray) -> np.ndarray:
-        """Flat pixel indices of the padded bounding rectangle of the projected vertices."""
+    def _roi(self, meshes_world: list[trimesh.Trimesh]) -> np.ndarray:
+        """Flat pixel indices (ascending) of the union of the meshes' padded bounding rectangles
+        in the image (a board's and its holder's: far fewer rays than one rectangle round all)."""
         h, w = self.shape
         R, t = self.T_world_cam[:3, :3], self.T_world_cam[:3, 3]
-        p_cam = (vertices_world.astype(np.float64) - t) @ R
-        if not len(p_cam) or np.all(p_cam[:, 2] < _NEAR_M):
-            return np.zeros(0, dtype=np.int64)
-        if np.any(p_cam[:, 2] < _NEAR_M):  # straddles the camera plane: cast everything
-            return np.arange(h * w)
         intr = self.intrinsics
-        u = intr.fx * p_cam[:, 0] / p_cam[:, 2] + intr.cx
-        v = intr.fy * p_cam[:, 1] / p_cam[:, 2] + intr.cy
-        u0, u1 = int(max(np.floor(u.min()) - _ROI_PAD_PX, 0)), int(min(np.ceil(u.max()) + _ROI_PAD_PX, w - 1))
-        v0, v1 = int(max(np.floor(v.min()) - _ROI_PAD_PX, 0)), int(min(np.ceil(v.max()) + _ROI_PAD_PX, h - 1))
-        if u0 > u1 or v0 > v1:
-            return np.zeros(0, dtype=np.int64)
-        rows, cols = np.mgrid[v0:v1 + 1, u0:u1 + 1]
-        return (rows * w + cols).reshape(-1)
+        inside = np.zeros((h, w), dtype=bool)
+        for mesh in meshes_world:
+            p_cam = (np.asarray(mesh.vertices, dtype=np.float64) - t) @ R
+            if not len(p_cam) or np.all(p_cam[:, 2] < _NEAR_M):
+                continue
+            if np.any(p_cam[:, 2] < _NEAR_M):  # straddles the camera plane: cast everything
+                return np.arange(h * w)
+            u = intr.fx * p_cam[:, 0] / p_cam[:, 2] + intr.cx
+            v = intr.fy * p_cam[:, 1] / p_cam[:, 2] + intr.cy
+            u0, u1 = int(max(np.floor(u.min()) - _ROI_PAD_PX, 0)), int(min(np.ceil(u.max()) + _ROI_PAD_PX, w - 1))
+            v0, v1 = int(max(np.floor(v.min()) - _ROI_PAD_PX, 0)), int(min(np.ceil(v.max()) + _ROI_PAD_PX, h - 1))
+            inside[v0:v1 + 1, u0:u1 + 1] = True  # empty when the rectangle lies outside the image
+        return np.flatnonzero(inside)
 
     def _cast_all(self, scenes: list[_Scene], dirs_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest hit over all scenes: depth (N,) m (inf = miss) and world normals (N, 3)."""
@@ -395,7 +396,7 @@ class DepthCamera:
         world normals (K, 3)."""
         _, t_static, _, _ = self._static()
         dyn = _Scene(list(meshes_world))
-        roi = self._roi(dyn.vertices)
+        roi = self._roi(meshes_world)
         if not len(roi):
             return dyn, roi, np.zeros(0, np.float32), np.zeros((0, 3), np.float32)
         t_dyn, n_dyn = dyn.cast(self._rays_all[roi])
@@ -450,10 +451,27 @@ class DepthCamera:
             geo.sigma_gain = lit_gain.reshape(-1) if geo.sigma_gain is None else geo.sigma_gain * lit_gain.reshape(-1)
             geo.extra_dropout = holes.reshape(-1)
         geo.bias_m = self._surface_bias_m(geo.z, geo.multipath_m)
-        geo.terms = noise_terms(self.noise, geo.z, geo.theta, sigma_gain=geo.sigma_gain,
-                                extra_dropout=geo.extra_dropout)
+        geo.terms = self._noise_terms(geo, None if self._last is None else self._last[1])
         self._last = (key, geo)
         return geo
+
+    def _noise_terms(self, geo: _Geometry, last: _Geometry | None) -> NoiseTerms:
+        """The noise terms of geo: the last frame's, recomputed where depth, incidence, σ gain or
+        extra dropout differ (a moving board or body changes a part of the image)."""
+        def at(a, index):
+            return None if a is None else a[index]
+
+        if last is None:
+            index = slice(None)
+        else:
+            differs = (geo.t != last.t) | (geo.theta != last.theta)
+            for now, before in ((geo.sigma_gain, last.sigma_gain), (geo.extra_dropout, last.extra_dropout)):
+                if now is not before:
+                    differs |= True if now is None or before is None else now != before
+            index = np.flatnonzero(differs)
+        terms = noise_terms(self.noise, geo.z[index], geo.theta[index], sigma_gain=at(geo.sigma_gain, index),
+                            extra_dropout=at(geo.extra_dropout, index))
+        return terms if last is None else last.terms.with_pixels(index, terms)
 
     def _surface_bias_m(self, z: np.ndarray, multipath_m: np.ndarray | None) -> np.ndarray | None:
         """The depth bias (K,) float32 m of surface points at clean depths z (K,) m: multipath
