@@ -77,7 +77,7 @@ class DepthFrames:
     def nearest_to_host_time(self, t_host_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The frame nearest in host time to each of t_host_s (M,) s (ties go to the earlier frame).
 
-        Returns frame (M,) int64 indices of this stream and gap_s (M,) |t_host(frame) − t_host_s|.
+        Returns frame (M,) int64 indices of this stream and offset_s (M,) t_host(frame) − t_host_s.
         """
         if len(self) == 0:
             raise InputError("the stream has no frames")
@@ -85,7 +85,7 @@ class DepthFrames:
         right = np.clip(np.searchsorted(self.t_host_s, t_host_s), 0, len(self) - 1)
         left = np.clip(right - 1, 0, len(self) - 1)
         pick = np.where(np.abs(self.t_host_s[left] - t_host_s) <= np.abs(self.t_host_s[right] - t_host_s), left, right)
-        return self.frame[pick], np.abs(self.t_host_s[pick] - t_host_s)
+        return self.frame[pick], self.t_host_s[pick] - t_host_s
 
 
 class DepthStream:

@@ -56,6 +56,9 @@ def test_pair_frames_picks_the_nearest(tmp_path):
     pairs = pair_frames(streams)
     assert list(pairs.frames["cam1"]) == [0, 1, 2]
     np.testing.assert_allclose(pairs.gap_s, [0.01, 0.017, 0.007], atol=1e-9)
+    # signed: cam1's frame after cam0's, after, before
+    np.testing.assert_allclose(pairs.camera_offset_s["cam1"], [0.01, 0.017, -0.007], atol=1e-9)
+    np.testing.assert_array_equal(pairs.camera_offset_s["cam0"], 0.0)
 
 
 def test_ground_truth_files_round_trip(tmp_path, rendered):

@@ -7,7 +7,7 @@ import pytest
 
 from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world
 from gtcapture.errors import FormatError, InputError
-from gtcapture.fit.articulated import ArticulatedFitter
+from gtcapture.fit.articulated import ArticulatedFitter, CameraTimes
 from gtcapture.fit.capsule_kernel import normal_equations
 from gtcapture.fit.joints import FITTED_JOINTS, all_balls
 from gtcapture.fit.skeleton import CapsuleBody
@@ -66,6 +66,50 @@ def test_numba_kinematics_match_body_pose_world(rng):
     p_ref, R_ref = body_pose_world(fitter.dims, x[None, :3], fitter.R_local(x)[None])
     np.testing.assert_allclose(p, p_ref[0], atol=1e-12)
     np.testing.assert_allclose(R, R_ref[0], atol=1e-12)
+
+
+def _surface_points(fitter: ArticulatedFitter, x: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n points (n, 3) m on the capsules' side surfaces of pose x (ends left out)."""
+    a, b = fitter.capsules(*fitter.pose(x))
+    k = rng.integers(0, len(a), n)
+    t = rng.uniform(0.0, 1.0, n)[:, None]
+    axis = b[k] - a[k]
+    u = rng.normal(size=(n, 3))
+    u -= np.einsum("ni,ni->n", u, axis)[:, None] * axis / np.einsum("ni,ni->n", axis, axis)[:, None]
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return a[k] + t * axis + (fitter.r0[k] + t[:, 0] * (fitter.r1[k] - fitter.r0[k]))[:, None] * u
+
+
+def test_each_camera_is_fitted_at_its_own_exposure_time(rng):
+    """cam1 saw the frame 16 ms before cam0 (free-running cameras half a period apart) while
+    the body walked on at 1 m/s and the left arm rose at 4 rad/s: fitted as one cloud, the pose
+    is a blend of the two times; with each camera's points compared with the pose moved on to
+    its time, it is cam0's."""
+    fitter = ArticulatedFitter(DIMS)
+    x = np.zeros(fitter.n_params)
+    x[:3] = [0.0, DIMS.length_m("hip_height"), 0.0]
+    velocity = np.zeros(fitter.n_params)
+    velocity[2] = 1.0  # m/s forward
+    shoulder = 3 + 3 * [j.name for j in FITTED_JOINTS].index("LShoulder")  # the balls before it have 3 DOF
+    x[shoulder + 2] = -0.5  # the left arm 30° down
+    velocity[shoulder + 2] = 4.0  # rad/s, rising
+    offset_s = np.array([0.0, -0.016])
+    camera = np.repeat([0, 1], 1000)
+    points = np.vstack([_surface_points(fitter, x + o * velocity, 1000, rng) for o in offset_s])
+    times = CameraTimes(camera, offset_s, velocity)
+    p_true = fitter.pose(x)[0]
+    err_mm = {}
+    for name, t in (("one cloud", None), ("own times", times)):
+        fit = fitter.fit_frame(points, x, iterations=20, times=t)
+        err_mm[name] = 1000 * np.linalg.norm(fitter.pose(fit.x)[0] - p_true, axis=1)
+    hand = IDX["LHand"]
+    assert err_mm["own times"].max() < 4.0, err_mm
+    assert err_mm["one cloud"][hand] > 3 * err_mm["own times"][hand], err_mm
+    # the residuals come back in the points' order, each camera's against the pose at its time
+    fit = fitter.fit_frame(points[::-1], x, iterations=20, times=CameraTimes(camera[::-1], offset_s, velocity))
+    at_time = np.concatenate([fitter.signed_distance(fit.x + o * velocity, points[camera == c])[0]
+                              for c, o in enumerate(offset_s)])
+    np.testing.assert_allclose(fit.residual_m[::-1], at_time, atol=1e-9)
 
 
 def test_hinges_keep_their_axis():

@@ -190,7 +190,8 @@ def fit_trial_v2(trial: Trial, *, latency_s: dict[str, float] | None = None, sha
         bar = tqdm(total=len(pairs), unit="frame", desc="fitting", disable=not progress)
         try:
             fit = track(clouds, pairs.t_host_s, shape=shape, largest_cluster=seg.only_person, cameras=pairs.cameras,
-                        progress=bar.update, seed=seed, smooth_cutoff_hz=smooth_cutoff_hz)
+                        progress=bar.update, seed=seed, smooth_cutoff_hz=smooth_cutoff_hz,
+                        camera_offset_s=np.stack([pairs.camera_offset_s[c] for c in pairs.cameras], axis=1))
         finally:
             bar.close()
             clouds.close()

@@ -66,6 +66,19 @@ class FrameResult:
     cost: float
 
 
+@dataclass(frozen=True)
+class CameraTimes:
+    """When the cameras saw a frame fitted at one time: camera (N,) int each point's camera
+    (indexing offset_s and the frame's views), offset_s (C,) s each camera's exposure time less
+    the frame's, velocity (n,) the parameters' rate of change per second (the constant-velocity
+    estimate).  Free-running cameras (Kinect v2 have no sync) see a moving limb up to half a
+    frame period apart: 17 ms at 1.5 m/s is 2.5 cm."""
+
+    camera: np.ndarray
+    offset_s: np.ndarray
+    velocity: np.ndarray
+
+
 class ArticulatedFitter:
     """Levenberg–Marquardt fit of one frame of the capsule body with anatomical joints.
 
@@ -231,56 +244,85 @@ class ArticulatedFitter:
         camera left out): normal equations A (n, n), g (n,), cost and the number of (sample,
         camera) pairs in free space; weight free_space_w per scale·N_REF_POINTS points."""
         p, R, omega, pivot = self.kinematics(x)
-        return self._free_space(self.surface_samples(p, R), omega, pivot, views, scale)
-
-    def _free_space(self, samples, omega, pivot, views, scale):
         A = np.zeros((self.n_params, self.n_params))
         g = np.zeros(self.n_params)
         cost, n_free = 0.0, 0
-        weight = np.sqrt(scale) * self.free_space_w
         for view in views:
-            if view is None:
-                continue
-            Av, gv, cv, nv = free_space_normal_equations(samples, self.sample_owner, self.moves, omega, pivot,
-                                                         view.distance_px, view.depth_m, view.K, view.T_cam_world,
-                                                         FREE_MARGIN_M, MIN_HEIGHT_M, weight, self.huber_m)
-            A += Av
-            g += gv
-            cost += cv
-            n_free += nv
+            if view is not None:
+                Av, gv, cv, nv = self._free_space_view(self.surface_samples(p, R), omega, pivot, view, scale)
+                A, g, cost, n_free = A + Av, g + gv, cost + cv, n_free + nv
         return A, g, cost, n_free
 
-    def _evaluate(self, x, pts, x_pred, scale, views):
-        p, R, omega, pivot = self.kinematics(x)
-        a, b = self.capsules(p, R)
-        # the kernel's columns: root translation, then the DOFs — the parameter order
-        A, g, cost, dist, nearest = normal_equations(pts, a, b, self.r0, self.r1, self.moves, omega, pivot,
-                                                     self.huber_m)
+    def _free_space_view(self, samples, omega, pivot, view, scale):
+        return free_space_normal_equations(samples, self.sample_owner, self.moves, omega, pivot, view.distance_px,
+                                           view.depth_m, view.K, view.T_cam_world, FREE_MARGIN_M, MIN_HEIGHT_M,
+                                           np.sqrt(scale) * self.free_space_w, self.huber_m)
+
+    def _evaluate(self, x, pts, bounds, shifts, x_pred, scale, views):
+        """Normal equations, cost, distances and nearest capsules of the points pts (N, 3),
+        sorted by camera: camera c's are pts[bounds[c]:bounds[c + 1]], compared with the pose
+        x + shifts[c] (its exposure time's; shifts (C, n)), as is its view views[c]."""
+        A = np.zeros((self.n_params, self.n_params))
+        g = np.zeros(self.n_params)
+        cost = 0.0
+        dist = np.empty(len(pts))
+        nearest = np.empty(len(pts), np.int64)
+        at_x = None  # the pose x's kinematics, for the cameras not moved on
+        for c, shift in enumerate(shifts):
+            view = views[c] if views and c < len(views) and self.free_space_w > 0 else None
+            lo, hi = bounds[c], bounds[c + 1]
+            if hi == lo and view is None:
+                continue
+            if shift.any():
+                p, R, omega, pivot = self.kinematics(x + shift)
+            else:
+                at_x = self.kinematics(x) if at_x is None else at_x
+                p, R, omega, pivot = at_x
+            if hi > lo:
+                a, b = self.capsules(p, R)
+                # the kernel's columns: root translation, then the DOFs — the parameter order
+                Ac, gc, cc, dist[lo:hi], nearest[lo:hi] = normal_equations(pts[lo:hi], a, b, self.r0, self.r1,
+                                                                          self.moves, omega, pivot, self.huber_m)
+                A, g, cost = A + Ac, g + gc, cost + cc
+            if view is not None:
+                Av, gv, cv, _ = self._free_space_view(self.surface_samples(p, R), omega, pivot, view, scale)
+                A, g, cost = A + Av, g + gv, cost + cv
         Ap, gp, cp = self._priors(x, x_pred, scale)
-        A, g, cost = A + Ap, g + gp, cost + cp
-        if views and self.free_space_w > 0:
-            Af, gf, cf, _ = self._free_space(self.surface_samples(p, R), omega, pivot, views, scale)
-            A, g, cost = A + Af, g + gf, cost + cf
-        return A, g, cost, dist, nearest
+        return A + Ap, g + gp, cost + cp, dist, nearest
 
     def fit_frame(self, points_world: np.ndarray, x_start: np.ndarray, x_pred: np.ndarray | None = None, *,
-                  iterations: int | None = None, views: tuple[FreeSpaceView | None, ...] | None = None) -> FrameResult:
+                  iterations: int | None = None, views: tuple[FreeSpaceView | None, ...] | None = None,
+                  times: CameraTimes | None = None) -> FrameResult:
         """Fit points (N, 3) world metres from x_start, pulled towards x_pred (None: no pull);
         views: the frame's FreeSpaceView per camera (None entries for cameras left out) for the
-        free-space term, None: without it."""
+        free-space term, None: without it; times: when each camera saw the frame (its points and
+        its view are compared with the pose moved on to that time), None: all at the frame's time."""
         pts = np.ascontiguousarray(points_world, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise InputError(f"points must be (N, 3) world metres, got {pts.shape}")
         scale = len(pts) / N_REF_POINTS
+        n_cams = max(len(views) if views else 1, len(times.offset_s) if times is not None else 1)
+        if times is None:
+            order, bounds = np.arange(len(pts)), np.r_[0, np.full(n_cams, len(pts))]
+            shifts = np.zeros((n_cams, self.n_params))
+        else:
+            if times.camera.shape != (len(pts),):
+                raise InputError(f"times.camera must give each of the {len(pts)} points a camera, got {times.camera.shape}")
+            order = np.argsort(times.camera, kind="stable")
+            bounds = np.searchsorted(times.camera[order], np.arange(n_cams + 1))
+            offsets = np.zeros(n_cams)
+            offsets[:len(times.offset_s)] = times.offset_s
+            shifts = offsets[:, None] * times.velocity[None, :]
+        pts = pts[order]
         x = np.array(x_start, dtype=np.float64)
-        A, g, cost, dist, nearest = self._evaluate(x, pts, x_pred, scale, views)
+        A, g, cost, dist, nearest = self._evaluate(x, pts, bounds, shifts, x_pred, scale, views)
         lam = 1e-2
         for _ in range(iterations or self.iterations):
             H = A + lam * np.diag(np.diag(A) + 1e-6 * np.trace(A) / len(x))
             dx = -np.linalg.solve(H, g)
             dx *= min(1.0, MAX_STEP / max(float(np.max(np.abs(dx))), 1e-12))
             x_new = x + dx
-            A2, g2, cost2, dist2, nearest2 = self._evaluate(x_new, pts, x_pred, scale, views)
+            A2, g2, cost2, dist2, nearest2 = self._evaluate(x_new, pts, bounds, shifts, x_pred, scale, views)
             if cost2 < cost:
                 converged = cost - cost2 < STOP_RELATIVE * cost or np.max(np.abs(dx)) < STOP_STEP
                 x, A, g, cost, dist, nearest = x_new, A2, g2, cost2, dist2, nearest2
@@ -289,7 +331,9 @@ class ArticulatedFitter:
                     break
             else:
                 lam *= 5.0
-        return FrameResult(x, dist, nearest, cost)
+        back = np.empty_like(order)
+        back[order] = np.arange(len(order))
+        return FrameResult(x, dist[back], nearest[back], cost)
 
     # -- conversions --------------------------------------------------------------------------
     def to_rotvec_layout(self, x: np.ndarray) -> np.ndarray:

@@ -2,7 +2,8 @@
 largest connected cluster of the fused world-frame cloud.
 
 Each cam0 frame is paired with the cam1 frame nearest in host time; the pair's time is the cam0
-frame's host time.  The background is the session's empty-room recording (``background/<cam>``)
+frame's host time, and the other camera's frame is that far off in time (Kinect v2 have no sync:
+free-running cameras can be up to half a frame period, 17 ms, apart).  The background is the session's empty-room recording (``background/<cam>``)
 when there is one, else the farthest readings of the trial itself (`calibration.background`).
 """
 
@@ -29,22 +30,31 @@ CUT_SHORT_S = 1.0  # a stream ending (or starting) this much before (after) anot
 @dataclass(frozen=True)
 class FramePairs:
     """Paired frames of the cameras: frames[cam] (N,) frame indices, t_host_s (N,) seconds (the
-    first camera's host time, less its latency when pair_frames was given one), gap_s (N,) the
-    largest |time(other) − time(first)|, camera_gap_s {cam: (N,)} each camera's (0 for the first)."""
+    first camera's host time, less its latency when pair_frames was given one), camera_offset_s
+    {cam: (N,)} s each camera's frame time (likewise) less the pair's (0 for the first)."""
 
     cameras: tuple[str, ...]
     frames: dict[str, np.ndarray]
     t_host_s: np.ndarray
-    gap_s: np.ndarray
-    camera_gap_s: dict[str, np.ndarray]
+    camera_offset_s: dict[str, np.ndarray]
 
     def __len__(self) -> int:
         return len(self.t_host_s)
 
+    @property
+    def camera_gap_s(self) -> dict[str, np.ndarray]:
+        """{cam: (N,)} s |camera_offset_s|."""
+        return {c: np.abs(o) for c, o in self.camera_offset_s.items()}
+
+    @property
+    def gap_s(self) -> np.ndarray:
+        """(N,) s the largest |time(other) − time(first)| of each pair."""
+        return np.max(np.abs(np.stack(list(self.camera_offset_s.values()))), axis=0)
+
     def take(self, index: np.ndarray) -> FramePairs:
         """The pairs `index` (M,) int, in that order."""
         return FramePairs(self.cameras, {c: f[index] for c, f in self.frames.items()}, self.t_host_s[index],
-                          self.gap_s[index], {c: g[index] for c, g in self.camera_gap_s.items()})
+                          {c: o[index] for c, o in self.camera_offset_s.items()})
 
 
 def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | None = None) -> FramePairs:
@@ -77,10 +87,10 @@ def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | N
     first = tables[cams[0]]
     t_s = exposure[cams[0]]
     frames = {cams[0]: first.frame}
-    gaps = {cams[0]: np.zeros(len(first))}
+    offsets = {cams[0]: np.zeros(len(first))}
     for cam in cams[1:]:
-        frames[cam], gaps[cam] = tables[cam].nearest_to_host_time(t_s + latency_s.get(cam, 0.0))
-    return FramePairs(cams, frames, t_s, np.max(np.stack(list(gaps.values())), axis=0), gaps)
+        frames[cam], offsets[cam] = tables[cam].nearest_to_host_time(t_s + latency_s.get(cam, 0.0))
+    return FramePairs(cams, frames, t_s, offsets)
 
 
 class PersonSegmenter:

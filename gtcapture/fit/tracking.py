@@ -13,7 +13,9 @@ smoothing pass.
   SHAPE_WINDOW_S seconds, together with those frames' poses (`fit_shape`).
 - **Tracking** (`Tracker`): every frame's foreground points (all cameras; a camera that
   dropped the frame simply adds none) within GATE_M of the surface predicted at constant
-  velocity are the subject's — a second person or the board holder farther away is ignored
+  velocity are the subject's; each camera's points are compared with the pose moved on, at that
+  velocity, to the camera's own exposure time (free-running cameras see the frame up to half a
+  period apart) — a second person or the board holder farther away is ignored
   (continuity, not "the largest cluster"); a frame with fewer than MIN_POINTS of them keeps the
   prediction, flagged, and the motion stops there until points return.
 - **Lost track** (gtcapture.fit.recovery): every fitted frame is checked (unexplained points,
@@ -34,7 +36,7 @@ import numpy as np
 
 from gtcapture.body import JOINT_NAMES, SEGMENTS, BodyDimensions
 from gtcapture.errors import InputError
-from gtcapture.fit.articulated import N_REF_POINTS, ArticulatedFitter, FrameResult
+from gtcapture.fit.articulated import N_REF_POINTS, ArticulatedFitter, CameraTimes, FrameResult
 from gtcapture.fit.capsule_kernel import signed_distances
 from gtcapture.fit.joints import FITTED_JOINTS, FittedJoint
 from gtcapture.fit.poses import START_POSES, placed_rotvec_layout
@@ -267,8 +269,9 @@ class Tracker:
     n_cameras : cameras the points' camera indices refer to; rng : draws the point subsets;
     recover : False to track without re-initialisation (detection still flags frames).
 
-    State (the constant-velocity prediction's two previous poses x_prev, x_prev2 and the last
-    pose that passed the detector, x_good) is public: a test may perturb it to lose the track.
+    State (the constant-velocity prediction's two previous poses x_prev, x_prev2, their times
+    t_prev, t_prev2 (None: not given) and the last pose that passed the detector, x_good) is
+    public: a test may perturb it to lose the track.
     After a re-initialisation that kept the tracked fit or still failed the check, the next
     attempt waits `wait` frames (doubling from RETRY_FRAMES up to MAX_RETRY_FRAMES while the
     detector keeps firing; back to none after a frame that passes).
@@ -278,6 +281,7 @@ class Tracker:
                  rng: np.random.Generator, recover: bool = True):
         self.fitter, self.n_cameras, self.rng, self.recover = fitter, n_cameras, rng, recover
         self.x_prev = self.x_prev2 = self.x_good = np.array(x_start, dtype=np.float64)
+        self.t_prev = self.t_prev2 = None
         self.first = True
         self.wait = 0
         self.backoff = RETRY_FRAMES
@@ -286,11 +290,24 @@ class Tracker:
         """The constant-velocity prediction from the two previous frames' parameters."""
         return self.x_prev if self.first else self.x_prev + (self.x_prev - self.x_prev2)
 
-    def step(self, points: np.ndarray, camera: np.ndarray, views=None) -> FrameOutcome:
+    def velocity(self) -> np.ndarray | None:
+        """The parameters' rate of change per second from the two previous frames (None when
+        their times are not known or equal: the first frame, after a re-initialisation)."""
+        if self.first or self.t_prev is None or self.t_prev2 is None or self.t_prev == self.t_prev2:
+            return None
+        return (self.x_prev - self.x_prev2) / (self.t_prev - self.t_prev2)
+
+    def step(self, points: np.ndarray, camera: np.ndarray, views=None, t_s: float | None = None,
+             camera_offset_s: np.ndarray | None = None) -> FrameOutcome:
         """Track one frame's foreground points (N, 3) world m with their camera (N,) indices;
-        views: the frame's FreeSpaceView per camera for the free-space term (None: without)."""
+        views: the frame's FreeSpaceView per camera for the free-space term (None: without);
+        t_s: the frame's time, s, and camera_offset_s (C,) s each camera's exposure time less
+        it: each camera's points are fitted at its own time, the pose moved on at the constant
+        velocity of the two previous frames (None: all at the frame's)."""
         fitter = self.fitter
         x_pred = self.prediction()
+        velocity = self.velocity()
+        self.t_prev2, self.t_prev = self.t_prev, t_s
         d = fitter.signed_distance(x_pred, points)[0] if len(points) else np.zeros(0)
         near = np.flatnonzero(np.abs(d) < GATE_M)
         if len(near) < MIN_POINTS:
@@ -301,11 +318,14 @@ class Tracker:
                     return outcome
             # hold the prediction; the motion stops there until points return
             self.x_prev = self.x_prev2 = x_pred
+            self.t_prev2 = self.t_prev
             self.first = False
             return FrameOutcome(x_pred, len(near), np.nan, 0.0, True, in_view, False,
                                 ("no points near the prediction",) if in_view else (), None)
         keep = _subset_index(near, MAX_POINTS, self.rng)
-        fit = fitter.fit_frame(points[keep], x_pred, x_pred, views=views)
+        times = (None if velocity is None or camera_offset_s is None
+                 else CameraTimes(camera[keep].astype(np.int64), np.asarray(camera_offset_s, float), velocity))
+        fit = fitter.fit_frame(points[keep], x_pred, x_pred, views=views, times=times)
         segments = segment_figures(fit, camera[keep], self.n_cameras)
         beyond = points[(np.abs(d) >= GATE_M) & (np.abs(d) < BAND_M)]
         reasons = lost_reasons(fitter, fit, segments, len(near), beyond)
@@ -320,6 +340,8 @@ class Tracker:
         # after a re-initialisation no velocity from the poses before it
         self.x_prev2 = fit.x if recovered else self.x_prev
         self.x_prev = fit.x
+        if recovered:
+            self.t_prev2 = self.t_prev
         self.first = False
         if not reasons:
             self.x_good = fit.x
@@ -388,7 +410,7 @@ def smooth_forward(fitter: ArticulatedFitter, x_rv_forward: np.ndarray, t_s: np.
 
 def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints: tuple[FittedJoint, ...] = FITTED_JOINTS,
           largest_cluster=None, smooth_cutoff_hz: float | str | None = SMOOTH_CUTOFF_HZ, cameras: tuple[str, ...] = ("cam0", "cam1"), progress=None, seed: int = 0,
-          recover: bool = True, **fitter_kwargs) -> TrackResult:
+          recover: bool = True, camera_offset_s: np.ndarray | None = None, **fitter_kwargs) -> TrackResult:
     """Fit a trial's frames.
 
     frames : sequence (len F, indexable) whose items start with (points (N, 3) world m,
@@ -399,7 +421,9 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
     (M, 3) selecting the person in the first frame (it may raise InputError, e.g. for two
     people); smooth_cutoff_hz : the smoothing pass's cutoff, Hz, or "residual": each signal's
     own by residual analysis (gtcapture.fit.smoothing; None: none); cameras : the names
-    of the camera indices; progress : called per frame; recover : re-initialise lost tracks.
+    of the camera indices; progress : called per frame; recover : re-initialise lost tracks;
+    camera_offset_s : (F, C) s each camera's exposure time less the frame's (FramePairs'
+    camera_offset_s), each camera's points fitted at their own time (None: all at t_s).
     """
     rng = np.random.default_rng(seed)
     F = len(frames)
@@ -449,7 +473,7 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
         item = frames[i]
         pts, cam = item[:2]
         views = item[2] if len(item) > 2 else None  # free-space views, if the loader gives them
-        out = tracker.step(pts, cam, views)
+        out = tracker.step(pts, cam, views, float(t_s[i]), None if camera_offset_s is None else camera_offset_s[i])
         xs[i], n_points[i], mean_res[i], inlier[i] = out.x, out.n_points, out.mean_residual_m, out.inlier_fraction
         held[i], lost[i], recovered[i] = out.held, out.lost, out.recovered
         if out.segments is not None:
