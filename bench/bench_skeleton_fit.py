@@ -3,8 +3,9 @@ fitters (capsules-v2 and the capsules-v1 baseline) in the same run.
 
 Prints one JSON: the load average at the start and end (the machine is shared), per model a
 summary over the trials, and per trial and model: frames, runtime and frames per second (and
-the seconds a 600-frame, 20 s trial would take at that rate), fitted vs true height and segment
-lengths, the fitted girth and clothing (v2), joint position error (mm; mean, p95, max over
+the seconds a 600-frame, 20 s trial would take at that rate), fitted vs true stature
+(BodyDimensions.stature_m: the vertex above the floor in the T-pose) and segment lengths and
+hip height, the fitted girth and clothing (v2), joint position error (mm; mean, p95, max over
 joints and frames; frames with a joint over 10 cm) at the frames' own times (v2: exposure
 times; v1: host times), the lag (ms) at which the fit matches the truth best (0 for a fit
 without lag), jitter (mean joint acceleration, m/s²) beside the truth's at the same times, and
@@ -54,7 +55,8 @@ from gtcapture.layout import Trial
 MODELS = ("capsules-v2", "capsules-v2-no-free-space", "capsules-v1")
 PROCEDURAL = ("upper-arms", "lower-arms", "arm-swing", "boxing", "walking")
 REAL_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "bvh"
-SEGMENT_LENGTHS = ("arm", "forearm", "thigh", "shin", "shoulder_half_width", "hip_half_width", "middle_spine")
+SEGMENT_LENGTHS = ("arm", "forearm", "thigh", "shin", "shoulder_half_width", "hip_half_width", "middle_spine",
+                   "hip_height")
 
 
 def _truth_at(truth_bvh, t0_host_s: float, t_s: np.ndarray):
@@ -120,7 +122,7 @@ def bench_trial(trial: Trial, models: tuple[str, ...] = MODELS) -> dict:
     subject = trial.session.meta["simulated"]["subject"]
     true_dims = BodyDimensions(float(subject["height_m"]), subject["scale"])
     out = {"trial": trial.trial_id, "motion": trial.session.meta["simulated"]["motion"],
-           "height_true_m": round(true_dims.height_m, 3)}
+           "stature_true_m": round(true_dims.stature_m(), 3)}
     held = None
     for model in models:
         t = time.perf_counter()
@@ -133,7 +135,7 @@ def bench_trial(trial: Trial, models: tuple[str, ...] = MODELS) -> dict:
         p_fit, R_fit = body_pose_world(fit.dims, fit.root_position_m(), fit.R_local())
         fps = len(t_s) / runtime_s
         out[model] = {"frames": len(t_s), "runtime_s": round(runtime_s, 1), "frames_per_s": round(fps, 2),
-                      "seconds_for_20s_trial": round(600 / fps, 1), "height_fit_m": round(fit.dims.height_m, 3),
+                      "seconds_for_20s_trial": round(600 / fps, 1), "stature_fit_m": round(fit.dims.stature_m(), 3),
                       "segment_length_error_cm": {k: round(100 * (fit.dims.length_m(k) - true_dims.length_m(k)), 1)
                                                   for k in SEGMENT_LENGTHS},
                       "mean_residual_mm": round(float(np.nanmean(fit.mean_residual_m)) * 1000, 1),

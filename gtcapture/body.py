@@ -99,7 +99,8 @@ PAPER_JOINTS: tuple[PaperJoint, ...] = (
 class BodyDimensions:
     """Per-subject body dimensions.
 
-    height_m : standing height, metres.
+    height_m : the height, metres, whose Winter fractions the lengths are: the standing
+        height when the torso's scale is 1 (in general `stature_m()`).
     scale : optional per-length multipliers on the Winter fractions, keyed by
         "arm", "forearm", "thigh", "shin", "shoulder_width", "hip_width", "torso", "foot".
     """
@@ -116,6 +117,11 @@ class BodyDimensions:
 
     def length_m(self, key: str) -> float:
         return _FRACTIONS[key] * self.height_m * self.scale.get(_SCALE_OF.get(key, key), 1.0)
+
+    def stature_m(self) -> float:
+        """Standing height, metres: the vertex (the Head's end site) above the floor in the
+        T-pose — hip height, the three torso segments (scaled by "torso"), neck, head, head top."""
+        return sum(self.length_m(k) for k in ("hip_height", *_TORSO, "neck", "head", "head_top"))
 
 
 # Fractions of height (Winter Fig. 4.1, Drillis & Contini), and our spine/hip split:
@@ -136,6 +142,7 @@ _SCALE_OF = {
     "foot_forward": "foot", "toe": "foot", "ankle_height": "foot",
 }
 _SCALE_KEYS = ("arm", "forearm", "thigh", "shin", "shoulder_width", "hip_width", "torso", "foot")
+_TORSO = ("lower_spine", "middle_spine", "chest")
 
 
 def tpose_offsets(dims: BodyDimensions = BodyDimensions()) -> tuple[np.ndarray, dict[str, np.ndarray]]:

@@ -97,3 +97,14 @@ def test_head_has_anthropometric_proportions(height_m, girth_scale):
     assert hat.bounds[1, 1] - height_m == pytest.approx(GARMENT_OFFSET_M["hat"], abs=0.001)
     whole = BodySurface.build(dims, girth_scale=girth_scale)
     assert whole.rest_vertices_world[:, 1].max() == pytest.approx(hat.bounds[1, 1], abs=0.002)
+
+
+def test_the_head_reaches_the_stature_whatever_the_torso():
+    """With a torso shorter than Winter's fraction the vertex is lower than height_m: the skin's
+    top is at BodyDimensions.stature_m(), which the fit's bench compares (not height_m)."""
+    head = next(p for p in PARTS if p.name == "head")
+    dims = BodyDimensions(1.739, {"torso": 0.972})
+    skin, *_ = part_surface(head, dims, garment_offset_scale=0.0)
+    assert skin.bounds[1, 1] == pytest.approx(dims.stature_m(), abs=0.002)
+    assert dims.stature_m() == pytest.approx(1.739 - 0.23 * 0.028 * 1.739, abs=1e-9)
+    assert BodyDimensions(1.739).stature_m() == pytest.approx(1.739, abs=1e-9)
