@@ -141,3 +141,23 @@ def test_too_many_damaged_frames_are_refused_before_the_fit(tmp_path, rendered, 
     err = capsys.readouterr().err
     assert "3 of 24 frame pairs" in err and "000002.png" in err
     assert not (trial.gt_dir / "skeleton.bvh").exists()
+
+
+def test_frames_are_timed_by_the_device_clock_without_the_arrival_jitter(tmp_path):
+    """Host arrival = exposure + 30 ms + half-normal jitter (σ 2 ms, as the simulated Kinect):
+    the pairs' times are the exposures + 30 ms on the host clock, without the jitter."""
+    from gtcapture.fit.person import steady_host_times
+    rng = np.random.default_rng(4)
+    intr = kinect_intrinsics("v2")
+    stream = DepthStream(tmp_path / "cam0", intr)
+    blank = np.zeros((intr.height, intr.width), np.uint16)
+    t_exposure = 50.0 + np.arange(90) / 30.0  # on the host clock
+    t_host = t_exposure + 0.030 + np.abs(rng.normal(0.0, 0.002, 90))
+    for i in range(90):
+        stream.write_frame(i, blank, 7.0 + (t_exposure[i] - 50.0) * (1 + 40e-6), t_host[i])  # device clock 40 ppm fast
+    stream.close()
+    steady = steady_host_times(stream.frames())
+    assert np.abs(steady - (t_exposure + 0.030)).max() < 0.0005  # the least of 90 delays is within 0.5 ms of none
+    assert np.abs(t_host - (t_exposure + 0.030)).mean() > 0.001
+    pairs = pair_frames({"cam0": stream}, {"cam0": 0.030})
+    np.testing.assert_allclose(pairs.t_host_s, steady - 0.030, atol=1e-12)

@@ -1,8 +1,8 @@
 """The person in a trial's two Kinect streams: background subtraction, floor removal and the
 largest connected cluster of the fused world-frame cloud.
 
-Each cam0 frame is paired with the cam1 frame nearest in host time; the pair's time is the cam0
-frame's host time, and the other camera's frame is that far off in time (Kinect v2 have no sync:
+Each cam0 frame is paired with the cam1 frame nearest in host time (the device clock mapped to
+the host's, without the arrival jitter); the pair's time is the cam0 frame's, and the other camera's frame is that far off in time (Kinect v2 have no sync:
 free-running cameras can be up to half a frame period, 17 ms, apart).  The background is the session's empty-room recording (``background/<cam>``)
 when there is one, else the farthest readings of the trial itself (`calibration.background`).
 """
@@ -10,15 +10,16 @@ when there is one, else the farthest readings of the trial itself (`calibration.
 from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
 
 from calibration.background import BackgroundModel, foreground_mask, stream_background
+from fusion.clock_sync import fit_lower_envelope
 from gtcapture.errors import FormatError, InputError
 from gtcapture.fit.free_space import FreeSpaceView, free_space_view
-from gtcapture.layout import DepthStream, Trial
+from gtcapture.layout import DepthFrames, DepthStream, Trial
 
 FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its depth noise)
 PERSON_MIN_HEIGHT_M = 1.0  # a cluster reaching this high above the floor is a standing person …
@@ -57,10 +58,20 @@ class FramePairs:
                           {c: o[index] for c, o in self.camera_offset_s.items()})
 
 
+def steady_host_times(frames: DepthFrames) -> np.ndarray:
+    """(N,) s each frame's host time without its arrival jitter: the device clock mapped to the
+    host clock by the lower envelope of (t_device_s, t_host_s) (fusion.clock_sync, Moon et al.
+    1999: a frame arrives no earlier than the least delay after it was taken), so the frames
+    keep the device's regular spacing and the least delay (the 2 ms half-normal jitter of the
+    simulated cameras, 1.6 ms on average, is no longer in the frame times)."""
+    return fit_lower_envelope(frames.t_device_s, frames.t_host_s).host_s(frames.t_device_s)
+
+
 def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | None = None) -> FramePairs:
     """Pair every frame of the first camera (sorted names) with the nearest-in-time frame of
-    each other camera.  latency_s {cam: s}: each camera's exposure-to-host latency, subtracted
-    from its host times before pairing (exposure times on the host clock); None: host times.
+    each other camera, by their steady host times (`steady_host_times`).  latency_s {cam: s}:
+    each camera's exposure-to-host latency, subtracted from those before pairing (exposure
+    times on the host clock); None: host times.
     A stream that ends or begins more than CUT_SHORT_S before or after another is refused
     (InputError naming the camera and its frame)."""
     cams = tuple(sorted(streams))
@@ -72,6 +83,7 @@ def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | N
         tables[cam] = streams[cam].frames()
         if len(tables[cam]) == 0:
             raise InputError(f"{cam}: the stream has no frames", source=str(streams[cam].path))
+        tables[cam] = replace(tables[cam], t_host_s=steady_host_times(tables[cam]))
     exposure = {cam: tables[cam].t_host_s - latency_s.get(cam, 0.0) for cam in cams}
     end = max(exposure, key=lambda c: exposure[c][-1])
     begin = min(exposure, key=lambda c: exposure[c][0])
