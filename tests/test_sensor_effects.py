@@ -137,8 +137,11 @@ def test_default_effects_and_switches():
     assert set(v2.enabled) == {"edge_noise", "interference", "device_errors", "motion_artefacts"}
     assert v1.enabled == ("corner_distortion",)
     assert v2.without("device_errors", "interference").enabled == ("edge_noise", "motion_artefacts")
-    with pytest.raises(InputError, match="unknown effects"):
-        v2.without("sunlight")
+    assert v2.with_on("multipath").without("edge_noise").enabled == (
+        "multipath", "interference", "device_errors", "motion_artefacts")
+    for switch in (v2.without, v2.with_on):
+        with pytest.raises(InputError, match="unknown effects"):
+            switch("sunlight")
     with pytest.raises(InputError):
         default_effects("v3", V2)
 

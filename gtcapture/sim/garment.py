@@ -229,9 +229,15 @@ def _nominal_world_tpose(garment: Garment, dims: BodyDimensions) -> tuple[np.nda
 def _piece_weights(garment: Garment, dims: BodyDimensions, length_m: float) -> np.ndarray:
     """(I, I) row-normalised exp(−d/ℓ) weights among the OTHER sensors of the same piece."""
     pos, pieces = _nominal_world_tpose(garment, dims)
-    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-    W = np.exp(-d / length_m) * (pieces[:, None] == pieces[None]) * (1.0 - np.eye(len(pos)))
-    return W / np.maximum(W.sum(axis=1, keepdims=True), 1e-12)
+    return _exp_weights(pos, pos, length_m, (pieces[:, None] == pieces[None]) & ~np.eye(len(pos), dtype=bool))
+
+
+def _exp_weights(p_a_m: np.ndarray, p_b_m: np.ndarray, length_m: float, mask: np.ndarray) -> np.ndarray:
+    """(A, B) weights exp(−d/ℓ) of the distance d (m) between points p_a_m (A, 3) and p_b_m (B, 3)
+    where mask (A, B) is true, each row summing to 1 (a row without a true entry stays 0)."""
+    W = np.exp(-np.linalg.norm(p_a_m[:, None] - p_b_m[None], axis=-1) / length_m) * mask
+    s = W.sum(axis=1, keepdims=True)
+    return np.divide(W, s, out=np.zeros_like(W), where=s > 0)
 
 
 def _piece_cholesky(garment: Garment, dims: BodyDimensions, length_m: float) -> np.ndarray:
@@ -345,8 +351,7 @@ def ir_weights(garment: Garment, dims: BodyDimensions, length_m: float) -> np.nd
     gives a zero row: that sensor stays at its nominal mounting)."""
     p_imu, p_ir = garment.nominal_positions_seg(dims), garment.nominal_ir_positions_seg(dims)
     same = np.array([[m.segment == s.segment for m in garment.imus] for s in garment.ir_sensors])
-    W = np.exp(-np.linalg.norm(p_ir[:, None] - p_imu[None], axis=-1) / length_m) * same
-    return W / np.maximum(W.sum(axis=1, keepdims=True), 1e-300)
+    return _exp_weights(p_ir, p_imu, length_m, same)
 
 
 def ir_displacement(disp_local: np.ndarray, slide_m: np.ndarray, garment: Garment, dims: BodyDimensions,

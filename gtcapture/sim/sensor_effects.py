@@ -103,10 +103,17 @@ class SensorEffects:
 
     def without(self, *names: str) -> "SensorEffects":
         """A copy with the named effects switched off, e.g. effects.without("multipath")."""
+        return self._switched(names, False)
+
+    def with_on(self, *names: str) -> "SensorEffects":
+        """A copy with the named effects switched on, e.g. effects.with_on("multipath")."""
+        return self._switched(names, True)
+
+    def _switched(self, names: tuple[str, ...], on: bool) -> "SensorEffects":
         unknown = [n for n in names if n not in EFFECT_NAMES]
         if unknown:
             raise InputError(f"unknown effects {unknown}; expected some of {list(EFFECT_NAMES)}")
-        return replace(self, **{n: False for n in names})
+        return replace(self, **{n: on for n in names})
 
     @property
     def enabled(self) -> tuple[str, ...]:

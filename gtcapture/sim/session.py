@@ -226,8 +226,7 @@ def _build_studio(out: str | Path, config: SimulationConfig, subject: Subject, s
     intr = kinect_intrinsics(config.kinect)
     T_world_cam = place_cameras(2, rng=rng_cam)
     # Each device's own errors from a child seed: the placement and clocks stay as they were.
-    effects = replace(default_effects(config.kinect, intr), **{n: True for n in config.effects_on}
-                      ).without(*config.effects_off)
+    effects = default_effects(config.kinect, intr).with_on(*config.effects_on).without(*config.effects_off)
     cameras = studio_cameras(T_world_cam, config.kinect, rng=np.random.default_rng(s_cameras.spawn(1)[0]),
                              effects=effects)
     clocks = {cam: CameraClock.random(rng_cam) for cam in cameras}
