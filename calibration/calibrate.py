@@ -165,21 +165,21 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
         poses = pair_poses(detections[ref], detections[cam])
         check_pose_set(np.stack([p.plane_a.normal for p in poses]) if poses else np.zeros((0, 3)), pose_gates, ref)
         T_ref_cam[cam], rms = estimate(poses)
+        errors = [pose_error(T_ref_cam[cam], p) for p in poses]
         multipath_qa = None
         if multipath is not None and (applies_to(session.board(ref).intrinsics) or applies_to(session.board(cam).intrinsics)):
             compensated = _compensated_poses(poses, session.board(ref), session.board(cam), multipath)
             T_comp, rms_comp = estimate(compensated)
+            errors_comp = [pose_error(T_comp, p) for p in compensated]
             # Kept only where it makes the two cameras agree better on the board's tilt, the
             # sharpest sign of multipath (each camera sees the board's lower part read too far by
             # its own amount); a scene without it is only made worse by subtracting a prediction.
-            angle_raw = _rms_pose_angle_deg(T_ref_cam[cam], poses)
-            angle_comp = _rms_pose_angle_deg(T_comp, compensated)
+            angle_raw, angle_comp = _rms_angle_deg(errors), _rms_angle_deg(errors_comp)
             multipath_qa = {"compensated": bool(angle_comp < angle_raw),
                             "rms_pose_angle_deg": {"as_measured": round(angle_raw, 4), "compensated": round(angle_comp, 4)}}
             if multipath_qa["compensated"]:
-                poses, T_ref_cam[cam], rms = compensated, T_comp, rms_comp
+                poses, T_ref_cam[cam], rms, errors = compensated, T_comp, rms_comp, errors_comp
                 compensate_floor.update(c for c in (ref, cam) if applies_to(session.board(c).intrinsics))
-        errors = [pose_error(T_ref_cam[cam], p) for p in poses]
         pair = {"n_poses": len(poses), "refined_rms_mm": 1000.0 * rms,
                 "poses": [{"offset_mm": round(o, 3), "angle_deg": round(a, 4), "window_host_s": p.window_s.round(3).tolist(),
                            "frames": [len(p.frames_a), len(p.frames_b)]} for (o, a), p in zip(errors, poses)],
@@ -223,9 +223,10 @@ def calibrate_session(session: Session, *, board_size_m=None, stride: int = 2, f
     return CalibrationResult(T_world_cam, qa, backgrounds)
 
 
-def _rms_pose_angle_deg(T_a_b: np.ndarray, poses: list) -> float:
-    """RMS (deg) over the poses of the angle between the two cameras' board normals under T_a_b."""
-    return float(np.sqrt(np.mean([pose_error(T_a_b, p)[1] ** 2 for p in poses])))
+def _rms_angle_deg(errors: list[tuple[float, float]]) -> float:
+    """RMS (deg) over the poses of the angle between the two cameras' board normals, from their
+    (offset mm, angle deg) `pose_error`s."""
+    return float(np.sqrt(np.mean([angle ** 2 for _, angle in errors])))
 
 
 def _compensated_poses(poses: list, stream_a: DepthStream, stream_b: DepthStream, multipath: MultipathCompensation,

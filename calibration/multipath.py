@@ -147,11 +147,11 @@ def bias_at_points(points_cam: np.ndarray, bias_m: np.ndarray, intrinsics: Camer
     return bias_m[v, u].astype(np.float64)
 
 
-def corrected_points(points_cam: np.ndarray, bias_m: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
-    """Points (N, 3) m moved along their rays by minus the depth error bias_m (H, W) m at
-    their pixels (the nearest pixel)."""
+def corrected_points(points_cam: np.ndarray, bias_points_m: np.ndarray) -> np.ndarray:
+    """Points (N, 3) m moved along their rays by minus their depth errors bias_points_m (N,) m
+    (`bias_at_points`)."""
     p = np.asarray(points_cam, dtype=np.float64)
-    return p * ((p[:, 2] - bias_at_points(p, bias_m, intrinsics)) / p[:, 2])[:, None]
+    return p * ((p[:, 2] - bias_points_m) / p[:, 2])[:, None]
 
 
 def compensated_pose(pose: BoardPose, bias_a_m: np.ndarray, bias_b_m: np.ndarray, intrinsics_a: CameraIntrinsics,
@@ -166,10 +166,12 @@ def compensated_pose(pose: BoardPose, bias_a_m: np.ndarray, bias_b_m: np.ndarray
         if bias is None:
             continue
         points = getattr(pose, f"points_{side}")
+        bias_points = bias_at_points(points, bias, intr)
         if compensation.max_bias_m is not None:
-            small = np.abs(bias_at_points(points, bias, intr)) <= compensation.max_bias_m
-            points = points[small] if small.mean() >= 0.5 else points
-        points = corrected_points(points, bias, intr)
+            small = np.abs(bias_points) <= compensation.max_bias_m
+            if small.mean() >= 0.5:
+                points, bias_points = points[small], bias_points[small]
+        points = corrected_points(points, bias_points)
         plane, _ = robust_plane(points, getattr(pose, f"plane_{side}"))
         center = getattr(pose, f"center_{side}")
         changes.update({f"points_{side}": points, f"plane_{side}": plane,

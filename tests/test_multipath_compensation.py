@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from calibration.multipath import MultipathCompensation, applies_to, corrected_points, multipath_bias_from_depth
+from calibration.multipath import (MultipathCompensation, applies_to, bias_at_points, corrected_points,
+                                   multipath_bias_from_depth)
 from calibration.planes import oriented
 from gtcapture.sim.kinect import DepthCamera, kinect_intrinsics, look_at, plane_mesh
 from gtcapture.sim.sensor_effects import SensorEffects
@@ -44,6 +45,6 @@ def test_a_lone_plane_is_left_alone_and_v1_is_not_compensated():
 def test_corrected_points_move_along_their_rays():
     bias = np.full((V2.height, V2.width), 0.01, np.float32)
     p = np.array([[0.3, -0.2, 2.0], [0.0, 0.0, 1.0]])
-    q = corrected_points(p, bias, V2)
+    q = corrected_points(p, bias_at_points(p, bias, V2))
     np.testing.assert_allclose(q[:, 2], p[:, 2] - 0.01, atol=1e-9)
     np.testing.assert_allclose(q[:, :2] / q[:, 2:], p[:, :2] / p[:, 2:], atol=1e-12)
