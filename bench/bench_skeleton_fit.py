@@ -50,9 +50,9 @@ from gtcapture.cli.fit import fit_trial, fit_trial_v2
 from gtcapture.errors import InputError
 from gtcapture.fit.skeleton import SequenceFit
 from gtcapture.layout import Trial
+from gtcapture.sim.programs import MOTION_TYPES
 
 MODELS = ("capsules-v2", "capsules-v2-no-free-space", "capsules-v1")
-PROCEDURAL = ("upper-arms", "lower-arms", "arm-swing", "boxing", "walking")
 REAL_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "bvh"
 SEGMENT_LENGTHS = ("arm", "forearm", "thigh", "shin", "shoulder_half_width", "hip_half_width", "middle_spine")
 
@@ -190,7 +190,7 @@ def all_motions() -> list[str]:
     if len(present) < len(clips):
         print(f"bench: {REAL_DATA} lacks {len(clips) - len(present)} of the real clips; benched without them",
               file=sys.stderr)
-    return list(PROCEDURAL) + present
+    return list(MOTION_TYPES) + present
 
 
 def simulated_trial(work: Path, motion: str, seconds: float, seed: int) -> Path:
