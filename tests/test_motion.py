@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from gtcapture.body import JOINT_NAMES, BodyDimensions, body_pose_world, tpose_positions
 from gtcapture.errors import InputError
-from gtcapture.sim.motion import TPOSE_HOLD_S, SplineMotion, aim_rotvec, min_jerk
+from gtcapture.sim.motion import TPOSE_HOLD_S, SplineMotion, aim_rotvec, hinged_elbow, min_jerk
 from gtcapture.sim.programs import MOTION_TYPES, procedural_motion
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -85,6 +85,35 @@ def test_aim_rotvec_points_the_bone():
         rv = aim_rotvec(d)
         v = Rotation.from_rotvec(rv).apply([1.0, 0, 0])
         assert np.allclose(v, np.array(d) / np.linalg.norm(d), atol=1e-9)
+
+
+def test_a_hinged_elbow_points_the_forearm_where_the_ball_joint_did():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        upper, fore = rng.normal(0.0, 1.0, 3), aim_rotvec(rng.normal(0.0, 1.0, 3) + [0.6, 0.0, 0.0])
+        upper_h, fore_h = hinged_elbow(upper, fore)
+        x = np.array([1.0, 0.0, 0.0])
+        want = (Rotation.from_rotvec(upper) * Rotation.from_rotvec(fore)).apply(x)
+        got = (Rotation.from_rotvec(upper_h) * Rotation.from_rotvec(fore_h)).apply(x)
+        bent_deg = np.degrees(np.arccos(Rotation.from_rotvec(fore).apply(x)[0]))
+        if 20.0 <= bent_deg <= 150.0:
+            assert np.allclose(got, want, atol=1e-9)
+        else:  # nearly straight: the humerus is not turned; over-bent: the flexion stops at 150°
+            assert np.degrees(np.arccos(np.clip(got @ want, -1, 1))) <= max(20.0, bent_deg - 150.0) + 1e-6
+        # flexion only, about the upper arm's −y; the humerus turned about its own axis
+        assert fore_h[0] == 0.0 and fore_h[2] == 0.0 and -np.radians(150.0) <= fore_h[1] <= 0.0
+        assert np.allclose(Rotation.from_rotvec(upper_h).apply(x), Rotation.from_rotvec(upper).apply(x), atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["lower-arms", "boxing", "arm-swing", "walking", "upper-arms"])
+def test_every_procedural_elbow_is_a_hinge(kind):
+    m = procedural_motion(kind, dims=DIMS, rng=np.random.default_rng(2), tpose_error_deg=0.0)
+    _, R = m.pose(np.linspace(0.0, m.duration_s, 400))
+    for side, sign in (("L", -1.0), ("R", 1.0)):
+        rv = Rotation.from_matrix(R[:, JOINT_NAMES.index(f"{side}Forearm")]).as_rotvec()
+        assert np.abs(rv[:, [0, 2]]).max() < 1e-9  # about ±y of the upper arm only
+        flexion_deg = np.degrees(sign * rv[:, 1])
+        assert flexion_deg.min() > -1e-6 and flexion_deg.max() <= 150.0 + 1e-6
 
 
 def test_min_jerk_profile():

@@ -66,6 +66,44 @@ def aim_rotvec(direction: np.ndarray, parent_rotvec: np.ndarray | None = None) -
     return axis / s * np.arctan2(s, np.dot(x, v)) if s > 1e-12 else np.zeros(3)
 
 
+# The elbow (humero-ulnar joint) is a hinge: flexion 0–150°; the arm's other turns are the
+# shoulder's, among them the humerus's rotation about its own axis, internal 70° / external 90°
+# (AAOS normal values as tabulated in Norkin & White, Measurement of Joint Motion, 4th ed., 2009).
+ELBOW_FLEXION_MAX_DEG = 150.0
+# Below this flexion the forearm's plane hardly shows, and a plane aimed at it would turn the
+# humerus by an arbitrary angle (a keyed pose's jitter would swing it about): the humerus stays.
+NEARLY_STRAIGHT_DEG = 20.0
+
+
+def elbow_plane_twist(forearm_rotvec: np.ndarray) -> float:
+    """The rotation ψ (rad) of a LEFT humerus about its own axis (+x) that turns the elbow's
+    flexion plane onto the forearm direction of the ball-joint rotation forearm_rotvec (3,)
+    (forearm in the upper arm's frame): Rx(ψ)·Ry(−φ)·x = (cos φ, −sin φ sin ψ, sin φ cos ψ).
+    0 for a forearm within NEARLY_STRAIGHT_DEG of straight."""
+    f = Rotation.from_rotvec(forearm_rotvec).apply([1.0, 0.0, 0.0])
+    if np.degrees(np.arccos(np.clip(f[0], -1.0, 1.0))) < NEARLY_STRAIGHT_DEG:
+        return 0.0
+    return float(np.arctan2(-f[1], f[2]))
+
+
+def hinged_elbow(upper_rotvec: np.ndarray, forearm_rotvec: np.ndarray, *, twist_rad: float | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """A LEFT arm's pose (local rotation vectors of the upper arm and of the forearm in the
+    upper arm's frame, bones along +x at the T-pose) made anatomical: the forearm reached by
+    elbow flexion about the upper arm's −y (it swings forward at the T-pose) after a rotation of
+    the humerus about its own axis by twist_rad (default `elbow_plane_twist`, which turns the
+    flexion plane onto the forearm) — not by a ball-joint turn at the elbow.  The flexion is the
+    one nearest the given forearm direction in that plane, within 0…ELBOW_FLEXION_MAX_DEG, so
+    the forearm points where the ball joint put it unless it was nearly straight or over-bent.
+    Returns (upper_rotvec', forearm_rotvec') (3,), (3,)."""
+    twist = elbow_plane_twist(forearm_rotvec) if twist_rad is None else float(twist_rad)
+    f = Rotation.from_rotvec(forearm_rotvec).apply([1.0, 0.0, 0.0])
+    flexion = np.clip(np.arctan2(-f[1] * np.sin(twist) + f[2] * np.cos(twist), f[0]),
+                      0.0, np.radians(ELBOW_FLEXION_MAX_DEG))
+    upper = Rotation.from_rotvec(upper_rotvec) * Rotation.from_rotvec([twist, 0.0, 0.0])
+    return upper.as_rotvec(), np.array([0.0, -float(flexion), 0.0])
+
+
 @dataclass
 class Oscillator:
     """A periodic joint rotation: angle(t) = env(t) · (offset + Σ_h amp_h sin(h·2πf(t−t_on) + phase_h))

@@ -20,6 +20,8 @@ from gtcapture.sim.motion import (
     ProceduralMotion,
     aim_rotvec,
     arm_rotvec,
+    elbow_plane_twist,
+    hinged_elbow,
     min_jerk,
     mirror_rotvec,
 )
@@ -72,11 +74,14 @@ class _Timeline:
 
 def _arms(elev_l: float, az_l: float, elev_r: float | None = None, az_r: float | None = None,
           fore_l: tuple[float, float] = (0.0, 0.0), fore_r: tuple[float, float] | None = None) -> dict:
+    """Both arms (left; the right mirrored, or its own) by upper-arm and forearm (elevation,
+    azimuth) deg, `arm_rotvec`, reached with a hinged elbow (`hinged_elbow`)."""
+    left = hinged_elbow(arm_rotvec(elev_l, az_l), arm_rotvec(*fore_l))
+    right = hinged_elbow(arm_rotvec(elev_l if elev_r is None else elev_r, az_l if az_r is None else az_r),
+                         arm_rotvec(*(fore_l if fore_r is None else fore_r)))
     pose: dict[str, np.ndarray] = {}
-    _sym(pose, "LShoulder", arm_rotvec(elev_l, az_l),
-         arm_rotvec(elev_l if elev_r is None else elev_r, az_l if az_r is None else az_r))
-    fr = fore_l if fore_r is None else fore_r
-    _sym(pose, "LForearm", arm_rotvec(*fore_l), arm_rotvec(*fr))
+    _sym(pose, "LShoulder", left[0], right[0])
+    _sym(pose, "LForearm", left[1], right[1])
     return pose
 
 
@@ -127,11 +132,14 @@ def _arm_swing(tl: _Timeline, reps: int, speed: float, rng: np.random.Generator)
 def _boxing(tl: _Timeline, reps: int, speed: float, rng: np.random.Generator) -> None:
     """Guard (upper arms down-forward, forearms up so the fists are in front of the chin),
     alternating straight punches with a torso twist, knees slightly bent."""
-    def arm(upper_dir, fore_dir):
+    def arm(upper_dir, fore_dir, twist_rad=None):
         up = aim_rotvec(upper_dir)
-        return up, aim_rotvec(fore_dir, up)
+        return hinged_elbow(up, aim_rotvec(fore_dir, up), twist_rad=twist_rad)
 
-    guard_up, guard_fore = arm([0.35, -0.75, 0.55], [-0.45, 0.75, 0.5])
+    guard_up_dir = [0.35, -0.75, 0.55]
+    guard_up, guard_fore = arm(guard_up_dir, [-0.45, 0.75, 0.5])
+    # the punch straightens the elbow in the guard's flexion plane (the humerus keeps its turn)
+    guard_twist = elbow_plane_twist(aim_rotvec([-0.45, 0.75, 0.5], aim_rotvec(guard_up_dir)))
     guard: dict[str, np.ndarray] = {}
     _sym(guard, "LShoulder", guard_up)
     _sym(guard, "LForearm", guard_fore)
@@ -147,7 +155,8 @@ def _boxing(tl: _Timeline, reps: int, speed: float, rng: np.random.Generator) ->
                 p = dict(guard)
                 twist = 20.0 if side == "L" else -20.0
                 p["MiddleSpine"] = _rv("y", -twist + rng.normal(0.0, 3.0))
-                up, fore = arm([-0.1 + rng.normal(0.0, 0.1), 0.15 + rng.normal(0.0, 0.1), 1.0], [-0.1, 0.15, 1.0])
+                up, fore = arm([-0.1 + rng.normal(0.0, 0.1), 0.15 + rng.normal(0.0, 0.1), 1.0], [-0.1, 0.15, 1.0],
+                               twist_rad=guard_twist)
                 if side == "L":
                     p["LShoulder"], p["LForearm"] = up, fore
                 else:
