@@ -33,8 +33,9 @@ neighbour instead of kept where its drifted sensor says.
 
 Assumptions and failure: the joint is a hinge.  The human elbow is nearly one (plus forearm
 pronation, which the forearm sensor sees as a rotation about the bone — it breaks the
-constraint), the knee nearly one when not loaded; a ball-like motion (the simulator's
-"lower-arms" swings the forearm in elevation and azimuth) gives a compromise axis.  Accelerometer
+constraint), the knee nearly one when not loaded; a ball-like motion gives a compromise axis,
+and a sensor that turns against its bone while the joint moves (a loose sleeve's play) corrupts
+the identification (docs/fusion.md has the measurement).  Accelerometer
 and magnetometer are not used, so the heading of the two segments is not tied here.
 """
 
