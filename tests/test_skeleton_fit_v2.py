@@ -110,6 +110,8 @@ def test_each_camera_is_fitted_at_its_own_exposure_time(rng):
     at_time = np.concatenate([fitter.signed_distance(fit.x + o * velocity, points[camera == c])[0]
                               for c, o in enumerate(offset_s)])
     np.testing.assert_allclose(fit.residual_m[::-1], at_time, atol=1e-9)
+    with pytest.raises(InputError, match="cameras of times.offset_s"):
+        fitter.fit_frame(points, x, times=CameraTimes(camera + 1, offset_s, velocity))
 
 
 def test_hinges_keep_their_axis():

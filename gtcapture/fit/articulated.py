@@ -306,8 +306,11 @@ class ArticulatedFitter:
             order, bounds = np.arange(len(pts)), np.r_[0, np.full(n_cams, len(pts))]
             shifts = np.zeros((n_cams, self.n_params))
         else:
-            if times.camera.shape != (len(pts),):
-                raise InputError(f"times.camera must give each of the {len(pts)} points a camera, got {times.camera.shape}")
+            if times.camera.shape != (len(pts),) or (len(pts) and not 0 <= times.camera.min() <= times.camera.max()
+                                                     < len(times.offset_s)):
+                raise InputError(f"times.camera must give each of the {len(pts)} points one of the "
+                                 f"{len(times.offset_s)} cameras of times.offset_s, got {times.camera.shape} "
+                                 f"{np.unique(times.camera)[:8]}")
             order = np.argsort(times.camera, kind="stable")
             bounds = np.searchsorted(times.camera[order], np.arange(n_cams + 1))
             offsets = np.zeros(n_cams)
