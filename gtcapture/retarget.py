@@ -21,7 +21,13 @@ Method (docs/bvh.md has the details):
 5. Dimensions: the body height (and, with ``fit_proportions``, the per-segment scales of
    BodyDimensions) are fitted to the source's bone lengths at the reference pose; lengths are
    converted to metres with the source unit (guessed from that height, or given).
-   The root (Hip) is placed at the midpoint of the source's hip joints.
+   The root (Hip) is placed at the midpoint of the source's hip joints.  A body of other
+   dimensions (``dims``, e.g. a simulated subject) performs the source scaled to its size: every
+   source position, the root's path included, is scaled about the source's origin by the
+   body's height over the source's (`RetargetResult.source_scale`) before the bones are swung
+   towards it — unscaled, a taller body's neck reached above the source's head and was swung
+   down onto it (CMU 131_03 onto a 1.74 m subject: the neck bent 120–150°, the head below it,
+   the clavicles raised 30–60°).
 """
 
 from __future__ import annotations
@@ -84,7 +90,9 @@ class RetargetResult:
     R_local : (F, J, 3, 3) R_parent_joint in JOINT_NAMES order (the root's is R_world_Hip).
     dims : BodyDimensions used.  frame_time_s : seconds per frame (as the source file says).
     source_unit_m : metres per source file unit.  kind : detected skeleton map name.
-    reference : "rest" or "frame <k>", the pose used for rest alignment.
+    reference : "rest" or "frame <k>", the pose used for rest alignment.  source_scale : the
+    factor the source's positions (metres) were scaled by to the body's size: the body's
+    height over the source's fitted one (1 for the fitted dims).
     """
 
     root_position_m: np.ndarray
@@ -94,6 +102,7 @@ class RetargetResult:
     source_unit_m: float
     kind: str
     reference: str
+    source_scale: float = 1.0
 
     def to_bvh(self) -> Bvh:
         return body_bvh(self.dims, self.root_position_m, self.R_local, self.frame_time_s)
@@ -359,6 +368,8 @@ def retarget_to_body(
         source_unit_m = UNITS_M[fit.unit]
     if dims is None:
         dims = BodyDimensions(fit.height * source_unit_m, fit.scales)
+    # metres of the body per source file unit: the source performed at the body's size
+    to_body_m = dims.height_m / fit.height
     m, res, reference = source.map, source.res, source.reference
     pos, R_world, ends = source.pos, source.R_world, source.ends
     ref_pos, ref_R, ref_ends, fr = source.ref
@@ -367,7 +378,7 @@ def retarget_to_body(
     B = _body_frame(ref_pos, ref_ends, res, fr)
     F = src.n_frames
     L, R = res.orient[JOINT_NAMES.index("LThigh")], res.orient[JOINT_NAMES.index("RThigh")]
-    root_m = 0.5 * (pos[:, L] + pos[:, R]) * source_unit_m
+    root_m = 0.5 * (pos[:, L] + pos[:, R]) * to_body_m
     offsets_m, _ = tpose_offsets(dims)
     R_body = np.empty((F, _J, 3, 3))
     p_body = np.empty((F, _J, 3))
@@ -391,8 +402,8 @@ def retarget_to_body(
             # Swing the bone onto the source: from this body joint towards the source point at
             # the bone's end (so differences in proportions do not accumulate down a chain);
             # the pelvis, whose bone runs hip to hip, onto the source's hip-to-hip direction.
-            to = _points(pos, ends, bone[1]) * source_unit_m
-            start = p_body[:, j] if BODY_BONES[name][0] == name else _points(pos, ends, bone[0]) * source_unit_m
+            to = _points(pos, ends, bone[1]) * to_body_m
+            start = p_body[:, j] if BODY_BONES[name][0] == name else _points(pos, ends, bone[0]) * to_body_m
             u = R0 @ d_body[j]
             v = to - start
             n = np.linalg.norm(v, axis=-1, keepdims=True)
@@ -403,18 +414,21 @@ def retarget_to_body(
     R_local = R_body.copy()
     par = PARENT_INDEX[1:]
     R_local[:, 1:] = np.swapaxes(R_body[:, par], -1, -2) @ R_body[:, 1:]
-    return RetargetResult(root_m, R_local, dims, src.frame_time_s, float(source_unit_m), m.kind, reference)
+    return RetargetResult(root_m, R_local, dims, src.frame_time_s, float(source_unit_m), m.kind, reference,
+                          to_body_m / float(source_unit_m))
 
 
 def landmark_errors_m(src: Bvh, result: RetargetResult, joint_map: SkeletonMap | None = None
                       ) -> dict[str, np.ndarray]:
     """{body joint: (F,) metres} distance between retargeted body joints and the source joints
-    at the same anatomical point (the map's landmarks), source scaled by result.source_unit_m."""
+    at the same anatomical point (the map's landmarks), source in metres scaled to the body's
+    size (result.source_unit_m · result.source_scale)."""
     if joint_map is None and result.kind == "custom":
         raise InputError("pass the SkeletonMap used for a 'custom' joint map (with its landmarks)")
     m = joint_map or match_skeleton(src.skeleton)
     res = _Resolved(src, m)
     pos_src, _ = forward_kinematics(src)
     pos_body, _ = forward_kinematics(result.to_bvh())
-    return {JOINT_NAMES[b]: np.linalg.norm(pos_body[:, b] - pos_src[:, s] * result.source_unit_m, axis=-1)
+    to_body_m = result.source_unit_m * result.source_scale
+    return {JOINT_NAMES[b]: np.linalg.norm(pos_body[:, b] - pos_src[:, s] * to_body_m, axis=-1)
             for b, s in res.landmarks}

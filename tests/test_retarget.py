@@ -95,6 +95,21 @@ def test_a_meaningless_rest_pose_falls_back_to_frame_zero(rng):
     np.testing.assert_allclose(pos_body, pos_src, atol=1e-9)
 
 
+def test_a_body_of_another_size_performs_the_source_scaled_to_it(rng):
+    # the simulator retargets a clip onto its subject's dimensions: a body-model motion at 1.60 m
+    # performed by a 1.80 m body of the same proportions keeps every joint's rotation and
+    # scales the root's path (unscaled, the taller neck reached above the source's head and was
+    # swung down onto it)
+    root, R_local = _smooth_motion(rng)
+    src = body_bvh(BodyDimensions(1.60), root, R_local, 0.02)
+    res = retarget_to_body(src, dims=BodyDimensions(1.80), source_unit_m=1.0)
+    assert res.source_scale == pytest.approx(1.80 / 1.60)
+    np.testing.assert_allclose(res.R_local, R_local, atol=1e-7)
+    np.testing.assert_allclose(res.root_position_m, root * 1.80 / 1.60, atol=1e-9)
+    errors = landmark_errors_m(src, res, match_skeleton(src.skeleton))
+    assert max(float(e.max()) for e in errors.values()) < 1e-6
+
+
 def test_explicit_dims_and_errors():
     dims = BodyDimensions(1.75)
     root = np.zeros((2, 3))
