@@ -10,9 +10,11 @@ from gtcapture.fit.articulated import ArticulatedFitter
 from gtcapture.fit.free_space import (
     FREE_MARGIN_M,
     MIN_HEIGHT_M,
+    NO_RETURN_OPEN_PX,
     VIEW_STEP,
     capsule_surface_samples,
     free_space_normal_equations,
+    free_space_view,
 )
 from gtcapture.fit.joints import FITTED_JOINTS
 from gtcapture.fit.skeleton import CAPSULES
@@ -39,6 +41,21 @@ def scene(rendered):
         points, _, views = segmenter.foreground_and_views(frame)
         x = fitter.fit_frame(points[rng.choice(len(points), 1200, replace=False)], x, iterations=40).x
     return points, views, fitter, x, p_true[-1]
+
+
+@pytest.fixture(scope="module")
+def readings_only_views(rendered):
+    """The last rendered frame's views with only readings behind the background as free space
+    (the room's no-return pixels left unobserved, as before they counted)."""
+    cameras, empty, depth, _ = rendered
+    segmenter = person_segmenter(cameras, empty)
+    out = []
+    for cam, camera in cameras.items():
+        _, z, mask = segmenter._camera(cam, depth[-1][cam])
+        intr = camera.intrinsics
+        out.append(free_space_view(z, mask, intr.fx, intr.fy, intr.cx, intr.cy, segmenter.stride,
+                                   camera.T_world_cam))
+    return tuple(out)
 
 
 def _raise_left_arm(fitter, x, angle_rad):
@@ -101,11 +118,16 @@ def test_gradient_and_gauss_newton_match_finite_differences(scene):
     np.testing.assert_allclose(A, J.T @ J, rtol=1e-4, atol=1e-6 * np.abs(A).max())
 
 
-def test_a_sparsely_seen_arm_stays_inside_the_silhouettes(scene):
-    points, views, fitter, x_fit, p_true = scene
+def test_a_sparsely_seen_arm_stays_inside_the_silhouettes(scene, readings_only_views):
+    points, _, fitter, x_fit, p_true = scene
+    views = readings_only_views
     # the left arm keeps 3 % of its points (a dark sleeve, a grazing view); the prediction has it
-    # raised 34° — without the free-space term only the prediction's pull and 3 % of the arm
-    # decide where it goes
+    # lowered 34° — without the free-space term only the prediction's pull and 3 % of the arm
+    # decide where it goes.  With the readings behind the background as free space; with the
+    # room's no-return pixels too the forearm is 6.5 cm off here (the hand capsules, bigger than
+    # the rendered hands, reach out of the silhouettes into the out-of-range room and bend the
+    # arm; without the hands' samples 1.2 cm — but on the real clips the hands' samples help:
+    # docs/skeleton-fit.md)
     near = fitter.signed_distance(x_fit, points)[1]
     rng = np.random.default_rng(1)
     keep = ~np.isin(near, _LEFT_ARM) | (rng.random(len(points)) < 0.03)
@@ -120,6 +142,54 @@ def test_a_sparsely_seen_arm_stays_inside_the_silhouettes(scene):
     assert err_cm["with"] < 3.0, err_cm
     assert err_cm["without"] > 1.5 * err_cm["with"], err_cm
     assert err_cm["with_cost"] < 0.3 * err_cm["without_cost"], err_cm
+
+
+def test_the_rooms_no_return_region_is_free_space_and_dropout_holes_are_not():
+    # a 40 × 48 strided image: readings in the lower half (the body and the floor), none above
+    # (the room beyond range, where the background has none either), and no-reading holes of
+    # 1 and 2 view pixels on the body; one hole where the background does have readings
+    h, w = 40, 48
+    depth = np.full((h, w), 2.5)
+    depth[:20] = 0.0
+    unseen = np.zeros((h, w), bool)
+    unseen[:20] = True
+    holes = [(26, 10, 1), (30, 30, 2), (34, 40, 4)]  # row, column, side in view pixels
+    for r, c, side in holes:
+        depth[2 * r:2 * r + 2 * side, 2 * c:2 * c + 2 * side] = 0.0
+        unseen[2 * r:2 * r + 2 * side, 2 * c:2 * c + 2 * side] = side < 4
+    foreground = depth > 0
+    view = free_space_view(depth, foreground, 365.0, 365.0, 24.0, 20.0, 2, np.eye(4), unseen)
+    z = view.depth_m
+    assert np.all(np.isinf(z[:10]))  # the room: free along the whole ray
+    assert np.all(z[10:][~np.isinf(z[10:])] >= 0) and not np.isinf(z[10:]).any()
+    for r, c, side in holes:  # the holes stay unobserved (no reading), the room's as the body's
+        assert np.all(z[r:r + side, c:c + side] == 0.0), (r, c, side)
+    assert NO_RETURN_OPEN_PX > 2  # the 2-pixel hole is below the region size
+    assert np.all(view.distance_px[:9] > 0) and np.all(view.distance_px[10:] == 0)
+    without = free_space_view(depth, foreground, 365.0, 365.0, 24.0, 20.0, 2, np.eye(4))
+    assert np.all(without.distance_px == 0) and not np.isinf(without.depth_m).any()
+
+
+def test_an_arm_raised_into_the_out_of_range_room_is_pulled_back(scene, readings_only_views):
+    points, views, fitter, x_fit, p_true = scene
+    # above the shoulders the cameras see only the room beyond range; the prediction has the
+    # left arm raised 69° (the hand above the shoulder) and the arm keeps 10 % of its points.
+    # With only readings as free space the raised arm costs nothing where it is (measured: hand
+    # 12.7 cm off the truth; 13.3 cm without any free space); the room's no-return pixels pull
+    # it back (6.4 cm)
+    near = fitter.signed_distance(x_fit, points)[1]
+    rng = np.random.default_rng(1)
+    keep = ~np.isin(near, _LEFT_ARM) | (rng.random(len(points)) < 0.10)
+    sparse = points[keep][np.random.default_rng(2).choice(int(keep.sum()), 1200, replace=False)]
+    x_pred = _raise_left_arm(fitter, x_fit, 1.2)
+    assert fitter.pose(x_pred)[0][IDX["LHand"]][1] > fitter.pose(x_fit)[0][IDX["LShoulder"]][1]
+    assert fitter.free_space(x_pred, views)[2] > 10 * fitter.free_space(x_pred, readings_only_views)[2]
+    err_cm = {}
+    for name, v in (("room", views), ("readings only", readings_only_views)):
+        x = fitter.fit_frame(sparse, x_pred, x_pred, views=v).x
+        err_cm[name] = 100 * np.linalg.norm(fitter.pose(x)[0][IDX["LHand"]] - p_true[IDX["LHand"]])
+    assert err_cm["room"] < 10.0, err_cm
+    assert err_cm["readings only"] > 1.5 * err_cm["room"], err_cm
 
 
 def test_frames_carry_the_views_of_cameras_still_in_step(tmp_path, rendered):

@@ -11,6 +11,18 @@ from the distance transform of the free pixels, turned into metres at the point'
 (r = DT(u, v) · z / f).  A limb seen sparsely by one camera, or hidden from it, is so held
 inside both cameras' silhouettes.
 
+A pixel *without* a reading is free space too when it belongs to the room's no-return region:
+the background model has no reading there either (the room is beyond the sensor's range —
+a Kinect v2 measures 0.5–4.5 m, Microsoft's specification; libfreenect2's depth processor
+zeroes readings beyond its 4.5 m default too — or returns no light) and the pixel lies in a
+no-reading region at least NO_RETURN_OPEN_PX view pixels across (a morphological opening of
+the frame's no-reading pixels), so the small dropout holes a real Kinect v2 has on the body
+itself (silhouette edges, dark fabric, grazing angles) stay unobserved.  Such a pixel says
+that nothing within range lies along its ray: its depth is taken as infinite, so a model
+point projecting onto it is in free space at any depth, penalised like one in front of a
+reading (the same weight).  Without it a limb raised above the shoulders, where the simulated
+studio's cameras see nothing but the out-of-range room, cost nothing wherever it went.
+
 Model surface points are fixed samples on every capsule (`capsule_surface_samples`: rings
 around the axis and the two end caps), carried rigidly by the capsule's bone.  The kernel
 (`free_space_normal_equations`, numba) accumulates the residuals' Gauss–Newton normal equations
@@ -38,6 +50,10 @@ MIN_HEIGHT_M = 0.10
 # the views subsample the segmentation's (strided) image by this again: the distance transform
 # of a 256×212 image cost ≈ 4–7 ms a camera on the shared machine, of a 128×106 one a quarter
 VIEW_STEP = 2
+# a no-reading region of the room counts as free space where it is at least this many view
+# pixels across (an opening with a square of this side): at 3 m a view pixel is ≈ 3 cm, so
+# dropout holes up to ≈ 6 cm on the body are not taken for the room
+NO_RETURN_OPEN_PX = 3
 
 
 @dataclass(frozen=True)
@@ -46,8 +62,8 @@ class FreeSpaceView:
 
     distance_px (h, w) float32: distance transform of the free pixels, in subsampled pixels, to
     the nearest pixel that is not free (0 there); depth_m (h, w) float32 the subsampled readings
-    (0: none); K (4,) fx, fy, cx, cy of the subsampled image (its pixel k is pixel step·k of the
-    full one); T_cam_world (4, 4).
+    (0: none; inf: the room's no-return region, free along the whole ray); K (4,) fx, fy, cx, cy
+    of the subsampled image (its pixel k is pixel step·k of the full one); T_cam_world (4, 4).
     """
 
     distance_px: np.ndarray
@@ -57,12 +73,20 @@ class FreeSpaceView:
 
 
 def free_space_view(depth_m: np.ndarray, foreground: np.ndarray, fx: float, fy: float, cx: float, cy: float,
-                    stride: int, T_world_cam: np.ndarray) -> FreeSpaceView:
+                    stride: int, T_world_cam: np.ndarray, room_unseen: np.ndarray | None = None) -> FreeSpaceView:
     """The view of a strided depth image depth_m (h, w) metres (0: no reading) and its
     foreground mask (h, w) bool, for a camera with full-resolution intrinsics fx, fy, cx, cy (px)
-    subsampled by `stride`, placed at T_world_cam (4, 4); subsampled again by VIEW_STEP."""
+    subsampled by `stride`, placed at T_world_cam (4, 4); subsampled again by VIEW_STEP.
+    room_unseen (h, w) bool: where the background model has no reading (the room out of range);
+    its pixels without a reading in regions NO_RETURN_OPEN_PX across are free space (module
+    docstring); None: only readings behind the background are."""
     z = np.ascontiguousarray(depth_m[::VIEW_STEP, ::VIEW_STEP], dtype=np.float32)
     free = (z > 0) & ~foreground[::VIEW_STEP, ::VIEW_STEP]
+    if room_unseen is not None:
+        no_return = ((z == 0) & room_unseen[::VIEW_STEP, ::VIEW_STEP]).view(np.uint8)
+        no_return = cv2.morphologyEx(no_return, cv2.MORPH_OPEN, np.ones((NO_RETURN_OPEN_PX,) * 2, np.uint8)) > 0
+        z[no_return] = np.inf
+        free |= no_return
     distance = cv2.distanceTransform(free.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
     step = stride * VIEW_STEP
     return FreeSpaceView(distance, z, np.array([fx / step, fy / step, cx / step, cy / step]),

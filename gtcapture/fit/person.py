@@ -155,7 +155,7 @@ class PersonSegmenter:
             if views:
                 intr = self.streams[cam].intrinsics
                 out.append(free_space_view(z, mask, intr.fx, intr.fy, intr.cx, intr.cy, self.stride,
-                                           self.T_world_cam[cam]))
+                                           self.T_world_cam[cam], self.backgrounds[cam].depth_m == 0))
         return (np.concatenate(parts), np.repeat(np.arange(len(parts), dtype=np.int8), [len(p) for p in parts]),
                 tuple(out))
 
