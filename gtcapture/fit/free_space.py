@@ -80,7 +80,7 @@ def free_space_view(depth_m: np.ndarray, foreground: np.ndarray, fx: float, fy: 
     room_unseen (h, w) bool: where the background model has no reading (the room out of range);
     its pixels without a reading in regions NO_RETURN_OPEN_PX across are free space (module
     docstring); None: only readings behind the background are."""
-    z = np.ascontiguousarray(depth_m[::VIEW_STEP, ::VIEW_STEP], dtype=np.float32)
+    z = np.array(depth_m[::VIEW_STEP, ::VIEW_STEP], dtype=np.float32)  # a copy: no-return pixels are set in it
     free = (z > 0) & ~foreground[::VIEW_STEP, ::VIEW_STEP]
     if room_unseen is not None:
         no_return = ((z == 0) & room_unseen[::VIEW_STEP, ::VIEW_STEP]).view(np.uint8)
