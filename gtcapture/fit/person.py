@@ -2,9 +2,11 @@
 largest connected cluster of the fused world-frame cloud.
 
 Each cam0 frame is paired with the cam1 frame nearest in host time (the device clock mapped to
-the host's, without the arrival jitter); the pair's time is the cam0 frame's, and the other camera's frame is that far off in time (Kinect v2 have no sync:
-free-running cameras can be up to half a frame period, 17 ms, apart).  The background is the session's empty-room recording (``background/<cam>``)
-when there is one, else the farthest readings of the trial itself (`calibration.background`).
+the host's, without the arrival jitter); the pair's time is the cam0 frame's, and how far the
+other camera's frame is from it travels with the pair (Kinect v2 have no sync: free-running
+cameras can be up to half a frame period, 17 ms, apart).  The background is the session's
+empty-room recording (``background/<cam>``) when there is one, else the farthest readings of
+the trial itself (`calibration.background`).
 """
 
 from __future__ import annotations
@@ -177,7 +179,7 @@ class PersonSegmenter:
             if views:
                 intr = self.streams[cam].intrinsics
                 out.append(free_space_view(z, mask, intr.fx, intr.fy, intr.cx, intr.cy, self.stride,
-                                           self.T_world_cam[cam]))
+                                           self.T_world_cam[cam], self.backgrounds[cam].depth_m == 0))
         return (np.concatenate(parts), np.repeat(np.arange(len(parts), dtype=np.int8), [len(p) for p in parts]),
                 tuple(out))
 
