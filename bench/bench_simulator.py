@@ -150,13 +150,15 @@ def extract_revision(rev: str, into: Path) -> Path:
 
 
 def baseline_session(code: Path, seconds: float, seed: int) -> dict:
-    """`bench_session` as the code in directory `code` (an `extract_revision`) measures it."""
+    """`bench_session` as the code in directory `code` (an `extract_revision`) measures it,
+    with this bench's `reference_s` measured before it."""
+    reference = reference_s()
     proc = subprocess.run([sys.executable, str(code / "bench" / "bench_simulator.py"), "--no-table", "--skip-trial",
                            "--sessions", f"{seconds}:{seed}"], cwd=code, env={**os.environ, "PYTHONPATH": str(code)},
                           capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"the baseline's bench_simulator.py failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
-    return json.loads(proc.stdout)["sessions"][0]
+    return {**json.loads(proc.stdout)["sessions"][0], "reference_s": reference}
 
 
 def compare_sessions(before: dict, after: dict) -> dict:
@@ -226,6 +228,11 @@ def main() -> None:
     sessions = [(float(sec), int(seed)) for sec, seed in (item.split(":") for item in args.sessions.split(","))
                 ] if args.sessions else []
     if args.baseline:
+        import gtcapture
+
+        if not Path(gtcapture.__file__).resolve().is_relative_to(ROOT):
+            raise SystemExit(f"--baseline compares with this checkout's code, but gtcapture is imported from "
+                             f"{Path(gtcapture.__file__).parent}; run with PYTHONPATH={ROOT}")
         result["baseline"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", args.baseline], capture_output=True,
                                             text=True, check=True).stdout.strip()
         with tempfile.TemporaryDirectory() as tmp:
