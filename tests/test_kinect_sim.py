@@ -123,21 +123,27 @@ def test_static_cache_and_roi_equal_a_full_cast():
     assert np.isfinite(fast).mean() > 0.5
 
 
-def test_a_held_scene_draws_from_its_cache_the_frames_a_new_cast_draws():
+def test_a_camera_draws_from_its_cache_the_frames_a_new_cast_draws():
     """While the meshes hold still a camera reuses their cast and noise terms and draws only the
-    random parts: every frame equals the one a camera casting the scene anew draws from the same
-    random state (no frame's draws may leak into the cached terms of the next)."""
+    random parts, and when they move it recomputes the terms only where the image changed:
+    every frame equals the one a camera casting the scene anew draws from the same random state
+    (no frame's draws may leak into the cached terms of the next)."""
     T = place_cameras()
     device = DeviceErrors(depth_bias_m=0.003, depth_bias_per_m=0.001)
 
     def camera():
         return DepthCamera(kinect_intrinsics("v2"), T["cam0"], "v2", device=device, other_cameras=[T["cam1"]])
 
-    board = trimesh.creation.box(extents=(1.2, 0.9, 0.02))
-    board.apply_translation((0.0, 1.0, 0.0))
-    held, rng_held, rng_anew = camera(), np.random.default_rng(5), np.random.default_rng(5)
-    frames = [held.render([board], rng_held) for _ in range(3)]
-    anew = [camera().render([board], rng_anew) for _ in range(3)]
+    def board_at(x_m):
+        board = trimesh.creation.box(extents=(1.2, 0.9, 0.02))
+        board.apply_translation((x_m, 1.0, 0.0))
+        return [board]
+
+    x_m = [0.0, 0.0, 0.0, 0.05, 0.1]  # held for three frames, then moving (motion artefacts on)
+    before_m = [0.0, 0.0, 0.0, 0.03, 0.08]
+    cached, rng_cached, rng_anew = camera(), np.random.default_rng(5), np.random.default_rng(5)
+    frames = [cached.render(board_at(x), rng_cached, meshes_before=board_at(b)) for x, b in zip(x_m, before_m)]
+    anew = [camera().render(board_at(x), rng_anew, meshes_before=board_at(b)) for x, b in zip(x_m, before_m)]
     assert all(np.array_equal(a, b) for a, b in zip(frames, anew))
     assert not np.array_equal(frames[0], frames[1])
 
