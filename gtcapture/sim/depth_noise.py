@@ -76,8 +76,8 @@ def dropout_probability(model: DepthNoiseModel, theta_rad: np.ndarray, extra_dro
     ramp = np.clip((as_float(theta_rad) - model.grazing_start_rad)
                    / (model.grazing_full_rad - model.grazing_start_rad), 0.0, 1.0)
     grazing = ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep
-    kept = (1.0 - grazing) * (1.0 - model.random_dropout)
-    return 1.0 - (kept if extra_dropout is None else kept * (1.0 - extra_dropout))
+    p = 1.0 - (1.0 - grazing) * (1.0 - model.random_dropout)
+    return p if extra_dropout is None else 1.0 - (1.0 - p) * (1.0 - extra_dropout)
 
 
 def out_of_range(model: DepthNoiseModel, z_m: np.ndarray) -> np.ndarray:
@@ -125,37 +125,45 @@ class PixelEffects:
 
 @dataclass(frozen=True)
 class NoiseTerms:
-    """What a frame's noise takes from its clean geometry alone, flat over the pixels (N,)
-    float32: sigma_m — σ (m) of the Gaussian depth noise (`gaussian_sigma_m` at the pixel's
-    clean depth and incidence, times its gain; 0 where nothing is hit); p_drop — probability
-    of no reading at an in-range depth (`dropout_probability`; 1 where nothing is hit).
-    Computed once for a scene that holds still (`noise_terms`), drawn from every frame
-    (`draw_depth_noise`)."""
+    """What a frame's noise takes from its clean geometry alone, flat over the pixels (N,):
+    the depth z_m (m, NaN = nothing hit), incidence theta_rad (rad) and σ gain (or None) they
+    were computed at; sigma_m — σ (m) of the Gaussian depth noise (`gaussian_sigma_m`, 0 where
+    nothing is hit); p_drop — probability of no reading at an in-range depth
+    (`dropout_probability`, 1 where nothing is hit).  Computed once for a scene that holds
+    still (`noise_terms`), drawn from every frame (`draw_depth_noise`)."""
 
+    z_m: np.ndarray
+    theta_rad: np.ndarray
+    sigma_gain: np.ndarray | None
     sigma_m: np.ndarray
     p_drop: np.ndarray
 
     def with_pixels(self, index: np.ndarray, terms: NoiseTerms) -> NoiseTerms:
         """A copy with the pixels at flat indices index (K,) taken from terms (K,)."""
-        sigma, p_drop = self.sigma_m.copy(), self.p_drop.copy()
-        sigma[index], p_drop[index] = terms.sigma_m, terms.p_drop
-        return NoiseTerms(sigma, p_drop)
+        def put(mine, theirs):
+            if mine is None:
+                return None
+            out = mine.copy()
+            out[index] = theirs
+            return out
+
+        return NoiseTerms(*(put(getattr(self, f), getattr(terms, f))
+                            for f in ("z_m", "theta_rad", "sigma_gain", "sigma_m", "p_drop")))
 
 
 def noise_terms(model: DepthNoiseModel, z_m: np.ndarray, theta_rad: np.ndarray, *, sigma_gain=None,
                 extra_dropout=None) -> NoiseTerms:
     """The NoiseTerms of clean depths z_m (any shape, m along the optical axis, NaN = nothing
     hit) at incidences theta_rad (same shape, rad; NaN = grazing), with the effects' σ gain
-    and extra dropout probability (same size or None; `PixelEffects`).  The noise's σ is the
-    model's at the true surface: the biases added before the draw do not change it."""
+    and extra dropout probability (same size or None; `PixelEffects`)."""
     z = as_float(z_m).reshape(-1)
     hit = np.isfinite(z)
     theta = np.where(np.isnan(theta_rad), HALF_PI, theta_rad).reshape(-1).astype(z.dtype, copy=False)
-    gain = 1.0 if sigma_gain is None else np.asarray(sigma_gain).reshape(-1)
-    extra = None if extra_dropout is None else np.asarray(extra_dropout).reshape(-1)
-    sigma = gaussian_sigma_m(model, np.where(hit, z, model.z_min_m), theta, gain)
+    gain = None if sigma_gain is None else np.asarray(sigma_gain).reshape(-1).astype(z.dtype, copy=False)
+    extra = None if extra_dropout is None else np.asarray(extra_dropout).reshape(-1).astype(z.dtype, copy=False)
+    sigma = gaussian_sigma_m(model, np.where(hit, z, model.z_min_m), theta, 1.0 if gain is None else gain)
     p_drop = dropout_probability(model, theta, extra)
-    return NoiseTerms(np.where(hit, sigma, 0.0).astype(z.dtype, copy=False),
+    return NoiseTerms(z, theta, gain, np.where(hit, sigma, 0.0).astype(z.dtype, copy=False),
                       np.where(hit, p_drop, 1.0).astype(z.dtype, copy=False))
 
 
@@ -164,40 +172,52 @@ def draw_depth_noise(z_m: np.ndarray, terms: NoiseTerms, model: DepthNoiseModel,
                      disparity_offset: np.ndarray | None = None) -> np.ndarray:
     """Noisy depth (shape and float dtype of z_m) metres; 0 = no reading.
 
-    z_m : depth along the optical axis (m), NaN = nothing hit (its clean depth, or that of a
-        frame whose motion smeared or shadowed some pixels: NaN there reads nothing).
-    terms : `noise_terms` of the clean geometry (flat, z_m.size).
+    z_m : depth along the optical axis (m), NaN = nothing hit: the clean depth terms were
+        computed at, or a frame's whose motion smeared or shadowed some pixels (NaN reads nothing).
+    terms : `noise_terms` of the clean geometry (flat, z_m.size).  σ is the model's at the depth
+        a pixel reads before the biases: where z_m or a flying pixel's mix differs from
+        terms.z_m it is recomputed there.
     behind_edge_m : from `depth_edges` (NaN off edges); None = no edge effects.
     bias_m, disparity_offset : the effects' depth bias and v1 disparity offset (`PixelEffects`).
     Order: flying pixels at edges, biases, Gaussian axial noise, quantisation (v1 disparity,
     with its offset), dropouts (range, grazing angle, random, edges, extra), rounding to the
-    1 mm output step.
+    1 mm output step.  Only the pixels that hit something draw noise.
     """
     z_m = as_float(z_m)
-    z = z_m.reshape(-1).copy()
+    hit = np.flatnonzero(np.isfinite(z_m))
+    z = z_m.reshape(-1)[hit]  # a copy
+    sigma, p_drop = terms.sigma_m[hit], terms.p_drop[hit]
     edge_drop = np.zeros(0, dtype=np.int64)
     if behind_edge_m is not None:
-        behind = as_float(behind_edge_m).reshape(-1)
-        edge = np.flatnonzero(~np.isnan(behind) & np.isfinite(z))
+        behind = as_float(behind_edge_m).reshape(-1)[hit]
+        edge = np.flatnonzero(~np.isnan(behind))
         with np.errstate(invalid="ignore"):
             farther = np.isfinite(behind[edge]) & (behind[edge] > z[edge])
         fly = edge[farther & (rng.random(len(edge)) < model.flying_pixel_prob)]
         z[fly] += rng.random(len(fly)) * (behind[fly] - z[fly])
         edge_drop = edge[rng.random(len(edge)) < model.edge_dropout_prob]
+    moved = np.flatnonzero(z != terms.z_m[hit])
+    if len(moved):
+        at = hit[moved]
+        sigma[moved] = gaussian_sigma_m(model, z[moved], terms.theta_rad[at],
+                                        1.0 if terms.sigma_gain is None else terms.sigma_gain[at])
     if bias_m is not None:
-        z += np.asarray(bias_m).reshape(-1)
-    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * terms.sigma_m
+        z += np.asarray(bias_m).reshape(-1)[hit].astype(z.dtype, copy=False)
+    z_noisy = z + rng.standard_normal(len(z), dtype=np.float32) * sigma
     if model.disparity_quantised:
         d = v1_disparity_from_depth(np.maximum(z_noisy, 1e-3))
         if disparity_offset is not None:
-            d = np.minimum(d + np.asarray(disparity_offset).reshape(-1), NYU_DISPARITY_OFFSET - 1.0)
+            d = np.minimum(d + np.asarray(disparity_offset).reshape(-1)[hit].astype(z.dtype, copy=False),
+                           NYU_DISPARITY_OFFSET - 1.0)
         z_noisy = v1_depth_from_disparity(np.rint(d))
-    drop = rng.random(len(z), dtype=np.float32) < terms.p_drop
+    drop = rng.random(len(z), dtype=np.float32) < p_drop
     drop |= out_of_range(model, z_noisy)
     drop[edge_drop] = True
     z_noisy = np.round(z_noisy / OUTPUT_STEP_M) * OUTPUT_STEP_M
     z_noisy[drop] = 0.0
-    return z_noisy.astype(z_m.dtype, copy=False).reshape(z_m.shape)
+    out = np.zeros(z_m.size, dtype=z_m.dtype)
+    out[hit] = z_noisy
+    return out.reshape(z_m.shape)
 
 
 def apply_depth_noise(z_m: np.ndarray, theta_rad: np.ndarray, model: DepthNoiseModel,

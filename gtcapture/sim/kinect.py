@@ -458,20 +458,19 @@ class DepthCamera:
     def _noise_terms(self, geo: _Geometry, last: _Geometry | None) -> NoiseTerms:
         """The noise terms of geo: the last frame's, recomputed where depth, incidence, σ gain or
         extra dropout differ (a moving board or body changes a part of the image)."""
-        def at(a, index):
-            return None if a is None else a[index]
-
-        if last is None:
-            index = slice(None)
-        else:
-            differs = (geo.t != last.t) | (geo.theta != last.theta)
-            for now, before in ((geo.sigma_gain, last.sigma_gain), (geo.extra_dropout, last.extra_dropout)):
-                if now is not before:
-                    differs |= True if now is None or before is None else now != before
-            index = np.flatnonzero(differs)
-        terms = noise_terms(self.noise, geo.z[index], geo.theta[index], sigma_gain=at(geo.sigma_gain, index),
-                            extra_dropout=at(geo.extra_dropout, index))
-        return terms if last is None else last.terms.with_pixels(index, terms)
+        if last is None or any((now is None) != (before is None) for now, before in (
+                (geo.sigma_gain, last.sigma_gain), (geo.extra_dropout, last.extra_dropout))):
+            return noise_terms(self.noise, geo.z, geo.theta, sigma_gain=geo.sigma_gain,
+                               extra_dropout=geo.extra_dropout)
+        differs = (geo.t != last.t) | (geo.theta != last.theta)
+        for now, before in ((geo.sigma_gain, last.sigma_gain), (geo.extra_dropout, last.extra_dropout)):
+            if now is not None:
+                differs |= now != before
+        index = np.flatnonzero(differs)
+        return last.terms.with_pixels(index, noise_terms(
+            self.noise, geo.z[index], geo.theta[index],
+            sigma_gain=None if geo.sigma_gain is None else geo.sigma_gain[index],
+            extra_dropout=None if geo.extra_dropout is None else geo.extra_dropout[index]))
 
     def _surface_bias_m(self, z: np.ndarray, multipath_m: np.ndarray | None) -> np.ndarray | None:
         """The depth bias (K,) float32 m of surface points at clean depths z (K,) m: multipath
