@@ -143,7 +143,7 @@ def test_chunked_v2_fit_agrees_with_the_unchunked_one_across_a_seam_in_motion(de
 @pytest.mark.xfail(strict=False, reason="since the simulator's head is anthropometric the v1 chunks' fits of the "
                    "held T-pose differ by 47-52 mm at the seam (asserted < 30): chunk 0's v1 start on frame 0 has "
                    "the right elbow 76-85 mm off the truth, chunk 1's from frame 2 24-26 mm (the v1 start, "
-                   "not the stitching); how far depends on the depth noise's draw (13.5 mm with the simulator's "
+                   "not the stitching); how far depends on the depth noise's draw (4.0 mm with the simulator's "
                    "noise terms per hold and the hinged elbows together), so not strict")
 def test_the_v1_baseline_goes_through_the_same_chunks(depth_trial):
     """`--model capsules-v1`: the body is the height from the T-pose of frame 0, chunks are v1
