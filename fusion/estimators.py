@@ -11,7 +11,10 @@ the filtered sensor orientations, the T-pose mountings and the gyroscopes (docs/
   by a trained ridge model (fusion/learned.py), which also reads the IR distances if it was
   trained with them (`gtcapture train --ir`);
 - "heading": the paper's, with the heading of every segment tied to its parent's through the
-  joint centre's acceleration instead of the magnetometers (fusion/heading.py).
+  joint centre's acceleration instead of the magnetometers (fusion/heading.py);
+- "elbow_twist": all IMUs (redundancy) with the knees made hinges, and each arm's sleeve twist
+  read off its elbow — a hinge has no turn about the humerus — and taken out of the upper arm
+  and forearm (fusion/elbow_twist.py).
 None reads the simulator's truth or its displacement parameters.
 """
 
@@ -20,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from fusion.elbow_twist import elbow_twist_segments
 from fusion.garment import Garment
 from fusion.heading import joint_heading_offsets, joint_heading_segments
 from fusion.hinge import HINGES, axis_correction, constrain_joints, track_hinge_axes
@@ -30,7 +34,7 @@ from gtcapture.body import SEGMENTS
 from gtcapture.errors import InputError
 from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
 
-METHODS = ("paper", "constraints", "redundancy", "learned", "heading")
+METHODS = ("paper", "constraints", "redundancy", "learned", "heading", "elbow_twist")
 
 
 def hinge_mountings(t_s: np.ndarray, gyr_radps: np.ndarray, q_seg_imu: np.ndarray, garment: Garment) -> np.ndarray:
@@ -61,15 +65,21 @@ def _constrained_segments(q_earth_imu: np.ndarray, q_seg_imu_t: np.ndarray, garm
     return quat_multiply_xyzw(q_earth_imu[:, ids], quat_conjugate_xyzw(q_seg_imu_t[:, ids]))
 
 
+def _redundant_hinged_knees(t_s: np.ndarray, q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment: Garment
+                            ) -> np.ndarray:
+    """Segment orientations q_earth_seg (N, 13, 4) from all IMUs of each segment (redundancy)
+    with the knees made hinges (fusion.hinge.constrain_joints)."""
+    rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
+    return constrain_joints(redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0], SEGMENTS)
+
+
 def correction_inputs(t_s: np.ndarray, q_earth_imu: np.ndarray, q_seg_imu: np.ndarray, garment: Garment
                       ) -> tuple[np.ndarray, np.ndarray]:
     """What the learned correction starts from: the paper's segment orientations q_earth_seg
     (N, 13, 4) and the base joint rotations (N, 12, 4) it corrects — all IMUs of each segment
     (redundancy) with the knees made hinges (fusion.hinge.constrain_joints)."""
-    rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
-    q_seg_red = redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0]
     return (segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first"),
-            joint_rotations(constrain_joints(q_seg_red, SEGMENTS)))
+            joint_rotations(_redundant_hinged_knees(t_s, q_earth_imu, q_seg_imu, garment)))
 
 
 def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q_earth_imu: np.ndarray,
@@ -103,6 +113,10 @@ def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q
         delta = joint_heading_offsets(t_s, acc_mps2, gyr_radps, q_earth_imu, q_seg_imu, garment, mag_uT=mag_uT)
         q_seg = segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first")
         return joint_rotations(joint_heading_segments(q_seg, delta))
+    if method == "elbow_twist":
+        rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
+        return joint_rotations(elbow_twist_segments(_redundant_hinged_knees(t_s, q_earth_imu, q_seg_imu, garment),
+                                                    rate_hz))
     if method == "redundancy":
         rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
         return joint_rotations(redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0])

@@ -21,13 +21,15 @@ def test_every_method_is_written_named_and_evaluated(imu_session_copy, tmp_path,
     for trial in trials:
         assert main(["ingest", str(trial)]) == 0
     trial = trials[0]
-    assert main(["fuse", str(trial), "--method", "paper", "constraints", "redundancy", "heading"]) == 0
+    assert main(["fuse", str(trial), "--method", "paper", "constraints", "redundancy", "heading", "elbow_twist"]) == 0
     wearable = trial / "wearable"
     assert joint_angles_path(wearable, "paper").name == "joint_angles.csv"
     t_paper, q_paper = read_joint_angles_csv(joint_angles_path(wearable, "paper"))
     t_red, q_red = read_joint_angles_csv(joint_angles_path(wearable, "redundancy"))
     assert np.array_equal(t_paper, t_red) and q_red.shape == q_paper.shape
     assert not np.allclose(q_red, q_paper, equal_nan=True)  # a different estimator, not a copy
+    _, q_twist = read_joint_angles_csv(joint_angles_path(wearable, "elbow_twist"))
+    assert q_twist.shape == q_paper.shape and not np.allclose(q_twist, q_red, equal_nan=True)
 
     model_path = tmp_path / "correction.npz"
     assert main(["train", str(session), "--out", str(model_path)]) == 0
@@ -50,7 +52,7 @@ def test_every_method_is_written_named_and_evaluated(imu_session_copy, tmp_path,
     assert main(["evaluate", str(session), "--no-rrd"]) == 0
     rows = [r.split(",") for r in (trial / "eval" / "methods.csv").read_text().splitlines()[1:]]
     assert {(r[0], r[1]) for r in rows} == {("truth", m) for m in ("paper", "constraints", "redundancy", "learned",
-                                                                          "heading")}
+                                                                          "heading", "elbow_twist")}
     per_joint = {r.split(",")[0]: float(r.split(",")[1])
                  for r in (trial / "eval" / "per_joint.csv").read_text().splitlines()[1:]}
     paper = {r[2]: float(r[3]) for r in rows if r[1] == "paper"}
@@ -59,8 +61,8 @@ def test_every_method_is_written_named_and_evaluated(imu_session_copy, tmp_path,
     table = (session / "eval" / "table_iii_methods.csv").read_text().splitlines()
     assert table[0].startswith("ground_truth,method,motion,Middle spine")
     assert {tuple(r.split(",")[:3]) for r in table[1:]} == {("truth", m, "lower-arms") for m in
-                                                            ("constraints", "heading", "learned", "paper",
-                                                             "redundancy")}
+                                                            ("constraints", "elbow_twist", "heading", "learned",
+                                                             "paper", "redundancy")}
 
     # a correction trained with the IR distances reads them from the trial's samples
     model_ir_path = tmp_path / "correction-ir.npz"
