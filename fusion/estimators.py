@@ -7,7 +7,7 @@ the filtered sensor orientations, the T-pose mountings and the gyroscopes (docs/
   online from the hinge axis identified in their gyroscopes, and the knees made hinges by
   turning both adjacent segments (fusion/hinge.py);
 - "redundancy": all IMUs of each segment, drifted ones down-weighted (fusion/redundancy.py);
-- "learned": all IMUs (redundancy) with the knees made hinges (`correction_inputs`), corrected
+- "learned": the "elbow_twist" estimate (`correction_inputs`), corrected
   by a trained ridge model (fusion/learned.py), which also reads the IR distances if it was
   trained with them (`gtcapture train --ir`);
 - "heading": the paper's, with the heading of every segment tied to its parent's through the
@@ -77,9 +77,12 @@ def correction_inputs(t_s: np.ndarray, q_earth_imu: np.ndarray, q_seg_imu: np.nd
                       ) -> tuple[np.ndarray, np.ndarray]:
     """What the learned correction starts from: the paper's segment orientations q_earth_seg
     (N, 13, 4) and the base joint rotations (N, 12, 4) it corrects — all IMUs of each segment
-    (redundancy) with the knees made hinges (fusion.hinge.constrain_joints)."""
+    (redundancy) with the knees made hinges (fusion.hinge.constrain_joints) and the arms' sleeve
+    twist taken out at the elbows (fusion.elbow_twist): the "elbow_twist" method's estimate."""
+    rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
     return (segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first"),
-            joint_rotations(_redundant_hinged_knees(t_s, q_earth_imu, q_seg_imu, garment)))
+            joint_rotations(elbow_twist_segments(_redundant_hinged_knees(t_s, q_earth_imu, q_seg_imu, garment),
+                                                 rate_hz)))
 
 
 def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q_earth_imu: np.ndarray,
@@ -114,9 +117,7 @@ def estimate_joint_angles(method: str, t_s: np.ndarray, gyr_radps: np.ndarray, q
         q_seg = segment_orientations(q_earth_imu, q_seg_imu, garment, imu_choice="first")
         return joint_rotations(joint_heading_segments(q_seg, delta))
     if method == "elbow_twist":
-        rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
-        return joint_rotations(elbow_twist_segments(_redundant_hinged_knees(t_s, q_earth_imu, q_seg_imu, garment),
-                                                    rate_hz))
+        return correction_inputs(t_s, q_earth_imu, q_seg_imu, garment)[1]
     if method == "redundancy":
         rate_hz = (len(t_s) - 1) / (t_s[-1] - t_s[0])
         return joint_rotations(redundant_segment_orientations(q_earth_imu, q_seg_imu, garment, rate_hz)[0])

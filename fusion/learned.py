@@ -2,7 +2,8 @@
 of the IMU-only estimates to the residual rotation the truth says they miss.
 
 Base estimate q_base: all IMUs of each segment (fusion/redundancy.py) with the knees made hinges
-(fusion/hinge.py), `fusion.estimators.correction_inputs`.  For joint j
+(fusion/hinge.py) and the arms' sleeve twist taken out at the elbows (fusion/elbow_twist.py),
+`fusion.estimators.correction_inputs` — the "elbow_twist" method's estimate.  For joint j
 at each sample the features are (JOINT_FEATURES, 31 with the constant):
 - the rotation vectors of the paper's estimate q_paper and of q_base (rad, 3 + 3);
 - the joint's rotation rate ω (rad/s, child frame, central difference of q_paper over ±RATE_DT_S),
