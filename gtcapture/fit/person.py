@@ -1,23 +1,27 @@
 """The person in a trial's two Kinect streams: background subtraction, floor removal and the
 largest connected cluster of the fused world-frame cloud.
 
-Each cam0 frame is paired with the cam1 frame nearest in host time; the pair's time is the cam0
-frame's host time.  The background is the session's empty-room recording (``background/<cam>``)
-when there is one, else the farthest readings of the trial itself (`calibration.background`).
+Each cam0 frame is paired with the cam1 frame nearest in host time (the device clock mapped to
+the host's, without the arrival jitter); the pair's time is the cam0 frame's, and how far the
+other camera's frame is from it travels with the pair (Kinect v2 have no sync: free-running
+cameras can be up to half a frame period, 17 ms, apart).  The background is the session's
+empty-room recording (``background/<cam>``) when there is one, else the farthest readings of
+the trial itself (`calibration.background`).
 """
 
 from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
 
 from calibration.background import BackgroundModel, foreground_mask, stream_background
+from fusion.clock_sync import fit_lower_envelope
 from gtcapture.errors import FormatError, InputError
 from gtcapture.fit.free_space import FreeSpaceView, free_space_view
-from gtcapture.layout import DepthStream, Trial
+from gtcapture.layout import DepthFrames, DepthStream, Trial
 
 FLOOR_MARGIN_M = 0.02  # points below this world height are the floor (and its depth noise)
 PERSON_MIN_HEIGHT_M = 1.0  # a cluster reaching this high above the floor is a standing person …
@@ -29,28 +33,47 @@ CUT_SHORT_S = 1.0  # a stream ending (or starting) this much before (after) anot
 @dataclass(frozen=True)
 class FramePairs:
     """Paired frames of the cameras: frames[cam] (N,) frame indices, t_host_s (N,) seconds (the
-    first camera's host time, less its latency when pair_frames was given one), gap_s (N,) the
-    largest |time(other) − time(first)|, camera_gap_s {cam: (N,)} each camera's (0 for the first)."""
+    first camera's host time, less its latency when pair_frames was given one), camera_offset_s
+    {cam: (N,)} s each camera's frame time (likewise) less the pair's (0 for the first)."""
 
     cameras: tuple[str, ...]
     frames: dict[str, np.ndarray]
     t_host_s: np.ndarray
-    gap_s: np.ndarray
-    camera_gap_s: dict[str, np.ndarray]
+    camera_offset_s: dict[str, np.ndarray]
 
     def __len__(self) -> int:
         return len(self.t_host_s)
 
+    @property
+    def camera_gap_s(self) -> dict[str, np.ndarray]:
+        """{cam: (N,)} s |camera_offset_s|."""
+        return {c: np.abs(o) for c, o in self.camera_offset_s.items()}
+
+    @property
+    def gap_s(self) -> np.ndarray:
+        """(N,) s the largest |time(other) − time(first)| of each pair."""
+        return np.max(np.abs(np.stack(list(self.camera_offset_s.values()))), axis=0)
+
     def take(self, index: np.ndarray) -> FramePairs:
         """The pairs `index` (M,) int, in that order."""
         return FramePairs(self.cameras, {c: f[index] for c, f in self.frames.items()}, self.t_host_s[index],
-                          self.gap_s[index], {c: g[index] for c, g in self.camera_gap_s.items()})
+                          {c: o[index] for c, o in self.camera_offset_s.items()})
+
+
+def steady_host_times(frames: DepthFrames) -> np.ndarray:
+    """(N,) s each frame's host time without its arrival jitter: the device clock mapped to the
+    host clock by the lower envelope of (t_device_s, t_host_s) (fusion.clock_sync, Moon et al.
+    1999: a frame arrives no earlier than the least delay after it was taken), so the frames
+    keep the device's regular spacing and the least delay (the 2 ms half-normal jitter of the
+    simulated cameras, 1.6 ms on average, is no longer in the frame times)."""
+    return fit_lower_envelope(frames.t_device_s, frames.t_host_s).host_s(frames.t_device_s)
 
 
 def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | None = None) -> FramePairs:
     """Pair every frame of the first camera (sorted names) with the nearest-in-time frame of
-    each other camera.  latency_s {cam: s}: each camera's exposure-to-host latency, subtracted
-    from its host times before pairing (exposure times on the host clock); None: host times.
+    each other camera, by their steady host times (`steady_host_times`).  latency_s {cam: s}:
+    each camera's exposure-to-host latency, subtracted from those before pairing (exposure
+    times on the host clock); None: host times.
     A stream that ends or begins more than CUT_SHORT_S before or after another is refused
     (InputError naming the camera and its frame)."""
     cams = tuple(sorted(streams))
@@ -62,6 +85,7 @@ def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | N
         tables[cam] = streams[cam].frames()
         if len(tables[cam]) == 0:
             raise InputError(f"{cam}: the stream has no frames", source=str(streams[cam].path))
+        tables[cam] = replace(tables[cam], t_host_s=steady_host_times(tables[cam]))
     exposure = {cam: tables[cam].t_host_s - latency_s.get(cam, 0.0) for cam in cams}
     end = max(exposure, key=lambda c: exposure[c][-1])
     begin = min(exposure, key=lambda c: exposure[c][0])
@@ -77,10 +101,10 @@ def pair_frames(streams: dict[str, DepthStream], latency_s: dict[str, float] | N
     first = tables[cams[0]]
     t_s = exposure[cams[0]]
     frames = {cams[0]: first.frame}
-    gaps = {cams[0]: np.zeros(len(first))}
+    offsets = {cams[0]: np.zeros(len(first))}
     for cam in cams[1:]:
-        frames[cam], gaps[cam] = tables[cam].nearest_to_host_time(t_s + latency_s.get(cam, 0.0))
-    return FramePairs(cams, frames, t_s, np.max(np.stack(list(gaps.values())), axis=0), gaps)
+        frames[cam], offsets[cam] = tables[cam].nearest_to_host_time(t_s + latency_s.get(cam, 0.0))
+    return FramePairs(cams, frames, t_s, offsets)
 
 
 class PersonSegmenter:
@@ -155,7 +179,7 @@ class PersonSegmenter:
             if views:
                 intr = self.streams[cam].intrinsics
                 out.append(free_space_view(z, mask, intr.fx, intr.fy, intr.cx, intr.cy, self.stride,
-                                           self.T_world_cam[cam]))
+                                           self.T_world_cam[cam], self.backgrounds[cam].depth_m == 0))
         return (np.concatenate(parts), np.repeat(np.arange(len(parts), dtype=np.int8), [len(p) for p in parts]),
                 tuple(out))
 
