@@ -37,6 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from gtcapture.body import SEGMENTS
 from gtcapture.errors import InputError
+from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
 
 MIN_BEND_DEG = 35.0
 TAU_S = 1.0
@@ -81,7 +82,7 @@ def elbow_twist_corrections(q_earth_seg: np.ndarray, rate_hz: float, *, min_bend
         corrections = np.zeros((2, len(q)))
         if ok.any():
             e = np.zeros((len(q), 3))
-            e[ok] = elbow_euler_rad((Rotation.from_quat(qu[ok]).inv() * Rotation.from_quat(qf[ok])).as_quat(), sign)
+            e[ok] = elbow_euler_rad(quat_multiply_xyzw(quat_conjugate_xyzw(qu[ok]), qf[ok]), sign)
             bent = ok & (e[:, 1] >= np.radians(min_bend_deg))
             if bent.any():
                 weight = np.where(bent, np.sin(e[:, 1]) ** 2, 0.0)
@@ -100,9 +101,9 @@ def elbow_twist_segments(q_earth_seg: np.ndarray, rate_hz: float, **kwargs) -> n
     """q_earth_seg (N, 13, 4) x,y,z,w with each arm's upper arm turned by Rx(â) and forearm by
     Rx(−ĉ) about their bones (`elbow_twist_corrections`; kwargs go there)."""
     q = np.array(q_earth_seg, dtype=np.float64)
-    x = np.array([1.0, 0.0, 0.0])
     for (upper, fore, _), (a_hat, c_hat) in zip(ARMS, elbow_twist_corrections(q, rate_hz, **kwargs).values()):
         for seg, turn in ((upper, a_hat), (fore, -c_hat)):
-            ok = np.isfinite(q[:, _SEG[seg]]).all(axis=1)
-            q[ok, _SEG[seg]] = (Rotation.from_quat(q[ok, _SEG[seg]]) * Rotation.from_rotvec(np.outer(turn[ok], x))).as_quat()
+            q_turn = np.zeros((len(q), 4))
+            q_turn[:, 0], q_turn[:, 3] = np.sin(turn / 2.0), np.cos(turn / 2.0)  # about the bone, x
+            q[:, _SEG[seg]] = quat_multiply_xyzw(q[:, _SEG[seg]], q_turn)  # NaN rows stay NaN
     return q
