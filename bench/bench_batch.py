@@ -49,6 +49,7 @@ import numpy as np
 
 from eval.evaluate import GroundTruth
 from gtcapture.bvh_parse import read_bvh
+from gtcapture.cli.batch_timeline import timeline_summary
 from gtcapture.cli.chunked_fit import DEFAULT_CHUNK_FRAMES, DEFAULT_OVERLAP_FRAMES, plan_chunks
 from gtcapture.fit.tracking import SHAPE_WINDOW_S
 from gtcapture.tables import read_csv_numeric
@@ -75,7 +76,10 @@ def run_batch(session: Path, workers: int, extra: list[str], cores: set[int] | N
             "task_cpu_s": round(sum(e["cpu_seconds"] or 0.0 for e in stages), 2),
             # what the wall time holds beyond the tasks' work divided over the workers: start-up of
             # the batch and its cluster, planning, idle workers, the tables and the manifest
-            "wall_beyond_tasks_s": round(wall - task_s / workers, 2), "loadavg_1_5_15_before": load_before,
+            "wall_beyond_tasks_s": round(wall - task_s / workers, 2),
+            # where the seconds went: the client's phases, the cluster's start beside them, each
+            # worker's busy and idle seconds between the first task's start and the last's end
+            "timeline": timeline_summary(manifest["timeline"], wall), "loadavg_1_5_15_before": load_before,
             "loadavg_1_5_15_after": os.getloadavg(), "summary": proc.stderr.strip().splitlines()[-1]}
 
 

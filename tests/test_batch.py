@@ -189,6 +189,22 @@ def test_local_cluster_matches_single_process_then_keys_decide(dataset, tmp_path
     for e in m["trials"]["s/arm-swing-01"]["stages"].values():  # wall and CPU seconds of each stage
         assert e["seconds"] > 0 and 0 < e["cpu_seconds"] < 4 * e["seconds"]
     assert m["trials"]["s/arm-swing-01"]["table_iii_row_deg"]["Head"] > 0
+    # the timeline: the client's phases in order, the cluster up before the first task, every
+    # task's run (Dask's task stream) after it and before the client saw the last result
+    timeline = m["timeline"]
+    client, cluster = timeline["lanes_s"]["client"], timeline["lanes_s"]["cluster"]
+    assert list(client) == ["imports", "plan", "waiting for the cluster", "submit", "tasks", "cluster close",
+                            "tables", "manifest entries"]
+    assert list(client.values()) == sorted(client.values()) and client["imports"] > 0
+    cpu = list(timeline["client_cpu_s"].values())
+    assert list(timeline["client_cpu_s"]) == list(client) and cpu == sorted(cpu) and cpu[0] > 0
+    assert len(timeline["workers_cpu_s"]) == 2 and min(timeline["workers_cpu_s"]) > 0.5  # python, dask, our imports
+    assert list(cluster) == ["queued", "cluster start", "warm-up"] and cluster["warm-up"] <= client["waiting for the cluster"]
+    tasks = timeline["tasks"]
+    assert len(tasks) == 6 and {t["worker"] for t in tasks} <= {0, 1} and {t["status"] for t in tasks} == {"OK"}
+    assert {t["key"].split("-")[0] for t in tasks} == {"ingest", "fuse", "evaluate"}
+    assert cluster["warm-up"] <= min(t["start_s"] for t in tasks)
+    assert all(t["start_s"] < t["stop_s"] for t in tasks) and max(t["stop_s"] for t in tasks) <= client["tasks"]
 
     moved = copy_session(out, tmp_path / "moved")  # new inodes and mtimes: nothing reruns
     assert main(["batch", str(moved), "--no-rrd", "--dry-run"]) == 0
@@ -203,6 +219,28 @@ def test_local_cluster_matches_single_process_then_keys_decide(dataset, tmp_path
     assert main(["batch", str(moved), "--no-rrd", "--workers", "1", "--quiet"]) == 0
     assert "1 stage runs, 5 up to date" in capsys.readouterr().err
     assert output_digests(moved) == reference
+
+
+def test_timeline_summary_accounts_for_every_second():
+    from gtcapture.cli.batch_timeline import timeline_summary
+
+    timeline = {"lanes_s": {"client": {"imports": 2.0, "plan": 3.5, "tasks": 20.0, "manifest entries": 21.0},
+                            "cluster": {"queued": 3.5, "warm-up": 6.0}},
+                "client_cpu_s": {"imports": 1.5, "plan": 2.5, "tasks": 3.0, "manifest entries": 3.75},
+                "workers_cpu_s": [2.5, 2.25],
+                "tasks": [{"worker": 0, "start_s": 6.0, "stop_s": 10.0}, {"worker": 1, "start_s": 7.0, "stop_s": 12.0},
+                          {"worker": 0, "start_s": 11.0, "stop_s": 19.5}]}
+    s = timeline_summary(timeline, wall_s=22.0)
+    assert s["lanes_s"] == {"client": {"imports": 2.0, "plan": 1.5, "tasks": 16.5, "manifest entries": 1.0},
+                            "cluster": {"queued": 3.5, "warm-up": 2.5}}
+    assert s["client_cpu_s"] == {"imports": 1.5, "plan": 1.0, "tasks": 0.5, "manifest entries": 0.75}
+    assert s["workers_cpu_at_warm_up_s"] == [2.5, 2.25]
+    assert (s["before_first_task_s"], s["tasks_span_s"], s["after_last_task_s"]) == (6.0, 13.5, 2.5)
+    w0, w1 = s["workers"]
+    assert (w0["tasks"], w0["busy_s"], w0["idle_s"], w0["idle_before_first_s"], w0["idle_after_last_s"]) == \
+        (2, 12.5, 1.0, 0.0, 0.0)
+    assert (w1["tasks"], w1["busy_s"], w1["idle_s"], w1["idle_before_first_s"], w1["idle_after_last_s"]) == \
+        (1, 5.0, 8.5, 1.0, 7.5)
 
 
 def test_critical_path_priorities_start_what_holds_up_the_most():

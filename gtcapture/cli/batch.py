@@ -26,6 +26,7 @@ from tqdm import tqdm
 from eval.report import motion_table_from_reports, write_motion_table_over_trials
 from gtcapture import atomic
 from gtcapture.cli import batch_tasks, manifest
+from gtcapture.cli.batch_timeline import Timeline, process_cpu_s
 from gtcapture.cli.chunked_fit import DEFAULT_CHUNK_FRAMES, DEFAULT_OVERLAP_FRAMES, plan_chunks
 from gtcapture.cli.fit import MODELS
 from gtcapture.cli.stage_keys import STAGE_NAMES, StagePlan, has_depth, plan_trial
@@ -66,17 +67,23 @@ def digest_cache(session: Session) -> DigestCache:
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None, workers: int | None):
+def dask_client(scheduler: str | None, workers: int | None, timeline: Timeline | None = None):
     """A distributed.Client on the cluster at `scheduler`, or on a new local cluster of
     `workers` single-threaded worker processes (default os.cpu_count()); its workers warmed up
-    (gtcapture.cli.batch_worker)."""
+    (gtcapture.cli.batch_worker).  timeline: marks "cluster start" and "warm-up" in its lane
+    "cluster"."""
     from distributed import Client, LocalCluster
 
     from gtcapture.cli.batch_worker import WarmUp
 
+    mark = (lambda phase: None) if timeline is None else (lambda phase: timeline.mark(phase, "cluster"))
+    mark("queued")
     if scheduler:
         with Client(scheduler) as client:
+            mark("cluster start")
             client.register_plugin(WarmUp())
+            mark("warm-up")
+            _workers_cpu(client, timeline)
             yield client
         return
     n = workers or os.cpu_count() or 1
@@ -84,8 +91,16 @@ def dask_client(scheduler: str | None, workers: int | None):
         raise InputError(f"--workers must be ≥ 1, got {n}")
     with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        mark("cluster start")
         client.register_plugin(WarmUp())
+        mark("warm-up")
+        _workers_cpu(client, timeline)
         yield client
+
+
+def _workers_cpu(client, timeline: Timeline | None) -> None:
+    if timeline is not None:
+        timeline.workers_cpu_s = [round(s, 3) for s in client.run(process_cpu_s).values()]
 
 
 # Seconds of each stage's work per Kinect frame of a trial (the fit's per frame it fits, lead-ins
@@ -184,46 +199,53 @@ def _pairs(trial: Trial):
     return pair_frames({cam: trial.kinect(cam) for cam in trial.session.camera_names})
 
 
-def execute(client, plans: dict[Trial, list[StagePlan]], *, progress: bool = True
+def execute(client, plans: dict[Trial, list[StagePlan]], timeline: Timeline, *, progress: bool = True
             ) -> tuple[list[batch_tasks.StageResult], dict[Trial, str]]:
     """Run every plan that runs on the client's cluster; returns the finished stages' results
-    and {trial: error} of the trials that failed (their later stages did not run)."""
-    from distributed import as_completed
+    and {trial: error} of the trials that failed (their later stages did not run).  Marks
+    "submit" and "tasks" in the timeline and gives it every task's interval (Dask's task stream)."""
+    from distributed import as_completed, get_task_stream
 
     owner, chunk_frames, remaining = {}, {}, {}
     read_threads = read_ahead_threads(client)
-    for rank, (trial, trial_plans) in enumerate(plans.items()):
-        futures, chunks = _submit_trial(client, trial_plans, rank, read_threads)
-        owner.update({f: (trial, stage) for f, stage in futures.items()})
-        chunk_frames.update(chunks)
-        if futures:
-            remaining[trial] = len(futures)
-    bar_trials = tqdm(total=len(remaining), desc="trials", unit="trial", file=sys.stderr, disable=not progress)
-    bar_frames = tqdm(total=sum(chunk_frames.values()), desc="frames fitted", unit="frame", file=sys.stderr,
-                      disable=not progress or not chunk_frames)
-    results, failures = [], {}
-    for fut in as_completed(list(owner), raise_errors=False):
-        trial, stage = owner[fut]
-        if fut.status == "finished":
-            if fut in chunk_frames:
-                bar_frames.update(chunk_frames[fut])
-            result = fut.result()
-            if isinstance(result, batch_tasks.StageResult):
-                results.append(result)
-        elif trial not in failures:
-            exc = fut.exception()
-            failures[trial] = str(exc) if isinstance(exc, batch_tasks.StageError) else \
-                f"{trial.path} [{stage}]: {type(exc).__name__}: {exc}"
-        remaining[trial] -= 1
-        if remaining[trial] == 0:
-            bar_trials.update()
-        fut.release()
-    bar_frames.close()
-    bar_trials.close()
+    with get_task_stream(client) as task_stream:
+        for rank, (trial, trial_plans) in enumerate(plans.items()):
+            futures, chunks = _submit_trial(client, trial_plans, rank, read_threads)
+            owner.update({f: (trial, stage) for f, stage in futures.items()})
+            chunk_frames.update(chunks)
+            if futures:
+                remaining[trial] = len(futures)
+        timeline.mark("submit")
+        bar_trials = tqdm(total=len(remaining), desc="trials", unit="trial", file=sys.stderr, disable=not progress)
+        bar_frames = tqdm(total=sum(chunk_frames.values()), desc="frames fitted", unit="frame", file=sys.stderr,
+                          disable=not progress or not chunk_frames)
+        results, failures = [], {}
+        for fut in as_completed(list(owner), raise_errors=False):
+            trial, stage = owner[fut]
+            if fut.status == "finished":
+                if fut in chunk_frames:
+                    bar_frames.update(chunk_frames[fut])
+                result = fut.result()
+                if isinstance(result, batch_tasks.StageResult):
+                    results.append(result)
+            elif trial not in failures:
+                exc = fut.exception()
+                failures[trial] = str(exc) if isinstance(exc, batch_tasks.StageError) else \
+                    f"{trial.path} [{stage}]: {type(exc).__name__}: {exc}"
+            remaining[trial] -= 1
+            if remaining[trial] == 0:
+                bar_trials.update()
+            fut.release()
+        bar_frames.close()
+        bar_trials.close()
+        timeline.mark("tasks")
+    timeline.add_task_stream(task_stream.data)
     return results, failures
 
 
 def run(args: argparse.Namespace) -> int:
+    timeline = Timeline()
+    timeline.mark("imports")
     selected = tuple(s.strip() for s in args.stages.split(",") if s.strip())
     unknown = sorted(set(selected) - set(STAGE_NAMES))
     if unknown:
@@ -237,6 +259,7 @@ def run(args: argparse.Namespace) -> int:
              for s in sessions for trial in (s.trial(tid) for tid in s.trial_ids())}
     for cache in caches.values():
         cache.save()
+    timeline.mark("plan")
     n_runs = sum(p.runs for ps in plans.values() for p in ps)
     if args.dry_run:
         for trial, trial_plans in plans.items():
@@ -249,9 +272,11 @@ def run(args: argparse.Namespace) -> int:
 
     results, failures = [], {}
     if n_runs:
-        with dask_client(args.scheduler, args.workers) as client:
+        with dask_client(args.scheduler, args.workers, timeline) as client:
+            timeline.mark("waiting for the cluster")
             print(f"batch: Dask dashboard {client.dashboard_link}", file=sys.stderr)
-            results, failures = execute(client, plans, progress=not args.quiet)
+            results, failures = execute(client, plans, timeline, progress=not args.quiet)
+    timeline.mark("cluster close")
     for r in results:
         trial_path = Path(r.trial_path)
         cache = caches[trial_path.parent.parent]
@@ -262,6 +287,7 @@ def run(args: argparse.Namespace) -> int:
 
     if "evaluate" in selected:
         _write_tables(sessions)
+    timeline.mark("tables")
     seconds = {(r.trial_path, r.stage): r.seconds for r in results}
     entries = {}
     for trial, trial_plans in plans.items():
@@ -270,10 +296,11 @@ def run(args: argparse.Namespace) -> int:
             took = seconds.get((str(trial.path), stage))
             e["seconds"], e["cpu_seconds"] = (None, None) if took is None else (took.wall, took.cpu)
         entries[manifest.trial_name(trial)] = entry
+    timeline.mark("manifest entries")
     run_options = {k: [str(p) for p in v] if k == "sessions" else str(v) if isinstance(v, Path) else v
                    for k, v in vars(args).items() if k not in ("func", "command")}
     manifest_path = manifest.write_manifest(args.manifest or manifest.default_manifest_path(sessions[0]), entries,
-                                            options=run_options)
+                                            options=run_options, timeline=timeline.as_dict())
     print(f"manifest: {manifest_path}", file=sys.stderr)
     if old_manifest is not None:
         _report_diff(old_manifest, manifest.read_manifest(manifest_path), manifest_path)

@@ -84,12 +84,13 @@ def trial_entry(trial: Trial, plans: list[StagePlan], failure: str | None) -> di
     }
 
 
-def write_manifest(path: Path, entries: dict[str, dict], *, options: dict) -> Path:
-    """Write a new manifest (never over an existing one); options: the batch's command-line options."""
+def write_manifest(path: Path, entries: dict[str, dict], *, options: dict, timeline: dict) -> Path:
+    """Write a new manifest (never over an existing one); options: the batch's command-line
+    options; timeline: the run's (gtcapture.cli.batch_timeline.Timeline.as_dict)."""
     return atomic.write_json(path, {
         "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "software_version": gtcapture.__version__,
-        "utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "options": options, "trials": entries},
-        overwrite=False)
+        "utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "options": options, "trials": entries,
+        "timeline": timeline}, overwrite=False)
 
 
 def default_manifest_path(session: Session) -> Path:
