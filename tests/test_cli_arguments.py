@@ -51,3 +51,36 @@ def test_bvh_positions_refuses_an_existing_output_before_reading(tmp_path, capsy
     out.write_text("earlier\n")
     assert cli.main(["bvh", str(tmp_path / "x.bvh"), "--positions", str(out)]) == 2
     assert "--overwrite" in capsys.readouterr().err and out.read_text() == "earlier\n"
+
+
+def test_every_module_registers_exactly_the_commands_it_is_listed_for():
+    import argparse
+    import importlib
+
+    for module in set(cli.COMMANDS.values()):
+        sub = argparse.ArgumentParser().add_subparsers()
+        importlib.import_module(module).register(sub)
+        assert set(sub.choices) == {c for c, m in cli.COMMANDS.items() if m == module}, module
+
+
+def test_a_command_line_imports_only_its_own_command():
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    # a fresh interpreter each (this one has imported every command already)
+    probe = ("import json, sys; from gtcapture.cli import build_parser; build_parser(json.loads(sys.argv[1])); "
+             "print(json.dumps([m for m in sys.modules if m.startswith('gtcapture.cli.') or m in ('open3d', 'rerun')]))")
+    root = Path(__file__).resolve().parents[1]
+
+    def imported(argv):
+        out = subprocess.run([sys.executable, "-c", probe, json.dumps(argv)], cwd=root, check=True,
+                             capture_output=True, text=True).stdout
+        return set(json.loads(out))
+
+    assert imported(["simulate", "s", "--seconds", "4"]) == {"gtcapture.cli.simulate"}
+    assert imported(["garment", "emulate", "t"]) == {"gtcapture.cli.wearable"}
+    assert {"gtcapture.cli.fit", "open3d"} <= imported(["fit", "t"])
+    every = {f"{m}" for m in cli.COMMANDS.values()} | {"open3d", "rerun"}
+    assert every <= imported(["--help"]) and every <= imported(["no-such-command"])

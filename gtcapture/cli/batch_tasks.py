@@ -99,7 +99,7 @@ def run_command(trial_path: str, stage: str, argv: list[str], outputs: list[str]
     trial = Trial.open(trial_path)
     clock = _Stopwatch()
     with _stage_context(trial, stage):
-        args = build_parser().parse_args(argv)
+        args = build_parser(argv).parse_args(argv)
         code = int(args.func(args) or 0)
         if code:
             raise RuntimeError(f"`gtcapture {' '.join(argv)}` exited with {code}")

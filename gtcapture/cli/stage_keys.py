@@ -91,7 +91,7 @@ def command_settings(argv: list[str]) -> dict:
     positional trial/session path and the parser's bookkeeping are left out."""
     from gtcapture.cli import build_parser
 
-    args = vars(build_parser().parse_args(argv))
+    args = vars(build_parser(argv).parse_args(argv))
     return {k: v for k, v in sorted(args.items()) if k not in ("func", "command", "trial", "path")}
 
 
