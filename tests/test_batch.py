@@ -193,8 +193,8 @@ def test_local_cluster_matches_single_process_then_keys_decide(dataset, tmp_path
     # task's run (Dask's task stream) after it and before the client saw the last result
     timeline = m["timeline"]
     client, cluster = timeline["lanes_s"]["client"], timeline["lanes_s"]["cluster"]
-    assert list(client) == ["imports", "plan", "waiting for the cluster", "submit", "tasks", "cluster close",
-                            "tables", "manifest entries"]
+    assert list(client) == ["imports", "plan", "waiting for the cluster", "submit", "tasks", "tables",
+                            "manifest entries", "cluster close"]
     assert list(client.values()) == sorted(client.values()) and client["imports"] > 0
     cpu = list(timeline["client_cpu_s"].values())
     assert list(timeline["client_cpu_s"]) == list(client) and cpu == sorted(cpu) and cpu[0] > 0

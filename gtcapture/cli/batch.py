@@ -19,7 +19,9 @@ import contextlib
 import logging
 import os
 import sys
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
+from typing import Self
 
 from tqdm import tqdm
 
@@ -96,6 +98,39 @@ def dask_client(scheduler: str | None, workers: int | None, timeline: Timeline |
         mark("warm-up")
         _workers_cpu(client, timeline)
         yield client
+
+
+class BackgroundClient:
+    """dask_client(scheduler, workers, timeline), entered and exited on a thread of its own: the
+    cluster starts and its workers warm up (seconds of imports) while the caller plans, and it
+    stops while the caller writes what comes after the tasks.  `client()` waits for the start (and
+    raises its error); `close_soon()` starts the stop; leaving the `with` block waits for it."""
+
+    def __init__(self, scheduler: str | None, workers: int | None, timeline: Timeline | None = None) -> None:
+        self._context = dask_client(scheduler, workers, timeline)
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch-cluster")
+        self._started = self._thread.submit(self._context.__enter__)
+        self._stopped: Future | None = None
+
+    def client(self):
+        return self._started.result()
+
+    def close_soon(self) -> None:
+        # on the thread that entered it (the client's context variables are that thread's); a
+        # start that failed has nothing to close
+        if self._stopped is None:
+            self._stopped = self._thread.submit(lambda: self._started.exception() is None and
+                                                self._context.__exit__(None, None, None))
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close_soon()
+        try:
+            self._stopped.result()
+        finally:
+            self._thread.shutdown()
 
 
 def _workers_cpu(client, timeline: Timeline | None) -> None:
@@ -255,48 +290,51 @@ def run(args: argparse.Namespace) -> int:
     caches = {s.path: digest_cache(s) for s in sessions}
     options = {"no_rrd": args.no_rrd, "model": args.model, "chunk_frames": args.fit_chunk_frames, "overlap_frames": args.fit_overlap_frames}
     plan_chunks(1, args.fit_chunk_frames, args.fit_overlap_frames)  # check the chunk settings before any work
-    plans = {trial: plan_trial(trial, options, caches[s.path], selected, args.force)
-             for s in sessions for trial in (s.trial(tid) for tid in s.trial_ids())}
-    for cache in caches.values():
-        cache.save()
-    timeline.mark("plan")
-    n_runs = sum(p.runs for ps in plans.values() for p in ps)
-    if args.dry_run:
-        for trial, trial_plans in plans.items():
-            for p in trial_plans:
-                if p.stage.name in selected:
-                    print(f"{manifest.trial_name(trial)} {p.stage.name}: "
-                          f"{'runs — ' + p.reason if p.runs else 'current'}")
-        print(f"batch --dry-run: {len(plans)} trials, {n_runs} stage runs would run")
-        return 0
-
     results, failures = [], {}
-    if n_runs:
-        with dask_client(args.scheduler, args.workers, timeline) as client:
+    # the cluster starts while the batch plans (a run with nothing to run closes it unused)
+    with contextlib.nullcontext() if args.dry_run else BackgroundClient(args.scheduler, args.workers, timeline) \
+            as cluster:
+        plans = {trial: plan_trial(trial, options, caches[s.path], selected, args.force)
+                 for s in sessions for trial in (s.trial(tid) for tid in s.trial_ids())}
+        for cache in caches.values():
+            cache.save()
+        timeline.mark("plan")
+        n_runs = sum(p.runs for ps in plans.values() for p in ps)
+        if args.dry_run:
+            for trial, trial_plans in plans.items():
+                for p in trial_plans:
+                    if p.stage.name in selected:
+                        print(f"{manifest.trial_name(trial)} {p.stage.name}: "
+                              f"{'runs — ' + p.reason if p.runs else 'current'}")
+            print(f"batch --dry-run: {len(plans)} trials, {n_runs} stage runs would run")
+            return 0
+        if n_runs:
+            client = cluster.client()
             timeline.mark("waiting for the cluster")
             print(f"batch: Dask dashboard {client.dashboard_link}", file=sys.stderr)
             results, failures = execute(client, plans, timeline, progress=not args.quiet)
-    timeline.mark("cluster close")
-    for r in results:
-        trial_path = Path(r.trial_path)
-        cache = caches[trial_path.parent.parent]
-        for rel, (fingerprint, digest) in r.digests.items():
-            cache.put(trial_path / rel, fingerprint, digest)
-    for cache in caches.values():
-        cache.save()
+        cluster.close_soon()  # the workers stop while the tables and the manifest are written
+        for r in results:
+            trial_path = Path(r.trial_path)
+            cache = caches[trial_path.parent.parent]
+            for rel, (fingerprint, digest) in r.digests.items():
+                cache.put(trial_path / rel, fingerprint, digest)
+        for cache in caches.values():
+            cache.save()
 
-    if "evaluate" in selected:
-        _write_tables(sessions)
-    timeline.mark("tables")
-    seconds = {(r.trial_path, r.stage): r.seconds for r in results}
-    entries = {}
-    for trial, trial_plans in plans.items():
-        entry = manifest.trial_entry(trial, trial_plans, failures.get(trial))
-        for stage, e in entry["stages"].items():
-            took = seconds.get((str(trial.path), stage))
-            e["seconds"], e["cpu_seconds"] = (None, None) if took is None else (took.wall, took.cpu)
-        entries[manifest.trial_name(trial)] = entry
-    timeline.mark("manifest entries")
+        if "evaluate" in selected:
+            _write_tables(sessions)
+        timeline.mark("tables")
+        seconds = {(r.trial_path, r.stage): r.seconds for r in results}
+        entries = {}
+        for trial, trial_plans in plans.items():
+            entry = manifest.trial_entry(trial, trial_plans, failures.get(trial))
+            for stage, e in entry["stages"].items():
+                took = seconds.get((str(trial.path), stage))
+                e["seconds"], e["cpu_seconds"] = (None, None) if took is None else (took.wall, took.cpu)
+            entries[manifest.trial_name(trial)] = entry
+        timeline.mark("manifest entries")
+    timeline.mark("cluster close")
     run_options = {k: [str(p) for p in v] if k == "sessions" else str(v) if isinstance(v, Path) else v
                    for k, v in vars(args).items() if k not in ("func", "command")}
     manifest_path = manifest.write_manifest(args.manifest or manifest.default_manifest_path(sessions[0]), entries,
