@@ -74,6 +74,11 @@ def run_batch(session: Path, workers: int, extra: list[str], cores: set[int] | N
     return {"workers": workers, "cores": sorted(cores) if cores else "all", "wall_s": round(wall, 2),
             "task_s": round(task_s, 2),
             "task_cpu_s": round(sum(e["cpu_seconds"] or 0.0 for e in stages), 2),
+            # per stage, so that what more CPU the tasks cost beside another worker shows where
+            "task_cpu_s_per_stage": {name: round(sum(t["stages"][name]["cpu_seconds"] or 0.0
+                                                     for t in manifest["trials"].values() if name in t["stages"]), 2)
+                                     for name in dict.fromkeys(n for t in manifest["trials"].values()
+                                                               for n in t["stages"])},
             # what the wall time holds beyond the tasks' work divided over the workers: start-up of
             # the batch and its cluster, planning, idle workers, the tables and the manifest
             "wall_beyond_tasks_s": round(wall - task_s / workers, 2),
