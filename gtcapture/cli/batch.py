@@ -69,23 +69,17 @@ def digest_cache(session: Session) -> DigestCache:
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None, workers: int | None, timeline: Timeline | None = None):
+def dask_client(scheduler: str | None, workers: int | None, timeline: Timeline):
     """A distributed.Client on the cluster at `scheduler`, or on a new local cluster of
     `workers` single-threaded worker processes (default os.cpu_count()); its workers warmed up
-    (gtcapture.cli.batch_worker).  timeline: marks "cluster start" and "warm-up" in its lane
-    "cluster"."""
+    (gtcapture.cli.batch_worker).  Marks "queued", "cluster start" and "warm-up" in the
+    timeline's lane "cluster" and gives it the workers' CPU seconds once warmed up."""
     from distributed import Client, LocalCluster
 
-    from gtcapture.cli.batch_worker import WarmUp
-
-    mark = (lambda phase: None) if timeline is None else (lambda phase: timeline.mark(phase, "cluster"))
-    mark("queued")
+    timeline.mark("queued", "cluster")
     if scheduler:
         with Client(scheduler) as client:
-            mark("cluster start")
-            client.register_plugin(WarmUp())
-            mark("warm-up")
-            _workers_cpu(client, timeline)
+            _warm_up(client, timeline)
             yield client
         return
     n = workers or os.cpu_count() or 1
@@ -93,11 +87,17 @@ def dask_client(scheduler: str | None, workers: int | None, timeline: Timeline |
         raise InputError(f"--workers must be ≥ 1, got {n}")
     with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
-        mark("cluster start")
-        client.register_plugin(WarmUp())
-        mark("warm-up")
-        _workers_cpu(client, timeline)
+        _warm_up(client, timeline)
         yield client
+
+
+def _warm_up(client, timeline: Timeline) -> None:
+    from gtcapture.cli.batch_worker import WarmUp
+
+    timeline.mark("cluster start", "cluster")
+    client.register_plugin(WarmUp())
+    timeline.mark("warm-up", "cluster")
+    timeline.workers_cpu_s = [round(s, 3) for s in client.run(process_cpu_s).values()]
 
 
 class BackgroundClient:
@@ -106,7 +106,7 @@ class BackgroundClient:
     stops while the caller writes what comes after the tasks.  `client()` waits for the start (and
     raises its error); `close_soon()` starts the stop; leaving the `with` block waits for it."""
 
-    def __init__(self, scheduler: str | None, workers: int | None, timeline: Timeline | None = None) -> None:
+    def __init__(self, scheduler: str | None, workers: int | None, timeline: Timeline) -> None:
         self._context = dask_client(scheduler, workers, timeline)
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch-cluster")
         self._started = self._thread.submit(self._context.__enter__)
@@ -131,11 +131,6 @@ class BackgroundClient:
             self._stopped.result()
         finally:
             self._thread.shutdown()
-
-
-def _workers_cpu(client, timeline: Timeline | None) -> None:
-    if timeline is not None:
-        timeline.workers_cpu_s = [round(s, 3) for s in client.run(process_cpu_s).values()]
 
 
 # Seconds of each stage's work per Kinect frame of a trial (the fit's per frame it fits, lead-ins
