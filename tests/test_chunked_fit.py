@@ -140,14 +140,11 @@ def test_chunked_v2_fit_agrees_with_the_unchunked_one_across_a_seam_in_motion(de
     assert entry["settings"]["seam_mm"] == [round(float(seam_mm[0]), 2)] and entry["key"] == "test-key"
 
 
-@pytest.mark.xfail(strict=False, reason="since the simulator's head is anthropometric the v1 chunks' fits of the "
-                   "held T-pose differ by 47-52 mm at the seam (asserted < 30): chunk 0's v1 start on frame 0 has "
-                   "the right elbow 76-85 mm off the truth, chunk 1's from frame 2 24-26 mm (the v1 start, "
-                   "not the stitching); how far depends on the depth noise's draw (4.0 mm with the simulator's "
-                   "noise terms per hold and the hinged elbows together), so not strict")
 def test_the_v1_baseline_goes_through_the_same_chunks(depth_trial):
     """`--model capsules-v1`: the body is the height from the T-pose of frame 0, chunks are v1
-    fits (no smoothing pass: a plain SequenceFit)."""
+    fits (no smoothing pass: a plain SequenceFit).  The seam is sensitive to v1's start on frame
+    0 (its right elbow was 76–85 mm off with an earlier noise draw, a 47–52 mm seam; 4.0 mm with
+    the noise terms per hold and the hinged elbows)."""
     from gtcapture.cli.stage_keys import command_settings
     from gtcapture.fit.tracking import TrackResult
 
