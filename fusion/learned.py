@@ -66,7 +66,9 @@ from gtcapture.errors import FormatError, InputError
 from gtcapture.frames import quat_conjugate_xyzw, quat_multiply_xyzw
 
 MODEL_FORMAT = "gtcapture-joint-correction"
-MODEL_VERSION = 1
+# 2: the base estimate q_base takes the arms' sleeve twist out at the elbows (fusion/elbow_twist.py);
+# a version-1 model was fitted to the residuals of a base without it and would correct the wrong thing
+MODEL_VERSION = 2
 RATE_DT_S = 0.05
 RATE_SCALE_RADPS = 1.0
 PLAY_WIDTHS_DEG = (10.0, 30.0)

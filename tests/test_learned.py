@@ -94,6 +94,10 @@ def test_model_file_round_trip_and_refusals(tmp_path, rng):
     np.savez(tmp_path / "v99.npz", **z)
     with pytest.raises(FormatError, match="version 99"):
         load_model(tmp_path / "v99.npz")
+    z["version"] = np.array(1)  # fitted to the base before the elbows' twist was taken out
+    np.savez(tmp_path / "v1.npz", **z)
+    with pytest.raises(FormatError, match="version 1, this software reads 2"):
+        load_model(tmp_path / "v1.npz")
     z["version"], z["format"] = np.array(1), np.array("other")
     np.savez(tmp_path / "other.npz", **z)
     with pytest.raises(FormatError, match=MODEL_FORMAT):
