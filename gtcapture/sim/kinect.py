@@ -460,17 +460,20 @@ class DepthCamera:
         extra dropout differ (a moving board or body changes a part of the image)."""
         if last is None or any((now is None) != (before is None) for now, before in (
                 (geo.sigma_gain, last.sigma_gain), (geo.extra_dropout, last.extra_dropout))):
-            return noise_terms(self.noise, geo.z, geo.theta, sigma_gain=geo.sigma_gain,
-                               extra_dropout=geo.extra_dropout)
+            return self._terms_at(geo, slice(None), geo.z, geo.theta)
         differs = (geo.t != last.t) | (geo.theta != last.theta)
         for now, before in ((geo.sigma_gain, last.sigma_gain), (geo.extra_dropout, last.extra_dropout)):
             if now is not None:
                 differs |= now != before
         index = np.flatnonzero(differs)
-        return last.terms.with_pixels(index, noise_terms(
-            self.noise, geo.z[index], geo.theta[index],
-            sigma_gain=None if geo.sigma_gain is None else geo.sigma_gain[index],
-            extra_dropout=None if geo.extra_dropout is None else geo.extra_dropout[index]))
+        return last.terms.with_pixels(index, self._terms_at(geo, index, geo.z[index], geo.theta[index]))
+
+    def _terms_at(self, geo: _Geometry, index, z_m: np.ndarray, theta_rad: np.ndarray) -> NoiseTerms:
+        """`noise_terms` of the pixels at index (flat indices or a slice) with clean depths z_m
+        and incidences theta_rad (rad) there, under geo's σ gain and extra dropout."""
+        return noise_terms(self.noise, z_m, theta_rad,
+                           sigma_gain=None if geo.sigma_gain is None else geo.sigma_gain[index],
+                           extra_dropout=None if geo.extra_dropout is None else geo.extra_dropout[index])
 
     def _surface_bias_m(self, z: np.ndarray, multipath_m: np.ndarray | None) -> np.ndarray | None:
         """The depth bias (K,) float32 m of surface points at clean depths z (K,) m: multipath
@@ -524,10 +527,7 @@ class DepthCamera:
             theta_band = self._incidence_rad(unit @ self.T_world_cam[:3, :3].T, n_band)
             # Keep the edges found before the jitter: a pixel that now sees the background has
             # z ≈ its "behind" depth, and draw_depth_noise mixes only towards a farther depth.
-            terms = terms.with_pixels(band, noise_terms(
-                self.noise, z[band], theta_band,
-                sigma_gain=None if geo.sigma_gain is None else geo.sigma_gain[band],
-                extra_dropout=None if geo.extra_dropout is None else geo.extra_dropout[band]))
+            terms = terms.with_pixels(band, self._terms_at(geo, band, z[band], theta_band))
             if bias is not None:
                 bias = bias.copy()
                 bias[band] = self._surface_bias_m(z[band], None if geo.multipath_m is None else geo.multipath_m[band])
