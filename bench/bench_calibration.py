@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 from calibration.calibrate import calibrate_session, write_calibration
 from calibration.drift import check_session
 from calibration.multipath import MultipathCompensation
+from calibration.quality import pair_error
 from gtcapture.frames import invert_transform, make_transform, rotation_angle_rad
 from gtcapture.layout import Session, read_extrinsics
 from gtcapture.sim.board import simulate_background, simulate_board_recording
@@ -93,7 +94,7 @@ def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], with
         write_calibration(session, result, force=True)
     T_true = read_extrinsics(session.truth_dir / "extrinsics.json")
     T = result.T_world_cam
-    d = invert_transform(invert_transform(T_true["cam0"]) @ T_true["cam1"]) @ (invert_transform(T["cam0"]) @ T["cam1"])
+    rotation_error_deg, translation_error_mm = pair_error(T, T_true)
     floors = [floor_errors(T[c], T_true[c]) for c in ("cam0", "cam1")]
     # The world's heading and in-floor origin are conventions (calibration.world); place_cameras
     # follows the same one, so the two worlds should coincide up to calibration error.
@@ -126,8 +127,7 @@ def run_seed(seed: int, n_poses: int, root: Path, without: tuple[str, ...], with
     return {"seed": seed, "empty_room_frames": seed % 2 == 0, "passed": result.passed,
             "effects_on": list(effects.enabled), "qa_failures": result.qa["failures"],
             "n_poses_paired": result.qa["pairs"]["cam0-cam1"]["n_poses"],
-            "rotation_error_deg": float(np.degrees(rotation_angle_rad(d))),
-            "translation_error_mm": 1000.0 * float(np.linalg.norm(d[:3, 3])),
+            "rotation_error_deg": rotation_error_deg, "translation_error_mm": translation_error_mm,
             "floor_angle_error_deg": max(f[0] for f in floors),
             "floor_height_error_mm": max(abs(f[1]) for f in floors),
             "world_vs_simulator_deg": float(np.degrees(rotation_angle_rad(T_truth_world))),

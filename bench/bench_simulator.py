@@ -42,9 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from calibration.calibrate import calibrate_session
+from calibration.quality import pair_error
 from fusion.garment import load_garment
 from gtcapture.body import BodyDimensions
-from gtcapture.frames import invert_transform, rotation_angle_rad
 from gtcapture.layout import read_extrinsics
 from gtcapture.sim.garment import baseline_joint_errors, simulate_garment
 from gtcapture.sim.programs import MOTION_TYPES, procedural_motion
@@ -124,8 +124,7 @@ def bench_session(seconds: float, seed: int) -> dict:
         calibrate_s = time.perf_counter() - t0
         true = read_extrinsics(session.truth_dir / "extrinsics.json", session.camera_names)
     est = result.T_world_cam
-    rel_true, rel_est = (invert_transform(T["cam0"]) @ T["cam1"] for T in (true, est))
-    delta = invert_transform(rel_true) @ rel_est
+    error_deg, error_mm = pair_error(est, true)
     pair = next(iter(result.qa["pairs"].values()))
     return {"trial_s": seconds, "seed": seed, "reference_s": reference,
             "simulate_wall_s": round(total_s, 1), "simulate_cpu_s": round(cpu_s, 1),
@@ -134,8 +133,7 @@ def bench_session(seconds: float, seed: int) -> dict:
             "trial_depth_ms_per_frame": round(1000 * rec["upper-arms-01"]["wall_time_s"]["depth"] / n_trial, 1),
             "trial_wall_s": round(trial_s, 1), "rest_wall_s": round(total_s - board_s - trial_s, 1),
             "board_share": round(board_s / total_s, 3), "calibrate_wall_s": round(calibrate_s, 1),
-            "T_cam0_cam1_error_deg": round(float(np.degrees(rotation_angle_rad(delta))), 4),
-            "T_cam0_cam1_error_mm": round(1000 * float(np.linalg.norm(delta[:3, 3])), 2),
+            "T_cam0_cam1_error_deg": round(error_deg, 4), "T_cam0_cam1_error_mm": round(error_mm, 2),
             "cam0_height_error_mm": round(1000 * float(est["cam0"][1, 3] - true["cam0"][1, 3]), 2),
             "qa_passed": result.passed, "poses_paired": pair["n_poses"],
             "score_mm": round(float(result.qa["score_mm"]), 3)}

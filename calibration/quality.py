@@ -46,6 +46,17 @@ def _angle_deg(n1: np.ndarray, n2: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(n1 @ n2, -1.0, 1.0))))
 
 
+def pair_error(T_world_cam: dict[str, np.ndarray], T_world_cam_true: dict[str, np.ndarray], cam_a: str = "cam0",
+               cam_b: str = "cam1") -> tuple[float, float]:
+    """Rotation (deg) and translation (mm) of the calibrated T_a_b (from T_world_cam {cam: (4, 4)})
+    against the true one (T_world_cam_true): the angle and length of T_a_b,trueᵀ·T_a_b."""
+    def relative(T):
+        return invert_transform(T[cam_a]) @ T[cam_b]
+
+    delta = invert_transform(relative(T_world_cam_true)) @ relative(T_world_cam)
+    return float(np.degrees(rotation_angle_rad(delta))), 1000.0 * float(np.linalg.norm(delta[:3, 3]))
+
+
 def pose_error(T_a_b: np.ndarray, pose: BoardPose) -> tuple[float, float]:
     """(offset_mm, angle_deg) of pose's camera-b points mapped by T_a_b against plane_a."""
     mapped = apply_transform(T_a_b, pose.points_b)

@@ -11,7 +11,7 @@ from calibration.board import BoardDetection
 from calibration.extrinsics import DegenerateCalibration, check_pose_set, closed_form, normal_spread, refine
 from calibration.planes import Plane, oriented, ransac_plane, robust_plane, weighted_pca_plane
 from calibration.poses import StreamDetections, pair_poses
-from calibration.quality import QualityThresholds, coverage_warnings, verdict
+from calibration.quality import QualityThresholds, coverage_warnings, pair_error, verdict
 from gtcapture.errors import InputError
 from gtcapture.frames import apply_transform, invert_transform, make_transform, rotation_angle_rad
 
@@ -219,3 +219,16 @@ def test_refine_agrees_with_scipy_least_squares_on_the_same_objective():
     T_ref = make_transform(Rotation.from_rotvec(ref.x[:3]).as_matrix() @ T_start[:3, :3], T_start[:3, 3] + ref.x[3:6])
     rot, trans = _errors(ours.T_a_b, T_ref)
     assert rot < 1e-4 and trans < 1e-6
+
+
+def test_pair_error_is_the_relative_transforms_angle_and_offset():
+    T_world_cam0 = make_transform(Rotation.from_euler("y", 30, degrees=True), [0.5, 1.2, -2.0])
+    T_cam0_cam1 = make_transform(Rotation.from_euler("x", 80, degrees=True), [2.0, 0.1, 1.0])
+    true = {"cam0": T_world_cam0, "cam1": T_world_cam0 @ T_cam0_cam1}
+    off = make_transform(Rotation.from_euler("z", 0.25, degrees=True), [0.003, -0.004, 0.0])  # in cam1's frame
+    # the whole rig moved (a different world frame) changes nothing; cam1 off by 0.25° and 5 mm
+    moved = make_transform(Rotation.from_euler("y", 7, degrees=True), [1.0, 0.0, 0.3])
+    est = {"cam0": moved @ true["cam0"], "cam1": moved @ true["cam1"] @ off}
+    deg, mm = pair_error(est, true)
+    assert deg == pytest.approx(0.25, abs=1e-9) and mm == pytest.approx(5.0, abs=1e-9)
+    assert pair_error(true, true) == pytest.approx((0.0, 0.0), abs=1e-5)  # arccos near 1: ~1e-6°

@@ -15,10 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
+from calibration.quality import pair_error
 from gtcapture.errors import InputError
-from gtcapture.frames import invert_transform, rotation_angle_rad
 from gtcapture.layout import Session, read_extrinsics
 
 
@@ -35,13 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def extrinsics_error(session: Session) -> tuple[float, float]:
     """Rotation (deg) and translation (mm) error of the calibrated T_cam0_cam1 against the truth."""
-    est = session.read_calibration()
-    true = read_extrinsics(session.truth_dir / "extrinsics.json", session.camera_names)
     cam_a, cam_b = session.camera_names[:2]
-    rel_est = invert_transform(est[cam_a]) @ est[cam_b]
-    rel_true = invert_transform(true[cam_a]) @ true[cam_b]
-    delta = invert_transform(rel_true) @ rel_est
-    return float(np.degrees(rotation_angle_rad(delta))), float(np.linalg.norm(delta[:3, 3]) * 1000)
+    return pair_error(session.read_calibration(),
+                      read_extrinsics(session.truth_dir / "extrinsics.json", session.camera_names), cam_a, cam_b)
 
 
 def run(args: argparse.Namespace) -> int:
