@@ -124,6 +124,8 @@ class PersonSegmenter:
             raise InputError(f"cameras {missing} lack a calibration or a background model")
         self.streams = streams
         self.backgrounds = {c: backgrounds[c].strided(stride) for c in streams}
+        # where the room is out of range (no background reading): free space when unseen now
+        self._room_unseen = {c: self.backgrounds[c].depth_m == 0 for c in streams}
         self.T_world_cam = T_world_cam
         self.stride = stride
         self.voxel_m = voxel_m
@@ -179,7 +181,7 @@ class PersonSegmenter:
             if views:
                 intr = self.streams[cam].intrinsics
                 out.append(free_space_view(z, mask, intr.fx, intr.fy, intr.cx, intr.cy, self.stride,
-                                           self.T_world_cam[cam], self.backgrounds[cam].depth_m == 0))
+                                           self.T_world_cam[cam], self._room_unseen[cam]))
         return (np.concatenate(parts), np.repeat(np.arange(len(parts), dtype=np.int8), [len(p) for p in parts]),
                 tuple(out))
 
