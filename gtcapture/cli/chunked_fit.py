@@ -32,7 +32,6 @@ import numpy as np
 from gtcapture.body import BodyDimensions
 from gtcapture.cli.fit import fit_trial, fit_trial_v2, parse_latencies, stored_shape
 from gtcapture.errors import InputError
-from gtcapture.fit.articulated import ArticulatedFitter
 from gtcapture.fit.person import pair_frames
 from gtcapture.fit.skeleton import SequenceFit
 from gtcapture.fit.tracking import SHAPE_WINDOW_S, SMOOTH_CUTOFF_HZ, SubjectShape, TrackResult, smooth_forward
@@ -170,6 +169,6 @@ def stitch(chunks: list[Chunk], fits: list[SequenceFit], t_s: list[np.ndarray],
         else:
             extras[name] = value
     extras["x_forward"] = x
-    fitter = ArticulatedFitter(first.shape.dims, girth=first.shape.girth)
+    fitter = first.shape.fitter()
     x_smooth = smooth_forward(fitter, x, times, extras["recovered"], smooth_cutoff_hz)
     return TrackResult(dims, x_smooth, *columns, **extras), times, np.array(seam_mm)

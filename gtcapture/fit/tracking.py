@@ -81,6 +81,10 @@ class SubjectShape:
     girth: float | dict[str, float] = 1.0
     clothing_m: float = 0.0
 
+    def fitter(self, **fitter_kwargs) -> ArticulatedFitter:
+        """The ArticulatedFitter of this body (fitter_kwargs: joints and the fit's settings)."""
+        return ArticulatedFitter(self.dims, girth=self.girth, clothing_m=self.clothing_m, **fitter_kwargs)
+
 
 @dataclass(frozen=True)
 class TrackResult(SequenceFit):
@@ -127,7 +131,7 @@ def fit_start(cloud: np.ndarray, shape: SubjectShape | None, joints: tuple[Fitte
         candidates = [SubjectShape(BodyDimensions(float(np.clip(h, 1.0, 2.5)))) for h in top * (1.0 + HEIGHT_STEPS)]
     # the start pose at the middle candidate height, then the height for that pose
     middle = candidates[len(candidates) // 2]
-    fitter = ArticulatedFitter(middle.dims, girth=middle.girth, clothing_m=middle.clothing_m, joints=joints, **fitter_kwargs)
+    fitter = middle.fitter(joints=joints, **fitter_kwargs)
     fits = [(fitter.fit_frame(cloud, _start_parameters(fitter, cloud, pose), iterations=30), name)
             for name, pose in START_POSES]
     fit, name = min(fits, key=lambda f: f[0].cost)
@@ -135,7 +139,7 @@ def fit_start(cloud: np.ndarray, shape: SubjectShape | None, joints: tuple[Fitte
     for s in candidates:
         if s is middle:
             continue
-        other = ArticulatedFitter(s.dims, girth=s.girth, clothing_m=s.clothing_m, joints=joints, **fitter_kwargs)
+        other = s.fitter(joints=joints, **fitter_kwargs)
         f = other.fit_frame(cloud, fit.x, iterations=15)
         if f.cost < best[1].cost:
             best = (other, f, name)
@@ -454,7 +458,7 @@ def track(frames, t_s: np.ndarray, *, shape: SubjectShape | None = None, joints:
             d = fitter.signed_distance(start.x, pts)[0]
             clouds.append(_subset(pts[np.abs(d) < GATE_M], MAX_POINTS, rng))
         shape = fit_shape(clouds, start.x, SubjectShape(fitter.dims, fitter.girth, fitter.clothing_m), joints, **fitter_kwargs)
-        fitter = ArticulatedFitter(shape.dims, girth=shape.girth, clothing_m=shape.clothing_m, joints=joints, **fitter_kwargs)
+        fitter = shape.fitter(joints=joints, **fitter_kwargs)
         start = fitter.fit_frame(first, start.x, iterations=20)
 
     tracker = Tracker(fitter, start.x, len(cameras), rng=rng, recover=recover)
